@@ -3,6 +3,12 @@
 Zenoh calls back on its own threads; every callback here only hands the
 object to the event loop (`call_soon_threadsafe`) and returns. Queries are
 answered later from the loop and then dropped, which finalizes them.
+
+Start order is chosen for safety: the serial link opens first (it writes a
+stop before anything else, so a bridge restarted after a crash stops the
+robot even while its Zenoh router is unreachable), then the Zenoh session
+(retried in client mode until a router answers), then the check that no
+other bridge serves the prefix, and only then the queryables.
 """
 
 from __future__ import annotations
@@ -18,12 +24,13 @@ import msgspec
 import zenoh
 
 from . import __version__
-from .config import BridgeConfig, bridge_zenoh_config
+from .config import BridgeConfig, ConfigError, bridge_zenoh_config
 from .protocol import COMMANDS, FRAME_KEY, GetSerialNumber, McuData, McuSerialNumber, ResetTransform
 from .requests import OkReply, RequestError, parse_request
-from .router import CommandRouter
+from .router import STOP, CommandRouter
 from .serial_link import SerialLink
 from .status import BridgeStatus, RateMeter
+from .zenoh_async import get_replies
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +41,24 @@ OK_JSON = msgspec.json.encode(OkReply())
 MAX_PENDING_PUTS = 16384  # about 10 MB of JSON; minutes of replies, 160 s of data at 100 Hz
 #: A connected link with no frame for this long is reported as stalled.
 STALL_AFTER = 0.5
+#: Commands being executed at once; beyond this a query is answered `busy`
+#: at once instead of becoming one more task (a flood must stay bounded).
+MAX_QUERIES_IN_FLIGHT = 256
+#: Retry period of zenoh.open in client mode while no router answers.
+ZENOH_RETRY = 1.0
+#: How long the start waits for an answer to "is another bridge alive here?".
+ALIVE_CHECK_TIMEOUT = 2.0
+#: Another bridge's status seen within this many seconds is a live conflict.
+CONFLICT_HOLD = 5.0
+
+
+class PrefixInUse(ConfigError):
+    """Another bridge already serves this prefix: exit 2, like a bad setting."""
+
+
+def _zenoh_unreachable(e: Exception) -> bool:
+    # zenoh.open in client mode fails at once when no endpoint answers.
+    return "Unable to connect" in str(e)
 
 
 def _attachment(seq: int, rx_ns: int) -> bytes:
@@ -48,6 +73,31 @@ def _finish(query) -> None:
     drop = getattr(query, "drop", None)  # Query.drop is not in every zenoh 1.x
     if drop is not None:
         drop()
+
+
+class _StatusZid(msgspec.Struct):
+    zid: str | None = None
+
+
+_status_zid = msgspec.json.Decoder(_StatusZid)
+
+
+def _send_reply(query: zenoh.Query, payload: bytes) -> None:
+    try:
+        query.reply(query.key_expr, payload, encoding=JSON)
+    except Exception as e:  # the querier may be gone; nothing to keep
+        log.debug("reply failed: %s", e)
+    finally:
+        _finish(query)
+
+
+def _send_reply_err(query: zenoh.Query, body: bytes) -> None:
+    try:
+        query.reply_err(body, encoding=JSON)
+    except Exception as e:
+        log.debug("reply_err failed: %s", e)
+    finally:
+        _finish(query)
 
 
 def _open_fds() -> int:
@@ -83,23 +133,38 @@ class Bridge:
         self._status_dirty = asyncio.Event()
         # Puts that may block (congestion control "block") run here, never on the loop.
         self._put_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="zenoh-put")
+        # Replies too: a reply blocks while the querier's link is congested
+        # (Zenoh takes a reply's congestion control from its query).
+        self._reply_pool = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="zenoh-reply")
         self.link: SerialLink | None = None
         self.router: CommandRouter | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sim = None
+        self._stop: asyncio.Event | None = None
+        #: The exception of a long-lived task that died: the daemon exits 1.
+        self.fatal: BaseException | None = None
+        #: Set once every queryable is declared (tests and tools wait for it).
+        self.ready = asyncio.Event()
+        self.zid: str | None = None
+        self.zenoh_connected = False
+        self._others: dict[str, float] = {}  # zid of another bridge on our prefix -> last seen
+        self.queries_busy = 0
 
     # --- lifecycle --------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> None:
         """Run until `stop` is set, then shut down cleanly."""
         self._loop = asyncio.get_running_loop()
+        self._stop = stop
         try:
-            await self._start()
+            await self._start(stop)
             await stop.wait()
         finally:
             await self._shutdown()
+        if self.fatal is not None:
+            raise self.fatal
 
-    async def _start(self) -> None:
+    async def _start(self, stop: asyncio.Event) -> None:
         cfg = self.cfg
         if cfg.simulate:
             from .sim import VirtualMcu
@@ -109,10 +174,35 @@ class Bridge:
             self.port = str(self._sim.path)
             log.info("simulated MCU (%s firmware) on %s", cfg.simulate_revision, self.port)
 
-        conf = bridge_zenoh_config(cfg)
-        self._session = await asyncio.to_thread(zenoh.open, conf)
-        s = self._session
+        self.link = SerialLink(
+            self.port,
+            on_frames=self._on_frames,
+            on_state=self._on_link_state,
+            max_backoff=cfg.reconnect_max_backoff,
+            write_timeout=cfg.write_timeout,
+            silence_timeout=cfg.silence_timeout,
+            # Stop on every connect; a read-only bridge only watches.
+            connect_command=None if cfg.read_only else STOP.encode(),
+        )
+        self.router = CommandRouter(
+            self.link.send,
+            close_motion=self.link.close_motion,
+            motion_timeout=cfg.motion_timeout,
+            get_attempts=cfg.get_attempts,
+            get_interval=cfg.get_interval,
+            read_only=cfg.read_only,
+            is_connected=lambda: self.link is not None and self.link.connected,
+            on_change=self._status_dirty.set,
+        )
+        self._spawn(self.link.run(), "serial-link")
+
+        s = await self._open_session(stop)
+        if s is None:
+            return  # stopped while waiting for a router
+        self.zid = str(s.info.zid())
         p = self.prefix
+        await self._check_prefix_free(s)
+
         for frame_type, key in FRAME_KEY.items():
             mode = cfg.data_congestion if frame_type is McuData else cfg.reply_congestion
             self._publishers[key] = s.declare_publisher(
@@ -122,35 +212,20 @@ class Bridge:
                 self._blocking.add(key)
         self._publishers["status"] = s.declare_publisher(f"{p}/status", encoding=JSON)
         self._alive_token = s.liveliness().declare_token(f"{p}/alive")
+        if self.link.connected and self._connected_token is None:
+            self._connected_token = s.liveliness().declare_token(f"{p}/connected")
 
-        self.link = SerialLink(
-            self.port,
-            on_frames=self._on_frames,
-            on_state=self._on_link_state,
-            max_backoff=cfg.reconnect_max_backoff,
-            write_timeout=cfg.write_timeout,
-            silence_timeout=cfg.silence_timeout,
-        )
-        self.router = CommandRouter(
-            self.link.send,
-            motion_timeout=cfg.motion_timeout,
-            get_attempts=cfg.get_attempts,
-            get_interval=cfg.get_interval,
-            read_only=cfg.read_only,
-            is_connected=lambda: self.link is not None and self.link.connected,
-            on_change=self._status_dirty.set,
-        )
-
-        loop = self._loop
         for name in COMMANDS:
             self._declared.append(
                 s.declare_queryable(f"{p}/cmd/{name}", self._zenoh_callback(self._on_query, name))
             )
         self._declared.append(s.declare_queryable(f"{p}/cmd/**", self._zenoh_callback(self._on_query, None)))
         self._declared.append(s.declare_queryable(f"{p}/status", self._zenoh_callback(self._on_status_query)))
-        assert loop is not None
+        # Every bridge publishes its status at least once a second: another
+        # one on our prefix shows up here even where liveliness tokens with
+        # the same key are merged (a router forwards one of them).
+        self._declared.append(s.declare_subscriber(f"{p}/status", self._zenoh_callback(self._on_status_sample)))
 
-        self._spawn(self.link.run(), "serial-link")
         self._spawn(self._status_loop(), "status")
         log.info(
             "mcu-bridge %s: prefix %r, port %s, zenoh %s, %s%s%s",
@@ -162,7 +237,57 @@ class Bridge:
             f" (and {cfg.zenoh.config_file})" if cfg.zenoh.config_file else "",
             ", read-only" if cfg.read_only else "",
         )
+        self.ready.set()
         self._status_dirty.set()
+
+    async def _open_session(self, stop: asyncio.Event) -> zenoh.Session | None:
+        """zenoh.open, retried while a client-mode bridge finds no router (a
+        robot that boots before its router must come up when it does)."""
+        conf = bridge_zenoh_config(self.cfg)
+        said = False
+        while True:
+            try:
+                self._session = await asyncio.to_thread(zenoh.open, conf)
+                break
+            except Exception as e:
+                if not _zenoh_unreachable(e):
+                    raise
+                if not said:
+                    log.warning(
+                        "no Zenoh router reachable at %s yet; retrying every %g s (the serial link is up meanwhile)",
+                        ", ".join(self.cfg.zenoh.connect) or "the configured endpoints",
+                        ZENOH_RETRY,
+                    )
+                    said = True
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), ZENOH_RETRY)
+                return None
+            conf = bridge_zenoh_config(self.cfg)  # a Config is consumed by open
+        if said:
+            log.info("Zenoh router reachable: serving")
+        self.zenoh_connected = self._zenoh_links() > 0 or not self._expects_links()
+        return self._session
+
+    async def _check_prefix_free(self, s: zenoh.Session) -> None:
+        replies = await get_replies(s, f"{self.prefix}/alive", timeout=ALIVE_CHECK_TIMEOUT, liveliness=True)
+        if any(r.ok is not None for r in replies):
+            raise PrefixInUse(
+                f"another bridge already serves prefix {self.prefix!r} (its {self.prefix}/alive token is live); "
+                "give this robot its own prefix with --prefix or MCU_BRIDGE_PREFIX"
+            )
+
+    def _expects_links(self) -> bool:
+        z = self.cfg.zenoh
+        return z.mode == "client" or bool(z.connect)
+
+    def _zenoh_links(self) -> int:
+        s = self._session
+        if s is None:
+            return 0
+        try:
+            return len(list(s.info.routers_zid())) + len(list(s.info.peers_zid()))
+        except Exception:
+            return 0
 
     def _zenoh_callback(self, handler, *args):
         loop = self._loop
@@ -186,10 +311,20 @@ class Bridge:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.error("task %s failed", task.get_name(), exc_info=task.exception())
+            if task.get_name() in ("serial-link", "status") and self.fatal is None:
+                # Half a daemon (alive token, no serial link or no status)
+                # is worse than none: exit non-zero so systemd restarts it.
+                self.fatal = task.exception()
+                if self._stop is not None:
+                    self._stop.set()
 
     async def _shutdown(self) -> None:
         log.info("shutting down")
-        if self.router is not None and self.link is not None and self.link.connected:
+        if self.router is not None:
+            # First, before any await: from here on nothing that moves is
+            # accepted or written, so the stop below is the last word.
+            self.router.begin_close()
+        if self.router is not None and self.link is not None and self.link.connected and not self.cfg.read_only:
             with contextlib.suppress(asyncio.TimeoutError):
                 sent = await asyncio.wait_for(self.router.stop_robot(), 1.5)
                 log.info("sent inverse_kinematics 0,0,0" if sent else "could not stop the robot")
@@ -215,6 +350,7 @@ class Bridge:
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=2.0)
         self._put_pool.shutdown(wait=True, cancel_futures=True)
+        self._reply_pool.shutdown(wait=True)  # every query gets its answer
         for pub in self._publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()
@@ -232,6 +368,11 @@ class Bridge:
     # --- serial side ------------------------------------------------------
 
     def _on_frames(self, frames: list, rx_ns: int) -> None:
+        if not self._publishers:  # Zenoh not up yet: replies still reach the router
+            for frame in frames:
+                if type(frame) is not McuData:
+                    self._on_reply_frame(frame)
+            return
         for frame in frames:
             key = FRAME_KEY[type(frame)]
             payload = self._encoder.encode(frame)
@@ -251,12 +392,15 @@ class Bridge:
                 self._put(pub, payload, att)
             self.frames_published += 1
             if key != "data":
-                self.router.on_frame(frame)
-                if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
-                    self.serial_number = frame.serial_number
-                    self._status_dirty.set()
+                self._on_reply_frame(frame)
         if self.stalled:
             self.stalled = False
+            self._status_dirty.set()
+
+    def _on_reply_frame(self, frame) -> None:
+        self.router.on_frame(frame)
+        if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
+            self.serial_number = frame.serial_number
             self._status_dirty.set()
 
     def _put_pooled(self, pub, payload: bytes, attachment: bytes) -> None:
@@ -277,7 +421,8 @@ class Bridge:
     def _on_link_state(self, up: bool) -> None:
         s = self._session
         if up:
-            if s is not None and self._connected_token is None:
+            self.router.on_link_up()
+            if s is not None and self._alive_token is not None and self._connected_token is None:
                 self._connected_token = s.liveliness().declare_token(f"{self.prefix}/connected")
             self._spawn(self._after_connect(), "after-connect")
         else:
@@ -290,7 +435,8 @@ class Bridge:
 
     async def _after_connect(self) -> None:
         router = self.router
-        await router.on_connected()
+        # The serial number is published: ask once the Zenoh side is up.
+        await self.ready.wait()
         if self.cfg.reset_transform_on_connect:
             with contextlib.suppress(RequestError):
                 # An operator setting, not a user command: read-only does not apply.
@@ -330,6 +476,10 @@ class Bridge:
             self.invalid_requests += 1
             self._reply_err(query, err)
             return
+        if len(self._queries) >= MAX_QUERIES_IN_FLIGHT:
+            self.queries_busy += 1
+            self._reply_err(query, RequestError("busy", f"{name}: {MAX_QUERIES_IN_FLIGHT} commands already in flight; retry later"))
+            return
         task = asyncio.create_task(self._serve(query, cmd), name=f"query-{name}")
         self._queries.add(task)
         task.add_done_callback(self._queries.discard)
@@ -340,7 +490,7 @@ class Bridge:
         except RequestError as err:
             self._reply_err(query, err)
         except asyncio.CancelledError:
-            self._reply_err(query, RequestError("internal", "the bridge is shutting down"))
+            self._reply_err(query, RequestError("shutting_down", f"{cmd.name}: the bridge is shutting down"))
             raise
         except Exception as e:
             log.exception("%s failed", cmd.name)
@@ -350,23 +500,43 @@ class Bridge:
             self._reply(query, payload)
 
     def _reply(self, query: zenoh.Query, payload: bytes) -> None:
-        try:
-            query.reply(query.key_expr, payload, encoding=JSON)
-        except Exception as e:  # the querier may be gone; nothing to keep
-            log.debug("reply failed: %s", e)
-        finally:
-            _finish(query)
+        self._submit_reply(_send_reply, query, payload)
 
     def _reply_err(self, query: zenoh.Query, err: RequestError) -> None:
+        self._submit_reply(_send_reply_err, query, err.to_json())
+
+    def _submit_reply(self, fn, query, body: bytes) -> None:
+        # Off the loop: a congested querier must not stall the serial side.
         try:
-            query.reply_err(err.to_json(), encoding=JSON)
-        except Exception as e:
-            log.debug("reply_err failed: %s", e)
-        finally:
-            _finish(query)
+            self._reply_pool.submit(fn, query, body)
+        except RuntimeError:  # the pool is shut down: answer inline, we are closing
+            fn(query, body)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         self._reply(query, self._encoder.encode(self.status()))
+
+    def _on_status_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            zid = _status_zid.decode(sample.payload.to_bytes()).zid
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            return
+        if zid is None or zid == self.zid:
+            return
+        if zid not in self._others:
+            log.error(
+                "another bridge (zid %s) serves prefix %r too: commands may reach both robots; "
+                "give each robot its own prefix", zid, self.prefix,
+            )
+            self._status_dirty.set()
+        self._others[zid] = time.monotonic()
+
+    def conflicts(self) -> list[str]:
+        now = time.monotonic()
+        for zid, seen in list(self._others.items()):
+            if now - seen > CONFLICT_HOLD:
+                del self._others[zid]
+                log.warning("the other bridge on prefix %r (zid %s) is gone", self.prefix, zid)
+        return sorted(self._others)
 
     # --- status -----------------------------------------------------------
 
@@ -402,11 +572,29 @@ class Bridge:
             frames_published=self.frames_published,
             publishes_dropped=self.publishes_dropped,
             last_error=link.last_error if link else None,
+            zid=self.zid,
+            conflict=self.conflicts(),
+            zenoh_connected=self.zenoh_connected,
+            closing=router.closing if router else False,
+            motion_refused=router.motion_refused if router else 0,
+            queries_busy=self.queries_busy,
             tasks=len(asyncio.all_tasks()),
             open_fds=_open_fds(),
             prefix=self.prefix,
             version=__version__,
         )
+
+    def _watch_zenoh_links(self) -> None:
+        if not self._expects_links():
+            return
+        up = self._zenoh_links() > 0
+        if up != self.zenoh_connected:
+            self.zenoh_connected = up
+            if up:
+                log.info("Zenoh router reachable again: serving")
+            else:
+                log.warning("lost every Zenoh router/peer link; Zenoh keeps retrying (the serial link is unaffected)")
+            self._status_dirty.set()
 
     async def _status_loop(self) -> None:
         """Publish on change, and at least every `status_interval` seconds."""
@@ -425,6 +613,7 @@ class Bridge:
                 if stalled != self.stalled:
                     self.stalled = stalled
                     self._status_dirty.set()
+            self._watch_zenoh_links()
             if self._status_dirty.is_set() or now - last_pub >= interval:
                 self._status_dirty.clear()
                 last_pub = now

@@ -84,6 +84,9 @@ def _client(args):
         config_file=args.zenoh_config,
         timeout=args.timeout,
         validate=False,  # the bridge is the judge; its error reply is printed as is
+        # One `call` is one command: what it asked for stands (until the
+        # bridge's watchdog), it is not undone on exit.
+        stop_on_exit=False,
     )
 
 

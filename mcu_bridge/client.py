@@ -16,12 +16,24 @@ import msgspec
 import zenoh
 
 from .config import DEFAULT_ENDPOINT, zenoh_config
-from .protocol import COMMANDS, McuData, McuMagCalibrationData, McuPid, McuSerialNumber, parse_command
+from .protocol import COMMANDS, FRAME_KEY, McuData, McuMagCalibrationData, McuPid, McuSerialNumber, decode_frame_json, parse_command
 from .requests import ErrorReply
 from .status import BridgeStatus
 from .zenoh_async import Subscription, get_replies
 
 _REPLY_TYPES = {c.name: c.reply for c in COMMANDS.values() if c.reply is not None}
+
+
+def _moves(name: str, args: dict) -> bool | None:
+    """True for a command that sets a non-zero velocity, False for a stop,
+    None for anything that is not a motion command."""
+    if name == "inverse_kinematics":
+        values = [args.get(k, 0) for k in ("x", "y", "rotation")]
+    elif name == "motor":
+        values = [args.get("velocity", 0)]
+    else:
+        return None
+    return any(v != 0 for v in values)
 
 
 class McuError(Exception):
@@ -45,13 +57,19 @@ class McuClient:
         session: zenoh.Session | None = None,
         timeout: float = 5.0,
         validate: bool = True,
+        stop_on_exit: bool = True,
     ) -> None:
         """`connect` defaults to the bridge's default endpoint and `mode` to
         "client"; with a Zenoh `config_file`, what is not given comes from
-        the file instead."""
+        the file instead. With `stop_on_exit`, leaving `async with` (or
+        `close()`) sends a stop if this client sent a moving command since
+        its last stop: a script that ends or crashes in the block does not
+        leave the robot driving until the watchdog notices."""
         self.prefix = prefix
         self.timeout = timeout
         self.validate = validate
+        self.stop_on_exit = stop_on_exit
+        self._moved = False
         self._session = session
         self._own_session = session is None
         explicit = {f"zenoh.{k}" for k, v in (("mode", mode), ("connect", connect)) if v is not None}
@@ -73,6 +91,11 @@ class McuClient:
         return self
 
     async def close(self) -> None:
+        if self._moved and self.stop_on_exit and self._session is not None:
+            try:
+                await asyncio.wait_for(self.stop(), min(self.timeout, 2.0) + 0.5)
+            except (McuError, asyncio.TimeoutError):
+                pass  # the bridge's watchdog stops the robot in any case
         if self._session is not None and self._own_session:
             await asyncio.to_thread(self._session.close)
         self._session = None
@@ -102,11 +125,16 @@ class McuClient:
             except ValueError as e:
                 raise McuError("invalid_request", str(e)) from None
         payload = msgspec.json.encode(args) if args else None
+        moving = _moves(name, args)
+        if moving:
+            self._moved = True  # before sending: a timed-out command may still have moved it
         body = await self._query(f"{self.prefix}/cmd/{name}", payload)
+        if moving is False and name == "inverse_kinematics":
+            self._moved = False
         reply_type = _REPLY_TYPES.get(name)
         if reply_type is None:
             return None
-        return msgspec.json.decode(body, type=reply_type)
+        return decode_frame_json(body, reply_type)
 
     async def _query(self, selector: str, payload: bytes | None) -> bytes:
         replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout)
@@ -177,10 +205,13 @@ class McuClient:
 
     async def subscribe(self, key: str, type: type | None = None, *, maxlen: int = 1000) -> AsyncIterator:
         """Decoded payloads published under `<prefix>/<key>`."""
-        decoder = msgspec.json.Decoder(type) if type is not None else msgspec.json.Decoder()
+        if type in FRAME_KEY:  # telemetry: null (NaN on the wire) becomes NaN again
+            decode = lambda b: decode_frame_json(b, type)  # noqa: E731
+        else:
+            decode = (msgspec.json.Decoder(type) if type is not None else msgspec.json.Decoder()).decode
         with Subscription(self.session, f"{self.prefix}/{key}", maxlen=maxlen) as sub:
             async for sample in sub:
-                yield decoder.decode(sample.payload.to_bytes())
+                yield decode(sample.payload.to_bytes())
 
     def data(self, *, maxlen: int = 1000) -> AsyncIterator[McuData]:
         """Every McuData frame (100 Hz), as Structs."""

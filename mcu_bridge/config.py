@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import tomllib
 from dataclasses import dataclass
@@ -20,6 +21,8 @@ import msgspec
 from .protocol import REVISION_2025_11, REVISION_2026_02
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: A watchdog that waits longer than this is no watchdog.
+MAX_MOTION_TIMEOUT = 60.0
 ENV_PREFIX = "MCU_BRIDGE_"
 
 
@@ -205,6 +208,7 @@ def load_config(
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from None
 
+    _check_env_names(env)
     for opt in OPTIONS:
         raw = env.get(opt.env)
         if raw is not None and raw != "":
@@ -219,8 +223,33 @@ def load_config(
     return build_config(values)
 
 
+#: MCU_BRIDGE_* variables that are not options of `run`.
+OTHER_ENV = frozenset({ENV_PREFIX + "CONFIG"})
+
+
+def _check_env_names(env: dict[str, str]) -> None:
+    """A misspelt MCU_BRIDGE_MOTION_TIMEOUT must not silently mean 'the
+    default': unknown names are an error, like unknown TOML keys."""
+    known = {o.env for o in OPTIONS} | OTHER_ENV
+    unknown = sorted(k for k in env if k.startswith(ENV_PREFIX) and k not in known)
+    if unknown:
+        raise ConfigError(
+            f"unknown environment variable {unknown[0]} (options are set with: {', '.join(sorted(known))})"
+        )
+
+
+def _check_finite(values: dict[str, Any]) -> None:
+    # inf would silently disable a timeout (the watchdog among them) and
+    # nan compares false with everything: neither is a setting.
+    for name, value in values.items():
+        opt = OPTIONS_BY_NAME.get(name)
+        if opt is not None and opt.kind == "float" and isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"invalid configuration: {name} must be a finite number, got {value!r}")
+
+
 def build_config(values: dict[str, Any]) -> BridgeConfig:
     """A validated BridgeConfig from flat option values ("zenoh.mode" style keys)."""
+    _check_finite(values)
     top = {k: v for k, v in values.items() if not k.startswith("zenoh.")}
     zen = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith("zenoh.")}
     if zen.get("mode") == "client" and "listen" not in zen:
@@ -250,7 +279,10 @@ def _check_ranges(cfg: BridgeConfig) -> None:
         if not cond:
             raise ConfigError(f"invalid configuration: {what}")
 
-    need(cfg.motion_timeout >= 0, "motion_timeout must be >= 0")
+    need(
+        cfg.motion_timeout == 0 or 0 < cfg.motion_timeout <= MAX_MOTION_TIMEOUT,
+        f"motion_timeout must be 0 (off) or in (0, {MAX_MOTION_TIMEOUT:g}] seconds, got {cfg.motion_timeout:g}",
+    )
     need(cfg.get_attempts >= 1, "get_attempts must be >= 1")
     need(cfg.get_interval > 0, "get_interval must be > 0")
     need(cfg.write_timeout > 0, "write_timeout must be > 0")

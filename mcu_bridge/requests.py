@@ -16,7 +16,7 @@ from .protocol import Command, CommandError, parse_command
 #: Larger payloads are refused before parsing: no command needs more than ~200 bytes.
 MAX_PAYLOAD = 64 * 1024
 
-ErrorCode = Literal["invalid_request", "not_connected", "timeout", "read_only", "internal"]
+ErrorCode = Literal["invalid_request", "not_connected", "timeout", "read_only", "shutting_down", "busy", "internal"]
 
 
 class ErrorReply(msgspec.Struct):

@@ -2,29 +2,55 @@
 
 It applies the bridge's policies between a request and the wire: read-only
 mode, the motion watchdog, gets that wait for their reply frame with retries
-(shared by concurrent callers), and the counters the status reports.
+(shared by concurrent callers), the closing state, and the counters the
+status reports.
+
+It is the one path to the wire: every command is validated and encoded here
+(`Command.encode`), whoever built it, so a Struct made by hand with an
+out-of-range motor or a NaN never becomes bytes.
+
+Closing (as wsproto refuses to send after a CloseConnection): from the first
+moment of shutdown, commands that move or configure the robot are refused
+with `shutting_down`, the moving commands already queued are dropped
+unwritten, and the stop is the last command written.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections.abc import Callable
 
-from .protocol import Command, InverseKinematics, Motor, SetMotorMaximumSpeed
+from .protocol import Command, CommandError, InverseKinematics, Motor, SetMotorMaximumSpeed, SoftwareEmergencyStop
 from .requests import RequestError
-from .serial_link import NotConnected, WriteTimeout
+from .serial_link import MotionRefused, NotConnected, WriteTimeout
 
 log = logging.getLogger(__name__)
 
 STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
 
 
+def moves(cmd: Command) -> bool:
+    """Whether a command sets a non-zero wheel target (a stop does not)."""
+    if isinstance(cmd, InverseKinematics):
+        return cmd.x != 0.0 or cmd.y != 0.0 or cmd.rotation != 0.0
+    if isinstance(cmd, Motor):
+        return cmd.velocity != 0.0
+    return False
+
+
+def allowed_read_only(cmd: Command) -> bool:
+    """Read-only mode still lets anyone who may watch the robot stop it."""
+    return cmd.kind == "get" or (isinstance(cmd, SoftwareEmergencyStop) and cmd.enabled)
+
+
 class CommandRouter:
     def __init__(
         self,
-        send: Callable,  # async (bytes) -> None, raising NotConnected / WriteTimeout
+        send: Callable,  # async (bytes, *, moves, deadline) -> None, raising NotConnected / WriteTimeout / MotionRefused
         *,
+        close_motion: Callable[[], None] = lambda: None,
         motion_timeout: float = 0.5,
         get_attempts: int = 3,
         get_interval: float = 0.25,
@@ -33,6 +59,8 @@ class CommandRouter:
         on_change: Callable[[], None] = lambda: None,
     ) -> None:
         self._send = send
+        self._close_motion = close_motion
+        self.closing = False
         self.motion_timeout = motion_timeout
         self.get_attempts = get_attempts
         self.get_interval = get_interval
@@ -45,8 +73,8 @@ class CommandRouter:
         # Watchdog: which wheels were last commanded to move.
         self._moving = [False] * 4
         self._watchdog: asyncio.TimerHandle | None = None
-        self._stop_pending = False
         self.watchdog_stops = 0
+        self.motion_refused = 0  # refused or dropped: shutting down, or stale in the queue
         self.commands_ok: dict[str, int] = {}
         self.commands_failed: dict[str, int] = {}
         self.gets_retried = 0
@@ -64,11 +92,14 @@ class CommandRouter:
     # --- executing ------------------------------------------------------
 
     async def execute(self, cmd: Command):
-        """Run one validated command: None for plain commands, the reply frame
-        for gets. Raises RequestError with the contract's codes."""
+        """Run one command: None for plain commands, the reply frame for
+        gets. Raises RequestError with the contract's codes."""
         name = cmd.name
         try:
-            if self.read_only and cmd.kind != "get":
+            if self.closing and cmd.kind != "get":
+                self.motion_refused += cmd.kind == "motion"
+                raise RequestError("shutting_down", f"{name} refused: the bridge is shutting down")
+            if self.read_only and not allowed_read_only(cmd):
                 raise RequestError("read_only", f"{name} refused: the bridge runs in read-only mode")
             if not self._is_connected():
                 raise RequestError("not_connected", f"{name}: serial link to the MCU is down")
@@ -86,11 +117,26 @@ class CommandRouter:
 
     async def _write(self, cmd: Command) -> None:
         try:
-            await self._send(cmd._pack())
+            data = cmd.encode()  # validates: the only way a command becomes bytes
+        except CommandError as e:
+            raise RequestError("invalid_request", str(e)) from None
+        mv = moves(cmd)
+        # A moving command that waits longer than the watchdog's timeout in
+        # the queue would be a stale velocity: it is dropped unwritten.
+        deadline = time.monotonic() + self.motion_timeout if mv and self.motion_timeout > 0 else None
+        try:
+            await self._send(data, moves=mv, deadline=deadline)
         except NotConnected as e:
             raise RequestError("not_connected", f"{cmd.name}: {e}") from None
         except WriteTimeout as e:
             raise RequestError("timeout", f"{cmd.name}: {e}") from None
+        except MotionRefused as e:
+            self.motion_refused += 1
+            if e.reason == "closing":
+                raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down") from None
+            raise RequestError(
+                "timeout", f"{cmd.name}: not written within motion_timeout ({self.motion_timeout:g} s); dropped as stale"
+            ) from None
 
     async def _get(self, cmd: Command):
         kind = cmd.reply
@@ -138,24 +184,25 @@ class CommandRouter:
 
     def _after_motion(self, cmd: Command) -> None:
         if isinstance(cmd, InverseKinematics):
-            moving = cmd.x != 0.0 or cmd.y != 0.0 or cmd.rotation != 0.0
-            self._moving = [moving] * 4
+            self._moving = [moves(cmd)] * 4
         elif isinstance(cmd, Motor):
-            self._moving[cmd.motor] = cmd.velocity != 0.0
+            self._moving[cmd.motor] = moves(cmd)
         elif isinstance(cmd, SetMotorMaximumSpeed):
             self._moving = [False] * 4  # the firmware zeroes the targets
         else:
             return
-        self._stop_pending = False
         self._rearm()
 
     def _rearm(self) -> None:
+        self._cancel_watchdog()
+        if any(self._moving) and self.motion_timeout > 0 and not self.closing:
+            loop = asyncio.get_running_loop()
+            self._watchdog = loop.call_later(self.motion_timeout, self._watchdog_fired)
+
+    def _cancel_watchdog(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
-        if any(self._moving) and self.motion_timeout > 0:
-            loop = asyncio.get_running_loop()
-            self._watchdog = loop.call_later(self.motion_timeout, self._watchdog_fired)
 
     @property
     def watchdog_armed(self) -> bool:
@@ -168,39 +215,43 @@ class CommandRouter:
         log.warning("motion watchdog: no motion command for %.2f s, stopping the robot", self.motion_timeout)
         if self._is_connected():
             asyncio.ensure_future(self._send_stop("watchdog"))
-        else:
-            # Send it as soon as the link is back: the MCU keeps its last target.
-            self._stop_pending = True
+        # else: the link writes a stop first on every (re)connect.
         self._on_change()
 
     async def _send_stop(self, why: str) -> bool:
         try:
-            await self._send(STOP._pack())
+            await self._send(STOP.encode(), moves=False, deadline=None)
             return True
         except (NotConnected, WriteTimeout) as e:
             log.warning("could not send the %s stop: %s", why, e)
-            self._stop_pending = True
             return False
 
-    async def on_connected(self) -> None:
-        """Called after each (re)connect."""
-        if self._stop_pending:
-            self._stop_pending = False
-            await self._send_stop("pending watchdog")
+    def on_link_up(self) -> None:
+        """The link has just (re)opened; it writes a stop before anything else."""
+        self._moving = [False] * 4
+        self._cancel_watchdog()
+        self._on_change()
+
+    def begin_close(self) -> None:
+        """Enter the closing state: refuse motion and configuration from now
+        on and drop queued moving commands. Idempotent."""
+        if not self.closing:
+            self.closing = True
+            self._cancel_watchdog()
+            self._close_motion()
+            self._on_change()
 
     async def stop_robot(self) -> bool:
-        """Shutdown: send inverse_kinematics 0,0,0 if the link is up."""
-        if self._watchdog is not None:
-            self._watchdog.cancel()
-            self._watchdog = None
+        """Shutdown: close, then send inverse_kinematics 0,0,0 if the link is
+        up. Since nothing moving can be queued after `begin_close`, the stop
+        is the last command that moves (or stops) the robot."""
+        self.begin_close()
         self._moving = [False] * 4
         if not self._is_connected():
             return False
         return await self._send_stop("shutdown")
 
     def close(self) -> None:
-        if self._watchdog is not None:
-            self._watchdog.cancel()
-            self._watchdog = None
+        self.begin_close()
         for fut in self._pending.values():
             fut.cancel()

@@ -13,6 +13,7 @@ lose the second.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import logging
 import os
@@ -36,6 +37,39 @@ class NotConnected(Exception):
 
 class WriteTimeout(Exception):
     """A write did not drain in time; the link is reset."""
+
+
+class MotionRefused(Exception):
+    """A command that moves the robot was dropped unwritten: the link no
+    longer takes motion (shutdown), or it waited longer than its deadline."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason  # "closing" or "stale"
+
+
+def _settle(fut: asyncio.Future, exc: BaseException | None = None) -> None:
+    """Resolve a caller's future unless it is already done: a caller that
+    was cancelled (or timed out) must never make the writer raise."""
+    if fut.done():
+        return
+    if exc is None:
+        fut.set_result(None)
+    else:
+        fut.set_exception(exc)
+
+
+class _Item:
+    """One queued command: its bytes, the caller's future, and whether it
+    moves the robot (only those are dropped on shutdown or when stale)."""
+
+    __slots__ = ("data", "fut", "moves", "deadline")
+
+    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None) -> None:
+        self.data = data
+        self.fut = fut
+        self.moves = moves
+        self.deadline = deadline
 
 
 def find_mcu_port() -> str | None:
@@ -130,6 +164,7 @@ class SerialLink:
         write_timeout: float = 1.0,
         silence_timeout: float = 0.0,
         min_backoff: float = 0.05,
+        connect_command: bytes | None = None,
     ) -> None:
         self.port = port
         self.on_frames = on_frames
@@ -138,6 +173,8 @@ class SerialLink:
         self.min_backoff = min_backoff
         self.write_timeout = write_timeout
         self.silence_timeout = silence_timeout
+        #: Written first on every (re)connect, before anything queued: the stop.
+        self.connect_command = connect_command
         self.decoder = FrameDecoder()
         self.device: str | None = None  # the path actually opened
         self.connected = False
@@ -150,8 +187,11 @@ class SerialLink:
         self.connected_since: float | None = None
         self._transport = None
         self._protocol: _Protocol | None = None
-        self._queue: asyncio.Queue = asyncio.Queue()
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._queued = asyncio.Event()
         self._closing = False
+        self._motion_closed = False
+        self.motion_dropped = 0  # moving commands dropped unwritten (closing or stale)
 
     # --- reading ----------------------------------------------------------
 
@@ -165,44 +205,85 @@ class SerialLink:
 
     # --- writing ----------------------------------------------------------
 
-    async def send(self, data: bytes) -> None:
+    async def send(self, data: bytes, *, moves: bool = False, deadline: float | None = None) -> None:
         """Write one command and wait until it has drained to the device.
 
         Raises NotConnected at once when the link is down (commands are
         never queued for later), and also when it goes down before the
-        command was written. Raises WriteTimeout if it does not drain."""
+        command was written. Raises WriteTimeout if it does not drain.
+        A command that `moves` the robot raises MotionRefused instead of
+        being written once motion is closed, or when its turn comes after
+        `deadline` (monotonic): a backlog must not replay old velocities."""
         if not self.connected:
             raise NotConnected("serial link is down")
+        if moves and self._motion_closed:
+            raise MotionRefused("closing", "the bridge is shutting down")
         fut = asyncio.get_running_loop().create_future()
-        self._queue.put_nowait((data, fut))
+        self._queue.append(_Item(data, fut, moves, deadline))
+        self._queued.set()
         return await fut
 
+    def close_motion(self) -> None:
+        """From now on refuse every command that moves the robot, and drop
+        the queued ones unwritten (the shutdown stop is not one of them)."""
+        self._motion_closed = True
+        keep = collections.deque()
+        for item in self._queue:
+            if item.moves:
+                self.motion_dropped += 1
+                _settle(item.fut, MotionRefused("closing", "the bridge is shutting down"))
+            else:
+                keep.append(item)
+        self._queue = keep
+
+    async def _next(self) -> _Item:
+        while not self._queue:
+            self._queued.clear()
+            await self._queued.wait()
+        return self._queue.popleft()
+
     async def _writer(self, transport, protocol: _Protocol) -> None:
+        if self.connect_command is not None:
+            # Before anything queued: a restarted bridge (or a replugged MCU)
+            # must not leave the wheels at the last velocity they were given.
+            fut = asyncio.get_running_loop().create_future()
+            fut.add_done_callback(lambda f: f.cancelled() or f.exception())  # nobody awaits it
+            self._queue.appendleft(_Item(self.connect_command, fut, False, None))
         while True:
-            data, fut = await self._queue.get()
+            item = await self._next()
+            fut = item.fut
             if fut.done():  # the caller gave up (cancelled)
                 continue
+            if item.moves:
+                if self._motion_closed:
+                    self.motion_dropped += 1
+                    _settle(fut, MotionRefused("closing", "the bridge is shutting down"))
+                    continue
+                if item.deadline is not None and time.monotonic() > item.deadline:
+                    self.motion_dropped += 1
+                    _settle(fut, MotionRefused("stale", "waited too long for the serial port; dropped unwritten"))
+                    continue
             try:
-                transport.write(data)
+                transport.write(item.data)
                 if not protocol.drained.is_set():
                     await asyncio.wait_for(protocol.drained.wait(), self.write_timeout)
             except asyncio.TimeoutError:
-                fut.set_exception(WriteTimeout(f"write did not drain within {self.write_timeout} s"))
+                _settle(fut, WriteTimeout(f"write did not drain within {self.write_timeout} s"))
                 self.last_error = "write timeout"
                 transport.abort()
                 return
+            except asyncio.CancelledError:
+                _settle(fut, NotConnected("serial link closed during write"))
+                raise
             if protocol.lost.done():  # connection_lost also sets `drained`
-                fut.set_exception(NotConnected("serial link closed during write"))
+                _settle(fut, NotConnected("serial link closed during write"))
                 return
             self.commands_written += 1
-            if not fut.done():
-                fut.set_result(None)
+            _settle(fut)
 
     def _fail_queued(self) -> None:
-        while not self._queue.empty():
-            _, fut = self._queue.get_nowait()
-            if not fut.done():
-                fut.set_exception(NotConnected("serial link went down"))
+        while self._queue:
+            _settle(self._queue.popleft().fut, NotConnected("serial link went down"))
 
     # --- connection -------------------------------------------------------
 
@@ -269,6 +350,12 @@ class SerialLink:
         watchdog = asyncio.create_task(self._silence_watch(transport), name="serial-silence")
         try:
             self.on_state(True)
+            # The writer only returns once the link is lost or reset; if it
+            # ends any other way it has a bug, and that must not leave a
+            # bridge that looks alive but never writes again.
+            await asyncio.wait({protocol.lost, writer}, return_when=asyncio.FIRST_COMPLETED)
+            if writer.done() and not writer.cancelled() and writer.exception() is not None:
+                raise writer.exception()
             exc = await protocol.lost
             if exc is not None:
                 self.last_error = str(exc) or type(exc).__name__
@@ -279,7 +366,8 @@ class SerialLink:
             for task in (writer, watchdog):
                 task.cancel()
             for task in (writer, watchdog):
-                with contextlib.suppress(asyncio.CancelledError):
+                # A failed writer was raised above already; here only wait.
+                with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
             self._fail_queued()
             if not transport.is_closing():

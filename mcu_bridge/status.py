@@ -34,6 +34,20 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     #: Frames not published because "block" puts were stuck (see MAX_PENDING_PUTS).
     publishes_dropped: int
     last_error: str | None
+    #: This bridge's Zenoh session id.
+    zid: str | None = None
+    #: Zenoh ids of other bridges publishing a status on this prefix in the
+    #: last 5 s: two robots answering one prefix. Empty when all is well.
+    conflict: list[str] = []
+    #: False while a client-mode bridge (or a peer with connect endpoints)
+    #: has no Zenoh link; it serves as soon as one comes back.
+    zenoh_connected: bool = True
+    #: The bridge is shutting down: motion and configuration are refused.
+    closing: bool = False
+    #: Moving commands refused or dropped unwritten (shutting down, or stale in the queue).
+    motion_refused: int = 0
+    #: Queries answered `busy` because too many were in flight.
+    queries_busy: int = 0
     #: asyncio tasks and open file descriptors of the daemon: flat over time, or a leak.
     tasks: int
     open_fds: int

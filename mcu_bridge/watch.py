@@ -7,9 +7,7 @@ import json
 import sys
 import time
 
-import msgspec
-
-from .protocol import McuData
+from .protocol import McuData, decode_frame_json
 from .zenoh_async import Subscription
 
 
@@ -87,7 +85,6 @@ async def watch(client, key: str, *, count: int = 0, live: bool = False, stop: a
 
 
 async def _live(client, stop: asyncio.Event) -> int:
-    decoder = msgspec.json.Decoder(McuData)
     latest: McuData | None = None
     status: dict | None = None
     frames = 0
@@ -111,7 +108,7 @@ async def _live(client, stop: asyncio.Event) -> int:
                         sample = await data_sub.next(left)
                     except asyncio.TimeoutError:
                         break
-                    latest = decoder.decode(sample.payload.to_bytes())
+                    latest = decode_frame_json(sample.payload.to_bytes(), McuData)
                     frames += 1
                 now = time.monotonic()
                 if now - t0 >= 1.0:

@@ -16,8 +16,10 @@ async def get_replies(
     *,
     payload: bytes | None = None,
     timeout: float = 5.0,
+    liveliness: bool = False,
 ) -> list[zenoh.Reply]:
-    """All replies to one query, once Zenoh says the query is finished."""
+    """All replies to one query, once Zenoh says the query is finished
+    (with `liveliness`, one reply per live token matching `selector`)."""
     loop = asyncio.get_running_loop()
     replies: list[zenoh.Reply] = []
     done = loop.create_future()
@@ -42,7 +44,8 @@ async def get_replies(
     if payload is not None:
         kwargs["payload"] = payload
     # With a callback handler, get() returns at once; replies arrive on Zenoh threads.
-    session.get(selector, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
+    getter = session.liveliness().get if liveliness else session.get
+    getter(selector, zenoh.handlers.Callback(on_reply, on_done), **kwargs)
     # Zenoh ends the query itself at `timeout`; the margin only guards against a lost drop.
     await asyncio.wait_for(done, timeout + 2.0)
     return replies

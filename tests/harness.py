@@ -78,12 +78,11 @@ class RunningBridge:
     async def __aenter__(self) -> RunningBridge:
         self.task = asyncio.create_task(self.bridge.run(self.stop))
         # Wait for the Zenoh side to be up before connecting a client to it.
-        for _ in range(200):
-            if self.bridge._session is not None and self.bridge.router is not None:
-                break
-            if self.task.done():
-                self.task.result()
-            await asyncio.sleep(0.02)
+        ready = asyncio.ensure_future(self.bridge.ready.wait())
+        await asyncio.wait({ready, self.task}, timeout=10, return_when=asyncio.FIRST_COMPLETED)
+        if self.task.done():
+            ready.cancel()
+            self.task.result()
         self.session = await open_session(self.zport)
         return self
 

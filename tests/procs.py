@@ -104,8 +104,8 @@ class Daemon:
 class Router:
     """A Zenoh router process on a free loopback port."""
 
-    def __init__(self) -> None:
-        self.zport = free_port()
+    def __init__(self, zport: int | None = None) -> None:
+        self.zport = zport or free_port()
         self.proc = None
 
     async def __aenter__(self) -> Router:

@@ -406,7 +406,7 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
         await rb.wait_connected()
         before = len(mcu.commands)
         refused = {
-            "software_emergency_stop": {"enabled": True},
+            "software_emergency_stop": {"enabled": False},
             "inverse_kinematics": {"x": 0.1, "y": 0, "rotation": 0},
             "motor": {"motor": 0, "velocity": 1},
             "set_pid_speed": {"pid_speed": [1, 2, 3]},
@@ -422,6 +422,11 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
             assert not ok and err["error"] == "read_only", name
         assert all(not isinstance(c, InverseKinematics) for _, c in mcu.commands[before:])
         assert [c.name for _, c in mcu.commands[before:] if c.name != "get_serial_number"] == []
+        # Anyone allowed to watch the robot may stop it: engaging the e-stop is accepted.
+        ok, body = await rb.call("software_emergency_stop", {"enabled": True})
+        assert ok and body == {"ok": True}
+        await until(lambda: [c for _, c in mcu.commands[before:] if c.name == "software_emergency_stop"])
+        assert [c.enabled for _, c in mcu.commands[before:] if c.name == "software_emergency_stop"] == [True]
         ok, pid = await rb.call("get_pid")
         assert ok and pid["pid_speed"] == [2.0, 5.0, 10.0]
         with rb.subscribe("data") as sub:

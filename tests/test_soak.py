@@ -1,7 +1,7 @@
 """Soak: the real daemon at 100 Hz for minutes, nothing lost, memory flat.
 
-Opt-in (not in the default run): MCU_BRIDGE_SOAK=1 python -m pytest -s tests/test_soak.py
-Length: MCU_BRIDGE_SOAK_SECONDS (default 600)."""
+Opt-in (not in the default run): MCUB_SOAK=1 python -m pytest -s tests/test_soak.py
+Length: MCUB_SOAK_SECONDS (default 600)."""
 
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ from procs import Daemon
 from mcu_bridge.sim import VirtualMcu
 from mcu_bridge.zenoh_async import Subscription
 
-SECONDS = float(os.environ.get("MCU_BRIDGE_SOAK_SECONDS", "600"))
+SECONDS = float(os.environ.get("MCUB_SOAK_SECONDS", "600"))
 
 pytestmark = [
     pytest.mark.soak,
-    pytest.mark.skipif(os.environ.get("MCU_BRIDGE_SOAK") != "1", reason="opt-in: set MCU_BRIDGE_SOAK=1"),
+    pytest.mark.skipif(os.environ.get("MCUB_SOAK") != "1", reason="opt-in: set MCUB_SOAK=1"),
     pytest.mark.timeout(SECONDS + 120),
 ]
 

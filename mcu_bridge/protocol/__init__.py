@@ -41,6 +41,7 @@ from .messages import (
     McuPid,
     McuPower,
     McuSerialNumber,
+    decode_frame_json,
     serial_number_string,
 )
 from .schema import all_schemas
@@ -81,6 +82,7 @@ __all__ = [
     "all_schemas",
     "command_type",
     "decode_command_at",
+    "decode_frame_json",
     "encode_command",
     "encode_frame",
     "parse_command",

@@ -8,15 +8,25 @@ Field names follow the public reference page (see PROTOCOL.md).
 
 from __future__ import annotations
 
+import math
 from typing import Annotated
 
 import msgspec
 
+#: A float32 from the wire. The firmware can send NaN or infinity (a failed
+#: sensor, an uninitialised flash field); JSON has neither, so msgspec writes
+#: `null`, and the schema says so. Decoders of published JSON turn null back
+#: into NaN (`decode_frame_json`), so a Struct always holds a float.
+Real = Annotated[
+    float,
+    msgspec.Meta(extra_json_schema={"type": ["number", "null"], "description": "null: NaN or infinity on the wire"}),
+]
+
 # Fixed lengths, stated for the JSON Schema (and for clients that decode
 # payloads with these Structs); the decoder builds them from the wire layout.
-Floats3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
-Floats4 = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]
-Floats9 = Annotated[list[float], msgspec.Meta(min_length=9, max_length=9)]
+Floats3 = Annotated[list[Real], msgspec.Meta(min_length=3, max_length=3)]
+Floats4 = Annotated[list[Real], msgspec.Meta(min_length=4, max_length=4)]
+Floats9 = Annotated[list[Real], msgspec.Meta(min_length=9, max_length=9)]
 Ccr4 = Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(min_length=4, max_length=4)]
 Gains = Annotated[list[Floats4], msgspec.Meta(min_length=3, max_length=3, description="[level][motor]")]
 
@@ -28,24 +38,24 @@ Gains = Annotated[list[Floats4], msgspec.Meta(min_length=3, max_length=3, descri
 class McuDof(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     """A planar pose or velocity: x, y (m or m/s) and rotation (rad or rad/s)."""
 
-    x: float
-    y: float
-    rotation: float
+    x: Real
+    y: Real
+    rotation: Real
 
 
 class McuPower(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     """One battery: voltage (V) and current (A)."""
 
-    voltage: float
-    current: float
+    voltage: Real
+    current: Real
 
 
 class McuAxis(msgspec.Struct, gc=False, forbid_unknown_fields=True):
     """A three-axis IMU reading."""
 
-    x: float
-    y: float
-    z: float
+    x: Real
+    y: Real
+    z: Real
 
 
 class McuImuData(msgspec.Struct, gc=False, forbid_unknown_fields=True):
@@ -125,3 +135,30 @@ FRAME_KEY: dict[type, str] = {
 def serial_number_string(word1: int, word2: int, word3: int) -> str:
     """The printable serial number: three words as 8 upper-case hex digits each."""
     return f"{word1:08X}{word2:08X}{word3:08X}"
+
+
+_typed_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def _nan_for_null(obj):
+    if obj is None:
+        return math.nan
+    if isinstance(obj, list):
+        return [_nan_for_null(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: (v if k == "imu" and v is None else _nan_for_null(v)) for k, v in obj.items()}
+    return obj
+
+
+def decode_frame_json(data: bytes, type: type):
+    """A published frame (JSON) back into its Struct. A `null` where the
+    wire had NaN or infinity becomes NaN; the fast path is one typed decode,
+    the slow one runs only for the rare frame that carries a null."""
+    dec = _typed_decoders.get(type)
+    if dec is None:
+        dec = _typed_decoders[type] = msgspec.json.Decoder(type)
+    try:
+        return dec.decode(data)
+    except msgspec.ValidationError:
+        raw = msgspec.json.decode(data)
+        return msgspec.convert(_nan_for_null(raw), type)

@@ -1,0 +1,543 @@
+"""Motion safety at the edges, with the real `mcu-bridge run` process, the
+simulator (or a raw pty nobody reads), loopback Zenoh and free ports.
+
+Each test is one way the robot could be left driving: a shutdown under a
+flood of motion, a crash and restart, a second bridge on the same prefix,
+a setting that disables the watchdog, a router that is not there yet, a
+NaN in telemetry, a writer that wedges, a backlog of stale velocities."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import time
+import tty
+
+import msgspec
+import pytest
+from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix
+from procs import Daemon, Router, reap, run_cli, spawn
+
+from mcu_bridge.client import McuClient
+from mcu_bridge.protocol import CommandDecoder, InverseKinematics, Motor, encode_frame
+from mcu_bridge.requests import RequestError
+from mcu_bridge.router import CommandRouter
+from mcu_bridge.serial_link import SerialLink
+from mcu_bridge.sim import VirtualMcu
+from mcu_bridge.sim.random_frames import random_data
+from mcu_bridge.zenoh_async import get_replies
+
+pytestmark = pytest.mark.timeout(240)
+
+#: Rounds of the SIGTERM-under-flood test (the issue asks for 20).
+FLOOD_ROUNDS = int(os.environ.get("MCUB_SAFETY_ROUNDS", "20"))
+
+
+def moving(c) -> bool:
+    if isinstance(c, InverseKinematics):
+        return (c.x, c.y, c.rotation) != (0, 0, 0)
+    if isinstance(c, Motor):
+        return c.velocity != 0
+    return False
+
+
+def is_stop(c) -> bool:
+    return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
+
+
+async def until(pred, timeout: float = 5.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"{what} not met within {timeout} s"
+        await asyncio.sleep(0.01)
+
+
+async def read_stderr_until(proc, needle: str, timeout: float) -> str:
+    """stderr lines of a child until one contains `needle`."""
+    seen = []
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        assert left > 0, f"{needle!r} not logged; got: {''.join(seen)[-2000:]}"
+        line = await asyncio.wait_for(proc.stderr.readline(), left)
+        assert line, f"process ended before logging {needle!r}: {''.join(seen)[-2000:]}"
+        seen.append(line.decode())
+        if needle in seen[-1]:
+            return "".join(seen)
+
+
+# --- 1. SIGTERM while controllers are still driving ---------------------------
+
+
+async def _drive(session, selector: str, stop: asyncio.Event, counts: dict) -> None:
+    payload = msgspec.json.encode({"x": 0.3, "y": 0.0, "rotation": 0.0})
+    while not stop.is_set():
+        try:
+            replies = await get_replies(session, selector, payload=payload, timeout=1.0)
+        except Exception:
+            return  # the bridge is gone
+        for r in replies:
+            if r.ok is not None:
+                counts["ok"] += 1
+            else:
+                code = json.loads(r.err.payload.to_bytes())["error"]
+                counts[code] = counts.get(code, 0) + 1
+        if not replies:
+            counts["none"] += 1
+
+
+async def test_sigterm_under_a_motion_flood_writes_nothing_that_moves_after_the_stop(tmp_path):
+    link = tmp_path / "tty"
+    async with VirtualMcu(link=link, seed=1) as mcu:
+        for round_ in range(FLOOD_ROUNDS):
+            zport = free_port()
+            async with Daemon("--motion-timeout", "0.5", port=link, zport=zport) as d:
+                await d.connect()
+                await d.wait_state("connected")
+                sessions = [await open_session(zport) for _ in range(8)]
+                stop = asyncio.Event()
+                counts = {"ok": 0, "none": 0}
+                sel = f"{d.prefix}/cmd/inverse_kinematics"
+                drivers = [asyncio.create_task(_drive(s, sel, stop, counts)) for s in sessions for _ in range(3)]
+                start = len(mcu.commands)
+                await until(lambda: sum(moving(c) for _, c in mcu.commands[start:]) >= 20, 10, "driving")
+                d.signal(signal.SIGTERM)
+                code = await reap(d.proc, 15)
+                stop.set()
+                await asyncio.wait(drivers, timeout=5)
+                for s in sessions:
+                    await asyncio.to_thread(s.close)
+                assert code == 0, (await d.proc.stderr.read()).decode()[-2000:]
+                await asyncio.sleep(0.05)  # the last bytes in the pty reach the MCU
+                after = [c for _, c in mcu.commands[start:] if isinstance(c, (InverseKinematics, Motor))]
+                assert after and is_stop(after[-1]), f"round {round_}: last motion command {after[-1:]}"
+                assert counts["ok"] > 0
+
+
+# --- 2. a crash (SIGKILL) while driving, then a restart ---------------------------
+
+
+async def test_restart_after_sigkill_stops_the_robot_first(tmp_path):
+    link = tmp_path / "tty"
+    async with VirtualMcu(link=link, seed=2) as mcu:
+        zport = free_port()
+        async with Daemon("--motion-timeout", "0.5", port=link, zport=zport) as d:
+            await d.connect()
+            await d.wait_state("connected")
+            ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.3, "y": 0, "rotation": 0})
+            assert ok
+            await until(lambda: any(moving(c) for _, c in mcu.commands), 2, "motion at the MCU")
+            d.signal(signal.SIGKILL)
+            await reap(d.proc, 5)
+        killed = len(mcu.commands)
+        assert moving(mcu.commands[-1][1]), "the killed bridge's last word must be the motion"
+        async with Daemon("--motion-timeout", "0.5", port=link, zport=free_port(), prefix=d.prefix) as d2:
+            await read_stderr_until(d2.proc, "serial link up on", 20)
+            opened_at = time.monotonic()  # a little after the port opened
+            await until(lambda: len(mcu.commands) > killed, 1.0, "a command within 1 s of opening the port")
+            first_at, first = mcu.commands[killed]
+            assert is_stop(first), f"first command after restart: {first}"
+            assert first_at <= opened_at + 1.0
+            await d2.connect()
+            await until(lambda: any(c.name == "get_serial_number" for _, c in mcu.commands[killed:]), 5)
+            names = [c.name for _, c in mcu.commands[killed:]]
+            assert names[0] == "inverse_kinematics" and names.index("get_serial_number") > 0
+            assert not any(moving(c) for _, c in mcu.commands[killed:])
+
+
+async def test_read_only_bridge_does_not_write_the_connect_stop():
+    async with VirtualMcu(seed=3) as mcu:
+        async with RunningBridge(mcu.path, read_only=True) as rb:
+            await rb.wait_connected()
+            await until(lambda: rb.bridge.serial_number is not None)
+            assert [c.name for _, c in mcu.commands] == ["get_serial_number"]
+
+
+async def test_every_reconnect_writes_the_stop_before_anything_else(tmp_path):
+    link = tmp_path / "tty"
+    async with VirtualMcu(link=link, seed=4) as mcu:
+        async with RunningBridge(link, motion_timeout=0) as rb:
+            await rb.wait_connected()
+            for _ in range(3):
+                await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
+                mcu.unplug()
+                await until(lambda: not rb.bridge.link.connected, 5, "link down")
+                n = len(mcu.commands)
+                await mcu.replug()
+                await until(lambda: len(mcu.commands) > n, 5, "a command after replug")
+                assert is_stop(mcu.commands[n][1]), mcu.commands[n:]
+                await rb.wait_connected()
+
+
+# --- 3. two bridges with one prefix -------------------------------------------------
+
+
+async def test_second_bridge_on_a_live_prefix_exits_2_and_the_first_is_unaffected(tmp_path):
+    prefix = unique_prefix("dup")
+    async with VirtualMcu(link=tmp_path / "a", seed=5) as mcu_a, VirtualMcu(link=tmp_path / "b", seed=6) as mcu_b:
+        async with Daemon("--motion-timeout", "0", port=tmp_path / "a", prefix=prefix) as a:
+            await a.connect()
+            await a.wait_state("connected")
+            b_port = free_port()
+            code, out, err = await run_cli(
+                "run", "--port", str(tmp_path / "b"), "--prefix", prefix,
+                "--listen", endpoint(b_port), "--connect", endpoint(a.zport), timeout=30,
+            )
+            assert code == 2, err
+            lines = err.strip().splitlines()
+            assert lines[-1].startswith("mcu-bridge: ") and prefix in lines[-1] and "--prefix" in lines[-1]
+            assert not [c for _, c in mcu_b.commands if moving(c)]
+            # The first bridge still serves its robot, alone.
+            replies = await get_replies(a.session, f"{prefix}/cmd/motor", payload=b'{"motor": 1, "velocity": 2}')
+            assert len(replies) == 1 and replies[0].ok is not None
+            await until(lambda: any(isinstance(c, Motor) and c.velocity == 2 for _, c in mcu_a.commands), 3)
+            assert not [c for _, c in mcu_b.commands if moving(c)]
+
+
+async def test_a_conflict_that_appears_later_is_logged_and_shown_in_status(caplog):
+    prefix = unique_prefix("conflict")
+    async with VirtualMcu(seed=7) as m1, VirtualMcu(seed=8) as m2:
+        async with RunningBridge(m1.path, prefix=prefix) as b1, RunningBridge(m2.path, prefix=prefix) as b2:
+            # Two islands so far; a router that reaches both joins them.
+            assert b1.bridge.conflicts() == [] and b2.bridge.conflicts() == []
+            rport = free_port()
+            import zenoh
+            from mcu_bridge.config import zenoh_config
+
+            conf = zenoh_config(mode="router", listen=[endpoint(rport)], connect=[endpoint(b1.zport), endpoint(b2.zport)])
+            router = await asyncio.to_thread(zenoh.open, conf)
+            try:
+                await until(lambda: b1.bridge.conflicts() and b2.bridge.conflicts(), 10, "conflict seen")
+                assert b1.bridge.conflicts() == [b2.bridge.zid]
+                # Each one says so in its status (the published document is this one).
+                for me, other in ((b1, b2), (b2, b1)):
+                    st = me.bridge.status()
+                    assert st.zid == me.bridge.zid and st.conflict == [other.bridge.zid]
+                assert "another bridge" in caplog.text
+            finally:
+                await asyncio.to_thread(router.close)
+
+
+# --- 4. bad float settings ----------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "args, env, toml, needle",
+    [
+        (["--motion-timeout", "inf"], {}, None, "motion_timeout"),
+        (["--motion-timeout", "1e400"], {}, None, "motion_timeout"),
+        (["--motion-timeout", "nan"], {}, None, "motion_timeout"),
+        (["--motion-timeout", "61"], {}, None, "motion_timeout"),
+        (["--motion-timeout", "-1"], {}, None, "motion_timeout"),
+        ([], {"MCU_BRIDGE_MOTION_TIMEOUT": "inf"}, None, "motion_timeout"),
+        ([], {"MCU_BRIDGE_WRITE_TIMEOUT": "nan"}, None, "write_timeout"),
+        ([], {}, "motion_timeout = inf\n", "motion_timeout"),
+        ([], {}, "silence_timeout = 1e400\n", "silence_timeout"),
+        ([], {}, "get_interval = nan\n", "get_interval"),
+        ([], {"MCU_BRIDGE_MOTION_TIMEOT": "0.5"}, None, "MCU_BRIDGE_MOTION_TIMEOT"),
+    ],
+)
+async def test_bad_float_settings_exit_2_with_one_line(tmp_path, args, env, toml, needle):
+    extra = list(args)
+    if toml is not None:
+        (tmp_path / "c.toml").write_text(toml)
+        extra += ["--config", str(tmp_path / "c.toml")]
+    proc = await spawn("python", "-m", "mcu_bridge", "run", "--port", str(tmp_path / "none"), *extra, env=env)
+    out, err = await asyncio.wait_for(proc.communicate(), 30)
+    lines = err.decode().strip().splitlines()
+    assert proc.returncode == 2, err
+    assert len(lines) == 1 and needle in lines[0], lines
+    if needle.endswith("timeout") and "61" not in args and "-1" not in args:
+        assert "finite" in lines[0]
+
+
+async def test_motion_timeout_bounds_are_accepted_and_reported():
+    async with VirtualMcu(seed=9) as mcu, RunningBridge(mcu.path, motion_timeout=60.0) as rb:
+        ok, status = await query(rb.session, f"{rb.prefix}/status")
+        assert ok and status["motion_timeout"] == 60.0
+
+
+# --- 5. client mode before the router exists ----------------------------------------
+
+
+async def test_client_mode_waits_for_its_router_then_serves_and_survives_a_router_restart(tmp_path):
+    rport = free_port()
+    link = tmp_path / "tty"
+    async with VirtualMcu(link=link, seed=10) as mcu:
+        async with Daemon("--mode", "client", "--connect", endpoint(rport), "--motion-timeout", "0", port=link) as d:
+            await read_stderr_until(d.proc, "no Zenoh router reachable", 20)
+            # The serial side is up meanwhile: the connect stop was written.
+            await until(lambda: any(is_stop(c) for _, c in mcu.commands), 5, "connect stop")
+            assert d.proc.returncode is None
+            async with Router(rport):
+                await read_stderr_until(d.proc, "Zenoh router reachable", 20)
+                status = await d.connect(rport)
+                assert status["zenoh_connected"] is True
+                ok, _ = await query(d.session, f"{d.prefix}/cmd/motor", {"motor": 2, "velocity": 3})
+                assert ok
+                await until(lambda: any(isinstance(c, Motor) and c.velocity == 3 for _, c in mcu.commands), 3)
+                await asyncio.to_thread(d.session.close)
+                d.session = None
+            await read_stderr_until(d.proc, "lost every Zenoh router", 20)
+            async with Router(rport):
+                await read_stderr_until(d.proc, "Zenoh router reachable again", 20)
+                status = await d.connect(rport)
+                assert status["state"] == "connected"
+                ok, _ = await query(d.session, f"{d.prefix}/cmd/motor", {"motor": 2, "velocity": 4})
+                assert ok
+
+
+# --- 6. NaN and infinity from the firmware --------------------------------------------
+
+
+async def _feed_frames(master: int, frames, stop: asyncio.Event) -> None:
+    """An MCU that sends these frames at 100 Hz, round and round. Each
+    frame's response_time is its index, so a decoded one can be matched."""
+    i = 0
+    while not stop.is_set():
+        with contextlib.suppress(BlockingIOError):
+            os.write(master, encode_frame(frames[i % len(frames)]))
+        i += 1
+        with contextlib.suppress(BlockingIOError):
+            os.read(master, 65536)  # commands: read and ignore
+        await asyncio.sleep(0.01)
+
+
+async def test_nan_telemetry_reaches_clients_and_watch_without_killing_them():
+    rng = random.Random(11)
+    frames = []
+    for k in range(20):
+        f = random_data(rng, k)
+        f.battery1.voltage = math.nan
+        f.transform.x = math.inf
+        frames.append(f)
+    master, slave, path = _raw_pty()
+    stop = asyncio.Event()
+    feeder = asyncio.create_task(_feed_frames(master, frames, stop))
+    try:
+        async with RunningBridge(path) as rb:
+            async with McuClient(rb.prefix, connect=[endpoint(rb.zport)], stop_on_exit=False) as client:
+                frames_in = client.data()
+                data = await asyncio.wait_for(frames_in.__anext__(), 10)
+                assert math.isnan(data.battery1.voltage) and math.isnan(data.transform.x)
+                assert data.battery2.voltage == frames[data.response_time % 20].battery2.voltage
+                await frames_in.aclose()
+            await _watch_survives_nan(rb)
+    finally:
+        stop.set()
+        await feeder
+        os.close(master)
+        os.close(slave)
+
+
+async def _watch_survives_nan(rb) -> None:
+    conn = ["--connect", endpoint(rb.zport), "--prefix", rb.prefix]
+    code, out, err = await run_cli("watch", "data", "--count", "5", "--json", *conn)
+    assert code == 0, err
+    values = [json.loads(line)["value"] for line in out.splitlines()]
+    assert values and all(v["battery1"]["voltage"] is None and v["transform"]["x"] is None for v in values)
+    proc = await spawn("python", "-m", "mcu_bridge", "watch", "data", "--live", *conn)
+    try:
+        chunk = await asyncio.wait_for(proc.stdout.read(4000), 10)
+        while b"battery1" not in chunk:
+            chunk += await asyncio.wait_for(proc.stdout.read(4000), 10)
+        await asyncio.sleep(0.3)
+        assert proc.returncode is None, (await proc.stderr.read()).decode()
+        proc.send_signal(signal.SIGINT)
+        code = await reap(proc, 10)
+    finally:
+        await reap(proc, 1)
+    err = (await proc.stderr.read()).decode()
+    assert "Traceback" not in err and code == 0, err
+    assert b"nan" in chunk
+    code, out, err = await run_cli("status", *conn)
+    assert code == 0 and json.loads(out)["state"] == "connected", err
+
+
+# --- 7. the serial writer must not wedge ------------------------------------------------
+
+
+def _raw_pty():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    return master, slave, os.ttyname(slave)
+
+
+async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer():
+    master, slave, path = _raw_pty()
+    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.5, min_backoff=0.01)
+    task = asyncio.create_task(link.run())
+    try:
+        await until(lambda: link.connected, 5, "open")
+        connects = link.connects
+        # Nobody reads the master: the pty fills, and a write stops draining.
+        big = b"\xaa" * 65536
+        caller = asyncio.create_task(link.send(big))
+        await asyncio.sleep(0.1)
+        caller.cancel()  # the caller gives up while its write waits to drain
+        with contextlib.suppress(asyncio.CancelledError):
+            await caller
+        # The drain times out with the caller gone: the link resets and comes back.
+        await until(lambda: link.connects > connects and link.connected, 10, "reconnect after write timeout")
+        assert not task.done()
+        while True:  # empty the pty, then the next command goes through
+            try:
+                if not os.read(master, 65536):
+                    break
+            except BlockingIOError:
+                break
+        await asyncio.wait_for(link.send(b"hello"), 5)
+        got = b""
+        deadline = time.monotonic() + 3
+        while b"hello" not in got and time.monotonic() < deadline:
+            with contextlib.suppress(BlockingIOError):
+                got += os.read(master, 65536)
+            await asyncio.sleep(0.01)
+        assert b"hello" in got
+        # A cancelled caller whose command is then written: no error either.
+        waiting = asyncio.create_task(link.send(b"x"))
+        waiting.cancel()
+        await asyncio.wait_for(link.send(b"after"), 5)
+        assert not task.done()
+    finally:
+        await link.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        os.close(master)
+        os.close(slave)
+
+
+async def test_the_router_refuses_to_encode_an_invalid_command_built_by_hand():
+    written = []
+
+    async def send(data, **kw):
+        written.append(data)
+
+    router = CommandRouter(send, motion_timeout=0)
+    for bad in (Motor(motor=4, velocity=1.0), Motor(motor=0, velocity=math.nan), InverseKinematics(x=math.inf, y=0, rotation=0)):
+        with pytest.raises(RequestError) as e:
+            await router.execute(bad)
+        assert e.value.code == "invalid_request"
+    assert written == []
+    await router.execute(Motor(motor=3, velocity=1.0))
+    assert len(written) == 1
+
+
+async def test_closing_state_refuses_motion_and_configuration_but_not_gets():
+    written = []
+
+    async def send(data, **kw):
+        written.append(data)
+
+    router = CommandRouter(send, motion_timeout=0.5)
+    await router.execute(InverseKinematics(x=0.1, y=0, rotation=0))
+    assert router.watchdog_armed
+    assert await router.stop_robot() is True
+    assert not router.watchdog_armed
+    assert written[-1] == InverseKinematics(x=0, y=0, rotation=0).encode()
+    for cmd in (InverseKinematics(x=0.1, y=0, rotation=0), Motor(motor=0, velocity=1.0)):
+        with pytest.raises(RequestError) as e:
+            await router.execute(cmd)
+        assert e.value.code == "shutting_down"
+    assert written[-1] == InverseKinematics(x=0, y=0, rotation=0).encode()
+
+
+# --- 8. a motion flood against a stalled port --------------------------------------------
+
+
+async def test_a_motion_flood_against_a_stalled_port_drops_stale_commands(tmp_path):
+    master, slave, path = _raw_pty()
+    try:
+        zport = free_port()
+        # A long write timeout: the writer waits for the stalled port instead
+        # of resetting the link, so a backlog builds up behind it.
+        async with Daemon("--motion-timeout", "0.5", port=path, zport=zport, env={"MCU_BRIDGE_WRITE_TIMEOUT": "20"}) as d:
+            await d.connect()
+            # Fill the pty (as a wedged USB endpoint would be) so the bridge's
+            # next write blocks: nobody reads the master until later.
+            os.set_blocking(slave, False)
+            with contextlib.suppress(BlockingIOError):
+                while True:
+                    os.write(slave, b"\0" * 4096)
+            sent_at: dict[int, float] = {}
+            outcome: dict[int, tuple[str, float]] = {}  # n -> (reply code, reply time)
+            errors: dict[str, int] = {}
+            session = await open_session(zport)
+
+            async def one(n: int) -> None:
+                sent_at[n] = time.monotonic()
+                payload = msgspec.json.encode({"x": n / 1000, "y": 0, "rotation": 0})
+                replies = await get_replies(session, f"{d.prefix}/cmd/inverse_kinematics", payload=payload, timeout=30)
+                for r in replies:
+                    key = "ok" if r.ok is not None else json.loads(r.err.payload.to_bytes())["error"]
+                    errors[key] = errors.get(key, 0) + 1
+                    outcome[n] = (key, time.monotonic())
+
+            tasks = []
+            n = 1
+            stall_until = time.monotonic() + 4.0
+            while time.monotonic() < stall_until:
+                batch = [asyncio.create_task(one(n + i)) for i in range(20)]
+                tasks += batch
+                n += 20
+                await asyncio.sleep(0.05)
+            # Unstall: read everything the MCU would have received.
+            received: list[tuple[float, object]] = []
+            dec = CommandDecoder()
+            deadline = time.monotonic() + 10
+            quiet_since = None
+            while time.monotonic() < deadline:
+                try:
+                    data = os.read(master, 65536)
+                    received += [(time.monotonic(), c) for c in dec.feed(data)]
+                    quiet_since = None
+                except BlockingIOError:
+                    # Done once every query is answered and the pty stayed empty a while.
+                    if all(t.done() for t in tasks):
+                        quiet_since = quiet_since or time.monotonic()
+                        if time.monotonic() - quiet_since > 0.3:
+                            break
+                await asyncio.sleep(0.005)
+            await asyncio.wait(tasks, timeout=10)
+            await asyncio.to_thread(session.close)
+            got = [round(c.x * 1000) for _, c in received if isinstance(c, InverseKinematics) and c.x > 0]
+            assert errors.get("timeout", 0) > 0, errors
+            # The MCU received exactly the commands the bridge answered ok.
+            assert set(got) == {n for n, (code, _) in outcome.items() if code == "ok"}
+            # Each was written before it was motion_timeout old: its ok came
+            # at once, except the one write that was waiting on the full pty.
+            # (1.5 s of slack for a loaded machine; the stall lasts 4 s.)
+            late = [n for n, (code, t) in outcome.items() if code == "ok" and t - sent_at[n] > 0.5 + 1.5]
+            assert len(late) <= 1, late
+            ok, status = await query(d.session, f"{d.prefix}/status", timeout=5)
+            assert status["motion_refused"] >= errors["timeout"]
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
+    async with VirtualMcu(seed=12) as mcu, RunningBridge(mcu.path, motion_timeout=0) as rb:
+        await rb.wait_connected()
+        n = len(mcu.commands)
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as robot:
+            await robot.inverse_kinematics(0.2, 0, 0)
+        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "stop on exit")
+        n = len(mcu.commands)
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)], stop_on_exit=False) as robot:
+            await robot.motor(1, 2.0)
+        await until(lambda: any(isinstance(c, Motor) for _, c in mcu.commands[n:]), 3)
+        await asyncio.sleep(0.2)
+        assert not any(is_stop(c) for _, c in mcu.commands[n:])
+        n = len(mcu.commands)
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as robot:
+            await robot.get_pid()
+        await asyncio.sleep(0.2)
+        assert not any(is_stop(c) for _, c in mcu.commands[n:]), "a client that never moved it sends no stop"
