@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import json
 import socket
+import time
 import uuid
 
 import msgspec
@@ -16,6 +17,15 @@ import zenoh
 from mcu_bridge.bridge import Bridge
 from mcu_bridge.config import build_config, zenoh_config
 from mcu_bridge.zenoh_async import Subscription, get_replies
+
+
+async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
+    """Wait for `pred()` to hold (polling every 10 ms); AssertionError after `timeout`."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not met within {timeout} s")
+        await asyncio.sleep(0.01)
 
 
 def free_port() -> int:

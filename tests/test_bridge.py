@@ -11,7 +11,7 @@ import time
 import msgspec
 import pytest
 import zenoh
-from harness import RunningBridge, query
+from harness import RunningBridge, query, until
 
 from mcu_bridge.protocol import (
     COMMANDS,
@@ -29,14 +29,6 @@ from mcu_bridge.zenoh_async import Subscription
 pytestmark = pytest.mark.timeout(60)
 
 SERIAL = (0x12345678, 0x9ABCDEF0, 0x0BADF00D)
-
-
-async def until(pred, timeout: float = 5.0, step: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(step)
 
 
 def commands_of(mcu, cls, since: float = 0.0):
@@ -176,6 +168,8 @@ async def test_selector_parameters_are_parsed_as_json(bridge, mcu):
     assert ok
     ok, _ = await bridge.call("software_emergency_stop", params="enabled=false")
     assert ok
+    # A reply means "written"; the MCU reads it a moment later.
+    await until(lambda: len([c for t, c in mcu.commands if t >= since]) >= 3)
     got = [c for t, c in mcu.commands if t >= since]
     names = [c.name for c in got]
     assert names == ["motor", "set_pid_speed", "software_emergency_stop"]
@@ -187,6 +181,7 @@ async def test_payload_wins_over_parameters(bridge, mcu):
     since = time.monotonic()
     ok, _ = await bridge.call("motor", {"motor": 3, "velocity": -1.0}, params="motor=0;velocity=9")
     assert ok
+    await until(lambda: any(t >= since and c.name == "motor" for t, c in mcu.commands))
     (cmd,) = [c for t, c in mcu.commands if t >= since and c.name == "motor"]
     assert (cmd.motor, cmd.velocity) == (3, -1.0)
 
@@ -231,7 +226,7 @@ async def test_invalid_arguments_are_refused_before_the_wire(bridge, mcu, name, 
         (b'{"x": NaN, "y": 0, "rotation": 0}', "JSON"),
         (b'{"x": Infinity, "y": 0, "rotation": 0}', "JSON"),
         (b'{"x": 1e999, "y": 0, "rotation": 0}', "JSON"),
-        (b"[" * 5000 + b"]" * 5000, ""),
+        (b"[" * 5000 + b"]" * 5000, "nested too deeply"),
         (b'{"x": 0, "y": 0, "rotation": 0' + b" " * (1 << 20) + b"}", "too large"),
     ],
 )
@@ -366,7 +361,7 @@ async def test_watchdog_stops_the_robot_when_commands_stop(mcu):
             lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=3
         )
         elapsed = time.monotonic() - t0
-        assert stop is not None
+        assert stop.name == "inverse_kinematics"
         assert 0.25 <= elapsed < 1.0
         assert rb.bridge.router.watchdog_stops == 1
         ok, status = await query(rb.session, f"{rb.prefix}/status")

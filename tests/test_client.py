@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from harness import RunningBridge, endpoint
+from harness import RunningBridge, endpoint, until
 
 from mcu_bridge.client import McuClient, McuError
 from mcu_bridge.protocol import InverseKinematics, McuData, McuPid, McuSerialNumber
@@ -29,6 +29,7 @@ async def test_client_commands_gets_and_telemetry(rig):
         assert isinstance(pid, McuPid) and pid.pid_speed == [2.0, 5.0, 10.0]
         n_before = len(mcu.commands)
         await robot.inverse_kinematics(x=0.2, y=0, rotation=0)  # answered once written
+        await until(lambda: any(isinstance(c, InverseKinematics) for _, c in mcu.commands[n_before:]))
         (cmd,) = [c for _, c in mcu.commands[n_before:] if isinstance(c, InverseKinematics)]
         assert cmd.x == pytest.approx(0.2)
         n = 0

@@ -152,8 +152,7 @@ async def test_controller_killed_mid_drive_is_stopped_by_the_watchdog(tmp_path):
             ctl.kill()
         finally:
             await reap(ctl)
-        stop = await mcu.wait_for_command(is_stop, timeout=3)
-        assert stop is not None
+        await mcu.wait_for_command(is_stop, timeout=3)  # raises TimeoutError if no stop comes
         assert asyncio.get_running_loop().time() - killed_at < 1.5
         ok, status = await query(d.session, f"{d.prefix}/status")
         assert status["watchdog_stops"] == 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -60,8 +61,12 @@ def valid(schema: dict, node: dict, value) -> bool:
     node = resolve(schema, node)
     if "anyOf" in node:
         return any(valid(schema, sub, value) for sub in node["anyOf"])
-    if "type" in node and not _TYPES[node["type"]](value):
-        return False
+    if "type" in node:
+        types = node["type"] if isinstance(node["type"], list) else [node["type"]]
+        if not any(_TYPES[t](value) for t in types):
+            return False
+        if value is None:
+            return True
     if "minimum" in node and not value >= node["minimum"]:
         return False
     if "maximum" in node and not value <= node["maximum"]:
@@ -104,8 +109,31 @@ def test_schemas_are_msgspecs():
         **{f"command.{n}": c for n, c in COMMANDS.items()},
     }
     for key, cls in classes.items():
-        generated = msgspec.json.schema(cls)
-        assert {k: v for k, v in SCHEMAS[key].items() if k in generated} == generated
+        # Every field of the Struct, and nothing else, with the same required set.
+        schema = SCHEMAS[key]
+        body = schema["$defs"][cls.__name__] if "$defs" in schema and cls.__name__ in schema["$defs"] else schema
+        fields = set(cls.__struct_fields__)
+        assert set(body.get("properties", {})) == fields, key
+        required = {f for f, d in zip(cls.__struct_fields__, msgspec.structs.fields(cls)) if d.required}
+        assert set(body.get("required", [])) == required, key
+
+
+def _types(schema) -> list:
+    """Every "type" value anywhere in a schema."""
+    if isinstance(schema, dict):
+        return ([schema["type"]] if "type" in schema else []) + [t for v in schema.values() for t in _types(v)]
+    if isinstance(schema, list):
+        return [t for v in schema for t in _types(v)]
+    return []
+
+
+def test_telemetry_floats_may_be_null_but_command_floats_may_not():
+    """NaN/infinity from the MCU is published as null; commands must be finite."""
+    for key in ("message.data", "message.pid", "message.mag_calibration"):
+        types = _types(SCHEMAS[key])
+        assert ["number", "null"] in types and "number" not in types, key
+    for key in (k for k in SCHEMAS if k.startswith("command.")):
+        assert ["number", "null"] not in _types(SCHEMAS[key]), key
 
 
 @pytest.mark.parametrize("name", sorted(CONTRACT_COMMANDS))

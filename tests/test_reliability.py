@@ -16,7 +16,7 @@ import tty
 
 import pytest
 import zenoh
-from harness import RunningBridge, endpoint, query
+from harness import RunningBridge, endpoint, query, until
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from procs import Daemon, reap, spawn
@@ -62,7 +62,8 @@ async def test_unplug_replug_cycles_with_the_real_daemon(tmp_path):
     async with VirtualMcu(link=link, seed=21) as mcu, Daemon("--motion-timeout", "0", port=link) as d:
         await d.connect()
         await d.wait_state("connected")
-        await asyncio.sleep(0.3)  # let the post-connect serial number request settle
+        # Let the post-connect serial number request settle.
+        await until(lambda: mcu.commands and mcu.commands[-1][1].name == "get_serial_number", 5)
         ok, st0 = await query(d.session, f"{d.prefix}/status")
         fds_before, tasks_before = proc_fds(d.proc.pid), st0["tasks"]
         times = []
@@ -112,19 +113,12 @@ async def test_silence_timeout_reopens_the_port():
         await rb.wait_connected()
         mcu.faults.stalled = True
         await asyncio.sleep(0.1)
-        await _until(lambda: rb.bridge.link.reconnects >= 1, 5)
+        await until(lambda: rb.bridge.link.reconnects >= 1, 5)
         assert "no frame" in (rb.bridge.link.last_error or "") or rb.bridge.link.connected
         mcu.faults.stalled = False
         await rb.wait_connected()
         with rb.subscribe("data") as sub:
             await sub.next(3)
-
-
-async def _until(pred, timeout):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, "condition not met in time"
-        await asyncio.sleep(0.01)
 
 
 # --- garbage and truncation at full speed ---------------------------------------
@@ -162,7 +156,7 @@ async def test_garbage_flood_every_frame_published_once_in_order():
         # default "drop" keeps a slow subscriber from stalling the stream).
         async with RunningBridge(path, motion_timeout=0, data_congestion="block") as rb:
             with rb.subscribe("data", maxlen=frames + 10) as sub:
-                await _until(lambda: rb.bridge.link.connected, 5)
+                await until(lambda: rb.bridge.link.connected, 5)
 
                 def writer():
                     view = memoryview(bytes(stream))
@@ -265,8 +259,7 @@ async def test_query_flood_every_query_answered_commands_in_order(monkeypatch):
     monkeypatch.setattr(os, "write", recording_write)
     lanes, per_lane = 200, 10  # 2,000 queries, 200 in flight at once
     async with VirtualMcu(seed=26) as mcu, RunningBridge(mcu.path, motion_timeout=0) as rb:
-        await rb.wait_connected()
-        await asyncio.sleep(0.3)
+        await rb.wait_connected()  # the post-connect request included
         start_cmds = len(mcu.commands)
         serial_fds.add(rb.bridge.link._transport.serial.fd)
         writes.clear()
@@ -382,8 +375,7 @@ async def test_bad_inputs_never_reach_the_mcu_and_the_daemon_keeps_going():
         b'{"x": "' + b"a" * (1 << 20) + b'"}',
     ] + [rng.randbytes(rng.randrange(1, 300)) for _ in range(60)]
     async with VirtualMcu(seed=27) as mcu, RunningBridge(mcu.path) as rb:
-        await rb.wait_connected()
-        await asyncio.sleep(0.3)
+        await rb.wait_connected()  # the post-connect request included
         before = len(mcu.commands)
         for payload in bad:
             ok, err = await rb.call("inverse_kinematics", payload)
@@ -457,7 +449,7 @@ async def test_client_vanishing_mid_query_leaves_nothing_behind():
             s.get(f"{rb.prefix}/cmd/get_pid", lambda reply: None, timeout=5)
             await asyncio.sleep(0.05)
             await asyncio.to_thread(s.close)
-        await _until(lambda: not rb.bridge._queries and not rb.bridge.router._pending, 5)
+        await until(lambda: not rb.bridge._queries and not rb.bridge.router._pending, 5)
         assert not any(rb.bridge.router._waiters.values())
         ok, status = await query(rb.session, f"{rb.prefix}/status")
         assert ok and status["state"] == "connected"

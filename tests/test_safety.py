@@ -20,7 +20,7 @@ import tty
 
 import msgspec
 import pytest
-from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix
+from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix, until
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.client import McuClient
@@ -48,13 +48,6 @@ def moving(c) -> bool:
 
 def is_stop(c) -> bool:
     return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
-
-
-async def until(pred, timeout: float = 5.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"{what} not met within {timeout} s"
-        await asyncio.sleep(0.01)
 
 
 async def read_stderr_until(proc, needle: str, timeout: float) -> str:

@@ -17,10 +17,8 @@ import msgspec
 #: sensor, an uninitialised flash field); JSON has neither, so msgspec writes
 #: `null`, and the schema says so. Decoders of published JSON turn null back
 #: into NaN (`decode_frame_json`), so a Struct always holds a float.
-Real = Annotated[
-    float,
-    msgspec.Meta(extra_json_schema={"type": ["number", "null"], "description": "null: NaN or infinity on the wire"}),
-]
+NULL_MEANS_NAN = "null: NaN or infinity on the wire"
+Real = Annotated[float, msgspec.Meta(description=NULL_MEANS_NAN)]  # schema.py adds "null" to its type
 
 # Fixed lengths, stated for the JSON Schema (and for clients that decode
 # payloads with these Structs); the decoder builds them from the wire layout.

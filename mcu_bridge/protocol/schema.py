@@ -5,7 +5,7 @@ from __future__ import annotations
 import msgspec
 
 from .commands import COMMAND_TYPES
-from .messages import McuData, McuMagCalibrationData, McuPid, McuSerialNumber
+from .messages import NULL_MEANS_NAN, McuData, McuMagCalibrationData, McuPid, McuSerialNumber
 
 MESSAGE_TYPES = {
     "data": McuData,
@@ -15,10 +15,25 @@ MESSAGE_TYPES = {
 }
 
 
+def _nullable_reals(node):
+    """A `Real` (a wire float32) is published as null when it is NaN or
+    infinite: say so in its type. msgspec has no per-field type override,
+    so the annotation's description marks the fields."""
+    if isinstance(node, dict):
+        if node.get("type") == "number" and node.get("description") == NULL_MEANS_NAN:
+            node["type"] = ["number", "null"]
+        for value in node.values():
+            _nullable_reals(value)
+    elif isinstance(node, list):
+        for value in node:
+            _nullable_reals(value)
+    return node
+
+
 def _with_id(schema: dict, name: str, title: str) -> dict:
     out = {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": f"mcu-bridge/{name}.json"}
     out["title"] = title
-    out.update(schema)
+    out.update(_nullable_reals(schema))
     return out
 
 
