@@ -534,3 +534,83 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
             await robot.get_pid()
         await asyncio.sleep(0.2)
         assert not any(is_stop(c) for _, c in mcu.commands[n:]), "a client that never moved it sends no stop"
+
+
+# --- bounded work, and a daemon that dies whole -----------------------------------------
+
+
+async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
+    from mcu_bridge.bridge import MAX_QUERIES_IN_FLIGHT
+
+    master, slave, path = _raw_pty()
+    try:
+        os.set_blocking(slave, False)
+        with contextlib.suppress(BlockingIOError):
+            while True:  # a port that takes no more bytes
+                os.write(slave, b"\0" * 4096)
+        async with RunningBridge(path, write_timeout=30.0, motion_timeout=0) as rb:
+            await until(lambda: rb.bridge.link.connected, 5)
+            n = MAX_QUERIES_IN_FLIGHT + 60
+            payload = msgspec.json.encode({"motor": 0, "velocity": 1.0})
+            calls = [
+                asyncio.create_task(get_replies(rb.session, f"{rb.prefix}/cmd/motor", payload=payload, timeout=20))
+                for _ in range(n)
+            ]
+            await until(lambda: rb.bridge.queries_busy >= 60 - 5, 10, "busy replies")
+            # The port drains: everything in flight is answered.
+            while True:
+                try:
+                    if not os.read(master, 65536):
+                        break
+                except BlockingIOError:
+                    if all(c.done() for c in calls):
+                        break
+                await asyncio.sleep(0.01)
+            codes = []
+            for c in calls:
+                (r,) = await c
+                codes.append("ok" if r.ok is not None else json.loads(r.err.payload.to_bytes())["error"])
+            assert codes.count("busy") == rb.bridge.queries_busy >= 55
+            assert codes.count("ok") + codes.count("busy") == n
+            assert len(rb.bridge._queries) == 0
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
+    async with VirtualMcu(seed=13) as mcu:
+        rb = RunningBridge(mcu.path, motion_timeout=0)
+        async with rb:
+            await rb.wait_connected()
+            await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
+            n = len(mcu.commands)
+
+            def broken() -> None:
+                raise RuntimeError("a bug in the status loop")
+
+            rb.bridge._watch_zenoh_links = broken
+            await asyncio.wait({rb.task}, timeout=10)  # run() ends by itself
+        with pytest.raises(RuntimeError, match="a bug in the status loop"):
+            rb.task.result()
+        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "stop before exit")
+        assert rb.bridge._alive_token is None
+
+
+async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatch):
+    from mcu_bridge import serial_link
+
+    async with VirtualMcu(seed=14) as mcu:
+        rb = RunningBridge(mcu.path, motion_timeout=0)
+        async with rb:
+            await rb.wait_connected()
+
+            def write(self, data):
+                raise RuntimeError("a bug in the transport")
+
+            monkeypatch.setattr(serial_link._SerialTransport, "write", write)
+            ok, err = await rb.call("motor", {"motor": 1, "velocity": 1.0})
+            assert not ok
+            await asyncio.wait({rb.task}, timeout=10)
+        with pytest.raises(RuntimeError, match="a bug in the transport"):
+            rb.task.result()
