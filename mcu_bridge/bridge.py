@@ -266,6 +266,8 @@ class Bridge:
         if said:
             log.info("Zenoh router reachable: serving")
         self.zenoh_connected = self._zenoh_links() > 0 or not self._expects_links()
+        if not self.zenoh_connected:  # a peer whose connect endpoints are down: it keeps trying
+            log.warning("no Zenoh link to %s yet; serving as soon as one answers", ", ".join(self.cfg.zenoh.connect))
         return self._session
 
     async def _check_prefix_free(self, s: zenoh.Session) -> None:
