@@ -10,9 +10,10 @@ It is the one path to the wire: every command is validated and encoded here
 out-of-range motor or a NaN never becomes bytes.
 
 Closing (as wsproto refuses to send after a CloseConnection): from the first
-moment of shutdown, commands that move or configure the robot are refused
-with `shutting_down`, the moving commands already queued are dropped
-unwritten, and the stop is the last command written.
+moment of shutdown every command is refused with `shutting_down` (a get's
+retry included), the moving commands already queued are dropped unwritten,
+and the stop, queued behind whatever else was already waiting, is the last
+command written.
 """
 
 from __future__ import annotations
@@ -96,7 +97,7 @@ class CommandRouter:
         gets. Raises RequestError with the contract's codes."""
         name = cmd.name
         try:
-            if self.closing and cmd.kind != "get":
+            if self.closing:
                 self.motion_refused += cmd.kind == "motion"
                 raise RequestError("shutting_down", f"{name} refused: the bridge is shutting down")
             if self.read_only and not allowed_read_only(cmd):
@@ -116,6 +117,8 @@ class CommandRouter:
         return result
 
     async def _write(self, cmd: Command) -> None:
+        if self.closing:  # a get's retry, or a command that raced the shutdown
+            raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
         try:
             data = cmd.encode()  # validates: the only way a command becomes bytes
         except CommandError as e:
@@ -233,8 +236,8 @@ class CommandRouter:
         self._on_change()
 
     def begin_close(self) -> None:
-        """Enter the closing state: refuse motion and configuration from now
-        on and drop queued moving commands. Idempotent."""
+        """Enter the closing state: refuse every command from now on and drop
+        queued moving commands. Idempotent."""
         if not self.closing:
             self.closing = True
             self._cancel_watchdog()

@@ -24,7 +24,7 @@ from harness import RunningBridge, endpoint, free_port, open_session, query, uni
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.client import McuClient
-from mcu_bridge.protocol import CommandDecoder, InverseKinematics, Motor, encode_frame
+from mcu_bridge.protocol import CommandDecoder, GetPid, InverseKinematics, Motor, SetPid, encode_frame
 from mcu_bridge.requests import RequestError
 from mcu_bridge.router import CommandRouter
 from mcu_bridge.serial_link import SerialLink
@@ -107,8 +107,8 @@ async def test_sigterm_under_a_motion_flood_writes_nothing_that_moves_after_the_
                     await asyncio.to_thread(s.close)
                 assert code == 0, (await d.proc.stderr.read()).decode()[-2000:]
                 await asyncio.sleep(0.05)  # the last bytes in the pty reach the MCU
-                after = [c for _, c in mcu.commands[start:] if isinstance(c, (InverseKinematics, Motor))]
-                assert after and is_stop(after[-1]), f"round {round_}: last motion command {after[-1:]}"
+                after = [c for _, c in mcu.commands[start:]]
+                assert after and is_stop(after[-1]), f"round {round_}: last command {after[-1:]}"
                 assert counts["ok"] > 0
 
 
@@ -423,7 +423,7 @@ async def test_the_router_refuses_to_encode_an_invalid_command_built_by_hand():
     assert len(written) == 1
 
 
-async def test_closing_state_refuses_motion_and_configuration_but_not_gets():
+async def test_closing_state_refuses_every_command_and_the_stop_is_the_last_write():
     written = []
 
     async def send(data, **kw):
@@ -435,7 +435,7 @@ async def test_closing_state_refuses_motion_and_configuration_but_not_gets():
     assert await router.stop_robot() is True
     assert not router.watchdog_armed
     assert written[-1] == InverseKinematics(x=0, y=0, rotation=0).encode()
-    for cmd in (InverseKinematics(x=0.1, y=0, rotation=0), Motor(motor=0, velocity=1.0)):
+    for cmd in (InverseKinematics(x=0.1, y=0, rotation=0), Motor(motor=0, velocity=1.0), SetPid(motor=0, level=0, p=1, i=0, d=0), GetPid()):
         with pytest.raises(RequestError) as e:
             await router.execute(cmd)
         assert e.value.code == "shutting_down"
