@@ -72,16 +72,14 @@ def test_inverse_kinematics_matches_the_formulas(x, y, w):
     assert close(frame.motors_target_velocity, expected)
 
 
-def test_targets_are_clamped_to_the_maximum_speed():
+def test_targets_are_not_clamped_by_the_model():
+    # motor.c (ee6cd89 358-377, bd51d53 292-311): MOTOR_Set_Ik and
+    # MOTOR_Set_Single_Motor store the target as computed; no clamp anywhere.
     m = model()
     m.handle(InverseKinematics(10.0, 0.0, 0.0))
-    assert m.motors_target_velocity == [f32(v) for v in DEFAULT_MAX]
-    m.handle(InverseKinematics(-10.0, 0.0, 0.0))
-    assert m.motors_target_velocity == [-f32(v) for v in DEFAULT_MAX]
+    assert m.motors_target_velocity == [f32(f32(1 / f32(0.0375)) * 10.0)] * 4
     m.handle(Motor(2, 100.0))
-    assert m.motors_target_velocity[2] == f32(DEFAULT_MAX[2])
-    m.handle(Motor(1, 3.5))
-    assert m.motors_target_velocity[1] == 3.5
+    assert m.motors_target_velocity[2] == 100.0
 
 
 def test_forward_kinematics_and_odometry_follow_the_formulas():
@@ -119,13 +117,20 @@ def test_reset_transform_zeroes_the_odometry_only():
     assert f.motors_target_velocity != [0.0] * 4
 
 
-def test_actual_velocity_follows_a_first_order_lag():
+def test_actual_velocity_follows_a_first_order_lag_in_encoder_counts():
+    # The plant (a reading, module notes) lags with tau 0.1 s from the drive
+    # the PWM got at the previous tick; the firmware turns counts into rad/s
+    # (motor.c bd51d53:403: delta / (3960 * dt) * 2 pi), so a reading is a
+    # whole number of 2 pi / 39.6 = 0.15867 rad/s steps at 100 Hz.
+    step = 2 * math.pi / (3960 * 0.01)
     m = model()
     m.handle(Motor(0, 5.0))
-    f = run(m, 10)  # one time constant
-    assert f.motors_actual_velocity[0] == pytest.approx(5.0 * (1 - math.exp(-1)), abs=1e-4)
+    assert m.tick(DT).motors_actual_velocity[0] == 0.0  # the PWM was still 0
+    f = run(m, 10)
+    assert f.motors_actual_velocity[0] == pytest.approx(5.0 * (1 - math.exp(-1)), abs=step)
+    assert (f.motors_actual_velocity[0] / step) == pytest.approx(round(f.motors_actual_velocity[0] / step), abs=1e-4)
     f = run(m, 90)
-    assert f.motors_actual_velocity[0] == pytest.approx(5.0, abs=1e-3)
+    assert f.motors_actual_velocity[0] == pytest.approx(5.0, abs=step)
     assert f.motors_actual_velocity[1:] == [0.0, 0.0, 0.0]
 
 
@@ -142,58 +147,49 @@ def test_noise_is_small_and_deterministic_per_seed():
     assert fa.motors_actual_velocity[1] != 4.0
 
 
-# --- the ramp -----------------------------------------------------------
+# --- the ramp (motor.c _handle_user_velocity and the "speed down" step) -------
 
 
-def test_acceleration_is_immediate():
+def test_acceleration_is_immediate_and_desired_is_a_magnitude():
+    # ee6cd89 motor.c:203-206, bd51d53 motor.c:154-157
     m = model()
     m.handle(Motor(0, 2.0))
     assert m.tick(DT).motors_desired_velocity[0] == 2.0
     m.handle(Motor(0, 6.0))
     assert m.tick(DT).motors_desired_velocity[0] == 6.0
     m.handle(Motor(3, -4.0))
-    assert m.tick(DT).motors_desired_velocity[3] == -4.0
+    f = m.tick(DT)
+    assert f.motors_desired_velocity[3] == 4.0 and f.motors_target_velocity[3] == -4.0
 
 
-def test_deceleration_ramps_0_1_per_tick_to_the_target():
+def test_deceleration_ramps_0_1_per_tick_from_the_actual_speed():
+    # bd51d53 motor.c:159-168 then 455-460: |actual| - 0.1 at the command,
+    # another 0.1 in the tick, then 0.1 per tick down to |target|.
     m = model()
     m.handle(Motor(0, 5.0))
-    run(m, 5)
+    before = run(m, 60)
     m.handle(Motor(0, 1.0))
+    a = abs(before.motors_actual_velocity[0])
     seen = []
     for _ in range(60):
         seen.append(m.tick(DT).motors_desired_velocity[0])
         if seen[-1] == 1.0:
             break
+    assert seen[0] == f32(f32(a - f32(0.1)) - f32(0.1))
     assert seen[-1] == 1.0
-    assert 40 <= len(seen) <= 41
-    steps = [a - b for a, b in zip([5.0, *seen], seen[:-1])]
-    assert all(s == pytest.approx(0.1, abs=1e-5) for s in steps)
-    assert seen[0] == pytest.approx(4.9, abs=1e-6)
+    assert all(s == pytest.approx(0.1, abs=1e-5) for s in (x - y for x, y in zip(seen, seen[1:-1])))
 
 
-def test_negative_deceleration_ramps_towards_zero():
-    m = model()
-    m.handle(Motor(2, -3.0))
-    run(m, 2)
-    m.handle(Motor(2, -2.0))
-    seen = [m.tick(DT).motors_desired_velocity[2] for _ in range(12)]
-    assert seen[0] == pytest.approx(-2.9, abs=1e-6)
-    # 10 steps of 0.1f, or 11 when float32 rounding leaves -2.000001 after 10.
-    assert seen.index(-2.0) in (9, 10)
-    assert all(v == -2.0 for v in seen[seen.index(-2.0):])
-
-
-def test_reversal_ramps_to_zero_then_accelerates_at_once():
+def test_reversal_takes_the_new_magnitude_at_once():
+    # bd51d53 motor.c:137 flips the pin, 154-157: |target| >= |actual| -> at once
     m = model()
     m.handle(Motor(1, 1.0))
-    run(m, 2)
+    run(m, 20)
     m.handle(Motor(1, -3.0))
-    seen = [m.tick(DT).motors_desired_velocity[1] for _ in range(12)]
-    assert seen[0] == pytest.approx(0.9, abs=1e-6)
-    positive = [v for v in seen if v > 0]
-    assert 8 <= len(positive) <= 10
-    assert all(v == -3.0 for v in seen[len(positive):])
+    f = m.tick(DT)
+    assert f.motors_desired_velocity[1] == 3.0 and f.motors_target_velocity[1] == -3.0
+    f = run(m, 60)
+    assert f.motors_actual_velocity[1] < -2.5  # the wheel turns the other way
 
 
 def test_exact_zero_stops_at_once():
@@ -202,29 +198,28 @@ def test_exact_zero_stops_at_once():
     f = run(m, 30)
     assert all(v > 7 for v in f.motors_desired_velocity)
     m.handle(InverseKinematics(0.0, 0.0, 0.0))
-    f = m.tick(DT)
+    assert m.motors_actual_velocity == [0.0] * 4 and m.motors_ccr == [0] * 4  # motor.c:140-151, at once
+    f = run(m, 100)
     assert f.motors_desired_velocity == [0.0] * 4
     assert f.motors_ccr == [0] * 4
-    f = run(m, 100)
     assert f.motors_actual_velocity == [0.0] * 4
 
 
 # --- PWM and batteries --------------------------------------------------------
 
 
-def test_ccr_comes_from_the_pid_and_stays_in_range():
-    m = FirmwareModel(seed=3)
+def test_ccr_is_the_pid_without_feed_forward_and_stays_in_range():
+    # bd51d53 motor.c:414-426: CCR = round(Kp * (|desired| - |actual|) / max * 9599)
+    m = model()
     assert m.tick(DT).motors_ccr == [0] * 4
     m.handle(Motor(0, 6.0))
-    first = m.tick(DT).motors_ccr[0]
-    steady = run(m, 100).motors_ccr[0]
-    # Feed-forward plus P on the error: large while the wheel spins up,
-    # about 6 / 12.852 * 9599 once it turns at speed.
-    assert first > steady
-    assert steady == pytest.approx(6.0 / 12.852 * 9599, rel=0.03)
-    m.handle(Motor(0, 12.852))
-    assert 0 <= m.tick(DT).motors_ccr[0] <= 9599
-    m.handle(SetPid(0, 2, 50.0, 0.0, 0.0))
+    f = m.tick(DT)
+    assert f.motors_ccr[0] == round(f32(f32(6.0 / f32(12.852)) * 9599))  # actual still 0
+    f = run(m, 100)
+    # ...and abs() of it (motor.c:427): a wheel above its desired speed is
+    # driven harder, never braked.
+    assert f.motors_ccr[0] == abs(round(f32(f32(f32(6.0 - f.motors_actual_velocity[0]) / f32(12.852)) * 9599)))
+    m.handle(SetPid(0, 2, 5000.0, 0.0, 0.0))
     assert m.tick(DT).motors_ccr[0] == 9599
 
 
@@ -232,7 +227,8 @@ def test_battery_current_rises_with_wheel_effort():
     m = FirmwareModel(seed=1)
     idle = run(m, 20)
     m.handle(InverseKinematics(0.3, 0.0, 0.0))
-    moving = run(m, 100)
+    m.tick(DT)  # the first tick: the whole error drives the PWM...
+    moving = m.tick(DT)  # ...and the I2C monitor (ee6cd89 main.c:126-190) shows it on the next
     assert idle.battery2.current < 0.3
     assert moving.battery2.current > idle.battery2.current + 2.0
     assert 15.0 < moving.battery2.voltage < idle.battery2.voltage < 15.7
@@ -243,46 +239,54 @@ def test_battery_current_rises_with_wheel_effort():
 # --- emergency stops ----------------------------------------------------------
 
 
-def _moving_model() -> FirmwareModel:
-    m = model()
+def _moving_model(**kw) -> FirmwareModel:
+    m = model(**kw)
     m.handle(InverseKinematics(0.2, 0.0, 0.0))
     run(m, 50)
     return m
 
 
 def _check_stop_and_release(m: FirmwareModel, flag: str, release) -> None:
+    # An e-stop only lowers STBY (ee6cd89 motor.c:439-443, bd51d53 estop.c:34-42):
+    # the PID runs on, CCR follows the growing error, the wheels coast.
     target = list(m.motors_target_velocity)
-    f = m.tick(DT)
+    f = run(m, 2)
     assert getattr(f, flag) is True
-    assert f.motors_ccr == [0] * 4
-    assert f.motors_target_velocity == target  # targets are kept
+    assert f.motors_target_velocity == target
     f = run(m, 100)
     assert f.motors_actual_velocity == [0.0] * 4
     assert f.forward_kinematic.x == 0.0
-    assert f.motors_target_velocity == target
+    assert f.motors_ccr == [round(f32(f32(f32(t) / f32(mx)) * 9599)) for t, mx in zip(target, DEFAULT_MAX)]
     release()
-    f = m.tick(DT)
+    f = run(m, 2)
     assert getattr(f, flag) is False
     f = run(m, 100)
-    assert close(f.motors_actual_velocity, target, rel=1e-3)
+    step = 2 * math.pi / 39.6
+    assert close(f.motors_actual_velocity, target, rel=0, abs_=step)
 
 
-def test_software_emergency_stop_cuts_motors_and_keeps_targets():
+def test_software_emergency_stop_keeps_the_pid_running():
     m = _moving_model()
     m.handle(SoftwareEmergencyStop(True))
     _check_stop_and_release(m, "software_emergency_stop_enabled", lambda: m.handle(SoftwareEmergencyStop(False)))
 
 
-def test_hardware_emergency_stop():
-    m = _moving_model()
+def test_hardware_emergency_stop_button_on_2026_02_only():
+    m = _moving_model(revision="2026-02")
     m.hardware_estop = True
     _check_stop_and_release(m, "hardware_emergency_stop_enabled", lambda: setattr(m, "hardware_estop", False))
+    old = _moving_model(revision="2025-11")
+    old.hardware_estop = True  # ee6cd89 has no e-stop input
+    f = run(old, 5)
+    assert not f.hardware_emergency_stop_enabled and f.motors_actual_velocity[0] > 5
 
 
-def test_battery_low_below_12_volts():
-    m = _moving_model()
+@pytest.mark.parametrize("revision", ["2025-11", "2026-02"])
+def test_battery_low_below_12_volts(revision):
+    # ee6cd89 main.c:144-151, bd51d53 power.c:20-27
+    m = _moving_model(revision=revision)
     m.battery2_voltage = 12.2
-    assert m.tick(DT).battery_low_emergency_stop_enabled is False
+    assert run(m, 2).battery_low_emergency_stop_enabled is False
     m.battery2_voltage = 11.9
     _check_stop_and_release(m, "battery_low_emergency_stop_enabled", lambda: setattr(m, "battery2_voltage", 14.0))
 
@@ -295,24 +299,6 @@ def test_battery_low_at_start():
     assert f.battery2.voltage == pytest.approx(11.0, abs=0.01)
     assert f.motors_actual_velocity[0] == 0.0
     assert f.motors_target_velocity[0] == 3.0
-
-
-def test_average_current_above_15_amps_stops_the_motors():
-    m = _moving_model()
-    m.actuator_load = 20.0  # e.g. a stalled gearbox
-    f = m.tick(DT)
-    assert not f.hardware_emergency_stop_enabled  # an average, not one sample
-    for _ in range(300):
-        f = m.tick(DT)
-        if f.hardware_emergency_stop_enabled:
-            break
-    assert f.hardware_emergency_stop_enabled
-    assert m.overcurrent_estop and not m.hardware_estop
-    assert m.tick(DT).motors_ccr == [0] * 4
-    m.actuator_load = 0.0
-    f = run(m, 300)
-    assert not f.hardware_emergency_stop_enabled
-    assert f.motors_ccr != [0] * 4
 
 
 # --- replies and settings ---------------------------------------------------
@@ -352,7 +338,7 @@ def test_set_maximum_speed_zeroes_the_targets():
     f = m.tick(DT)
     assert f.motors_desired_velocity == [0.0] * 4
     m.handle(Motor(0, 9.0))
-    assert m.motors_target_velocity[0] == 5.0
+    assert m.motors_target_velocity[0] == 9.0  # not clamped
 
 
 def test_out_of_range_indices_are_ignored():
@@ -392,17 +378,22 @@ def test_mag_calibration_only_on_2026_02():
     assert reply == McuMagCalibrationData(cal.hard_iron_max, cal.hard_iron_min, cal.soft_iron_matrix)
     f = new.tick(DT)
     assert len(encode_frame(f)) == 188
-    assert f.imu.accelerometer.z == pytest.approx(9.80665, abs=1e-6)
+    assert f.imu.accelerometer.z == 0.0  # imu.c: read after the tick, shown in the next frame
+    f = new.tick(DT)
+    assert f.imu.accelerometer.z == pytest.approx(9.80665, abs=0.0006)  # one count of the 2 g range
     assert f.imu.magnetometer.y == pytest.approx(0.0, abs=1e-6)
-    assert f.imu.magnetometer.z == pytest.approx(-20.0, abs=1e-5)  # soft iron 0.5 on z
+    # -40 uT is -267 counts of 0.15 uT (imu.h TO_M_TESLA), times soft iron 0.5 on z
+    assert f.imu.magnetometer.z == f32(f32(-267 * 0.15) * 0.5)
 
 
 def test_imu_gyroscope_follows_rotation():
     m = model(revision="2026-02")
     m.handle(InverseKinematics(0.0, 0.0, 1.0))
-    f = run(m, 100)
-    assert f.imu.gyroscope.z == pytest.approx(f.forward_kinematic.rotation, abs=1e-6)
-    assert f.imu.gyroscope.z == pytest.approx(1.0, abs=0.01)
+    prev = run(m, 100)
+    f = m.tick(DT)
+    gyro_count = 500 / 32768 * math.pi / 180  # GYRO_500_DPS
+    assert f.imu.gyroscope.z == pytest.approx(prev.forward_kinematic.rotation, abs=gyro_count)
+    assert f.imu.gyroscope.z == pytest.approx(1.0, abs=0.03)
 
 
 def test_response_time_and_sequence_mode():

@@ -4,7 +4,7 @@ Nothing here does I/O; the serial link, the Zenoh side and the simulator are
 thin shells around these functions and classes.
 """
 
-from .command_decoder import CommandDecoder, decode_command_at
+from .command_decoder import CommandDecoder, UsbPacketParser, decode_command_at
 from .commands import (
     COMMAND_TYPES,
     COMMANDS,
@@ -52,6 +52,7 @@ __all__ = [
     "COMMANDS_BY_CODE",
     "Command",
     "CommandDecoder",
+    "UsbPacketParser",
     "CommandError",
     "FRAME_KEY",
     "Frame",

@@ -88,3 +88,55 @@ class CommandDecoder:
         if p:
             del buf[:p]
         return out
+
+
+#: wMaxPacketSize of the firmware's CDC OUT endpoint (full speed).
+USB_PACKET_SIZE = 64
+#: APP_RX_DATA_SIZE (usbd_cdc_if.h): the receive buffer every packet lands in.
+USB_RX_BUFFER_SIZE = 2048
+
+
+class UsbPacketParser:
+    """The firmware's own parsing (usbd_cdc_if.c `CDC_Receive_FS`): each USB
+    packet is looked at from its first byte only. A packet that starts with
+    the header runs the one command its code names; anything after that
+    command in the same packet is ignored, and a packet that does not start
+    with the header is ignored whole. The command is copied out of the
+    receive buffer with its full size (`memcpy(&cmd, Buf, sizeof cmd)`), so
+    a packet shorter than its command runs with the stale bytes the buffer
+    kept from earlier packets.
+
+    `feed(data)` takes one USB transfer (the simulator: one read of the pty)
+    and splits it into 64-byte packets, as the host controller does."""
+
+    __slots__ = ("_rx", "commands", "packets_ignored")
+
+    def __init__(self) -> None:
+        self._rx = bytearray(USB_RX_BUFFER_SIZE)
+        #: Commands run, by wire code letter.
+        self.commands: dict[str, int] = {}
+        #: Packets that ran no command.
+        self.packets_ignored = 0
+
+    def feed_packet(self, packet) -> Command | None:
+        n = len(packet)
+        if n == 0:
+            return None
+        self._rx[:n] = packet
+        rx = self._rx
+        if n >= 3 and rx[0] == HEADER0 and rx[1] == HEADER1:
+            spec = _SPECS.get(rx[2])
+            if spec is not None:
+                code = chr(rx[2])
+                self.commands[code] = self.commands.get(code, 0) + 1
+                return decode_command_at(rx, 0)
+        self.packets_ignored += 1
+        return None
+
+    def feed(self, data) -> list[Command]:
+        out = []
+        for start in range(0, len(data), USB_PACKET_SIZE):
+            cmd = self.feed_packet(data[start : start + USB_PACKET_SIZE])
+            if cmd is not None:
+                out.append(cmd)
+        return out

@@ -13,6 +13,25 @@ The PID tick runs on the loop's monotonic clock against absolute deadlines
 a tick that is late runs at once, and if the loop falls more than
 `max(5 periods, 100 ms)` behind, the missed ticks are skipped (one tick then
 covers the gap, as its dt and response_time show) instead of bursting.
+
+Timing traps of the firmware (docs/FIRMWARE.md), each an option:
+
+- `boot_delay` (default: the revision's, `firmware.BOOT_DELAY`: 6.01 s on
+  2026-02, 0 on 2025-11): no telemetry that long after start (the IMU
+  calibration); commands are taken, but main.c then loads the flash and
+  zeroes the targets and the transform.
+- `flash_write_time` (default: the revision's, `firmware.FLASH_WRITE_TIME`,
+  about 1 s): `R` erases and programs flash inside the USB interrupt; for
+  that long nothing ticks, nothing is sent and no command is read. The
+  HAL tick stands still meanwhile, so the next frame's response_time (and
+  the PID's dt) covers only the time from the last tick to the `R`.
+- `usb_packets` (default off): commands are parsed like the firmware, one
+  per USB packet at its first byte (`UsbPacketParser`), each read of the pty
+  standing for one USB transfer. Off by default because a pty merges
+  writes the host made separately when the simulator reads late.
+- `usb_busy_drop` (default off): a frame or reply submitted while the
+  previous one is still going out (`usb_packet_time` per 64-byte packet) is
+  dropped, as `CDC_Transmit_FS` returns USBD_BUSY.
 """
 
 from __future__ import annotations
@@ -30,9 +49,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcu_bridge.protocol import Command, CommandDecoder, encode_frame
+from mcu_bridge.protocol import Command, CommandDecoder, SavePid, UsbPacketParser, encode_frame
+from mcu_bridge.protocol.command_decoder import USB_PACKET_SIZE
 
 from .firmware import (
+    BOOT_DELAY,
+    FLASH_WRITE_TIME,
     DEFAULT_BATTERY1_VOLTAGE,
     DEFAULT_BATTERY2_VOLTAGE,
     DEFAULT_SERIAL,
@@ -50,6 +72,9 @@ MAX_COMMANDS_KEPT = 20000
 OVERFLOW_AFTER = 0.5
 #: Raw chunks kept in `VirtualMcu.reads`.
 MAX_READS_KEPT = 10000
+#: Seconds one 64-byte USB packet keeps the transmitter busy: about 1 MB/s,
+#: a full-speed CDC device whose host polls all the time (an estimate).
+USB_PACKET_TIME = 64e-6
 
 
 @dataclass
@@ -93,9 +118,25 @@ class VirtualMcu:
         hardware_estop: bool = False,
         faults: Faults | None = None,
         noise: bool = True,
+        boot_delay: float | None = None,
+        flash_write_time: float | None = None,
+        usb_packets: bool = False,
+        usb_busy_drop: bool = False,
+        usb_packet_time: float = USB_PACKET_TIME,
     ) -> None:
         if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        if revision in BOOT_DELAY:
+            boot_delay = BOOT_DELAY[revision] if boot_delay is None else boot_delay
+            flash_write_time = FLASH_WRITE_TIME[revision] if flash_write_time is None else flash_write_time
+        for name, value in (("boot_delay", boot_delay), ("flash_write_time", flash_write_time), ("usb_packet_time", usb_packet_time)):
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        self.boot_delay = float(boot_delay or 0.0)
+        self.flash_write_time = float(flash_write_time or 0.0)
+        self.usb_packets = bool(usb_packets)
+        self.usb_busy_drop = bool(usb_busy_drop)
+        self.usb_packet_time = float(usb_packet_time)
         self.rate_hz = float(rate_hz)
         self._period = 1.0 / self.rate_hz
         self.flash = Path(flash) if flash is not None else None
@@ -113,6 +154,7 @@ class VirtualMcu:
             settings=settings,
             noise=noise,
             on_save=self._write_flash,
+            booting=self.boot_delay > 0,
         )
         self.faults = faults if faults is not None else Faults()
         self._rng = random.Random(f"{seed}/faults" if seed is not None else None)
@@ -129,13 +171,17 @@ class VirtualMcu:
         self.overflows = 0  # times the pty buffer was full and flushed
         self.flash_writes = 0
         self.ticks_skipped = 0
+        self.usb_busy_drops = 0  # frames and replies dropped while the transmitter was busy
+        self.stalls = 0  # flash writes that held the firmware
+        #: True until the boot delay has passed (no telemetry yet).
+        self.booting = self.model.booting
         self.plug_count = 0  # ptys opened so far (1 after start, +1 per replug)
 
         self._loop: asyncio.AbstractEventLoop | None = None
         self._master: int | None = None
         self._slave: int | None = None
         self._device_path: str | None = None
-        self._decoder = CommandDecoder()
+        self._decoder: CommandDecoder | UsbPacketParser = CommandDecoder()
         self._waiters: list[tuple[asyncio.Future, Callable[[Command], bool] | None]] = []
         self._outq: deque[list[bytes]] = deque()
         self._out_started = False
@@ -146,6 +192,12 @@ class VirtualMcu:
         self._t0 = 0.0
         self._k = 0
         self._running = False
+        self._last_tick = 0.0
+        self._tx_busy_until = 0.0
+        self._stall_handle: asyncio.TimerHandle | None = None
+        self._deferred: list[Command] = []
+        self._stall_ms: int | None = None
+        self._boot_started = 0.0
 
     # --- properties ---------------------------------------------------------
 
@@ -184,9 +236,26 @@ class VirtualMcu:
         self._loop = asyncio.get_running_loop()
         self._open_pty()
         self._running = True
-        self._t0 = self._loop.time()
+        now = self._loop.time()
+        self._boot_started = now
+        if self.booting:
+            self._tick_handle = self._loop.call_at(now + self.boot_delay, self._boot_done)
+        else:
+            self._start_ticks(now)
+
+    def _start_ticks(self, now: float) -> None:
+        assert self._loop is not None
+        self._t0 = now
         self._k = 0
+        self._last_tick = now
         self._tick_handle = self._loop.call_at(self._t0 + self._period, self._on_tick)
+
+    def _boot_done(self) -> None:
+        assert self._loop is not None
+        self.model.finish_boot()
+        self.booting = False
+        log.info("virtual MCU booted after %.3f s", self.boot_delay)
+        self._start_ticks(self._loop.time())
 
     async def stop(self) -> None:
         if not self._running:
@@ -195,6 +264,9 @@ class VirtualMcu:
         if self._tick_handle is not None:
             self._tick_handle.cancel()
             self._tick_handle = None
+        if self._stall_handle is not None:
+            self._stall_handle.cancel()
+            self._stall_handle = None
         self.unplug()
         for fut, _ in self._waiters:
             if not fut.done():
@@ -216,7 +288,8 @@ class VirtualMcu:
             return
         loop = self._loop
         if loop is not None:
-            loop.remove_reader(self._master)
+            if self._stall_handle is None:
+                loop.remove_reader(self._master)
             if self._writer_armed:
                 loop.remove_writer(self._master)
         self._writer_armed = False
@@ -258,13 +331,14 @@ class VirtualMcu:
             if self.link is not None:
                 self._make_link(device_path)
             assert self._loop is not None
-            self._loop.add_reader(master, self._on_readable)
+            if self._stall_handle is None:  # a stalled firmware reads nothing
+                self._loop.add_reader(master, self._on_readable)
         except BaseException:
             os.close(master)
             os.close(slave)
             raise
         self._master, self._slave = master, slave
-        self._decoder = CommandDecoder()
+        self._decoder = UsbPacketParser() if self.usb_packets else CommandDecoder()
         self.plug_count += 1
         log.info("virtual MCU (%s) on %s", self.model.revision, device_path)
 
@@ -302,7 +376,9 @@ class VirtualMcu:
     # --- controls -------------------------------------------------------------
 
     def set_hardware_estop(self, enabled: bool) -> None:
-        """Press (True) or release (False) the hardware emergency-stop button."""
+        """Press (True) or release (False) the hardware emergency-stop button.
+        Only the 2026-02 firmware reads it (power.c, after the next tick);
+        2025-11 has no e-stop input, its hardware flag is the over-current stop."""
         self.model.hardware_estop = bool(enabled)
 
     def set_battery(self, battery: int, voltage: float) -> None:
@@ -346,10 +422,60 @@ class VirtualMcu:
             return
         if not data:
             return
-        now = time.monotonic()
         self.reads.append(data)
-        for cmd in self._decoder.feed(data):
+        self._process(self._decoder.feed(data))
+
+    def _process(self, commands: list[Command]) -> None:
+        now = time.monotonic()
+        for n, cmd in enumerate(commands):
             self._received(now, cmd)
+            if isinstance(cmd, SavePid) and self.flash_write_time > 0 and self._running:
+                # Nothing else runs until the flash is written: the rest waits.
+                self._deferred = list(commands[n + 1 :])
+                self._stall()
+                return
+
+    # --- the flash-write stall ---------------------------------------------------
+
+    def _stall(self) -> None:
+        loop = self._loop
+        assert loop is not None
+        now = loop.time()
+        self.stalls += 1
+        if self._tick_handle is not None:
+            self._tick_handle.cancel()
+            self._tick_handle = None
+        if self._master is not None:
+            loop.remove_reader(self._master)
+        # SysTick (priority 15) cannot preempt the USB interrupt: HAL_GetTick()
+        # stands still, so the next PID tick sees only the time up to the R.
+        self._stall_ms = int((now - self._last_tick) * 1000) if not self.booting else None
+        self._stall_handle = loop.call_at(now + self.flash_write_time, self._stall_done)
+
+    def _stall_done(self) -> None:
+        loop = self._loop
+        assert loop is not None
+        self._stall_handle = None
+        if not self._running:
+            return
+        if self._master is not None:
+            loop.add_reader(self._master, self._on_readable)
+        now = loop.time()
+        if self.booting:
+            # Still in the boot window: its timer went on; let it finish.
+            remaining = max(0.0, self._boot_end() - now)
+            self._tick_handle = loop.call_at(now + remaining, self._boot_done)
+        else:
+            # TIM9's interrupt was pending all along: it runs first, once.
+            self._run_tick(now - self._last_tick, self._stall_ms)
+            self._stall_ms = None
+            self._start_ticks(now)
+        deferred, self._deferred = self._deferred, []
+        if deferred:
+            self._process(deferred)
+
+    def _boot_end(self) -> float:
+        return self._boot_started + self.boot_delay
 
     def _received(self, now: float, cmd: Command) -> None:
         commands = self.commands
@@ -383,8 +509,24 @@ class VirtualMcu:
                 f.drop_reply_ratio > 0 and self._rng.random() < f.drop_reply_ratio
             ):
                 self.replies_dropped += 1
+            elif not self._usb_transmit(len(encode_frame(reply))):
+                self.replies_dropped += 1
             else:
                 self._send(encode_frame(reply))
+
+    def _usb_transmit(self, length: int) -> bool:
+        """CDC_Transmit_FS: False (USBD_BUSY, the data is dropped) while the
+        previous transfer is still going out, when usb_busy_drop is on."""
+        if not self.usb_busy_drop:
+            return True
+        assert self._loop is not None
+        now = self._loop.time()
+        if now < self._tx_busy_until:
+            self.usb_busy_drops += 1
+            return False
+        packets = length // USB_PACKET_SIZE + 1  # a full last packet needs a zero-length one
+        self._tx_busy_until = now + packets * self.usb_packet_time
+        return True
 
     # --- the tick ---------------------------------------------------------------
 
@@ -403,8 +545,13 @@ class VirtualMcu:
         # dt on the tick schedule (the firmware's hardware timer), not the
         # wake-up jitter of the loop; a skip shows as one long tick.
         dt = (self._k - k_prev) * self._period
+        self._last_tick = self._t0 + self._k * self._period
+        self._run_tick(dt, None)
+        self._tick_handle = loop.call_at(self._t0 + (self._k + 1) * self._period, self._on_tick)
+
+    def _run_tick(self, dt: float, elapsed_ms: int | None) -> None:
         try:
-            frame = self.model.tick(dt)
+            frame = self.model.tick(dt, elapsed_ms)
             data = encode_frame(frame)
         except Exception:
             log.exception("model tick failed")
@@ -413,12 +560,13 @@ class VirtualMcu:
             f = self.faults
             if not self.plugged or f.stalled:
                 self.frames_dropped += 1
+            elif not self._usb_transmit(len(data)):
+                self.frames_dropped += 1
             else:
                 if f.garbage_ratio > 0 and self._rng.random() < f.garbage_ratio:
                     count = self._rng.randint(1, max(1, int(f.garbage_max)))
                     data = self._rng.randbytes(count) + data
                 self._send(data)
-        self._tick_handle = loop.call_at(self._t0 + (self._k + 1) * self._period, self._on_tick)
 
     # --- output -----------------------------------------------------------------
 

@@ -5,7 +5,8 @@ until SIGINT or SIGTERM and returns the exit code (0; 2 for a bad option).
 The first line on stdout is the device path to open (the link when --link
 is given), alone and flushed; nothing else goes to stdout, logs go to
 stderr. While it runs, SIGUSR1 toggles the hardware emergency-stop button
-and SIGUSR2 unplugs / re-plugs the USB cable.
+(2026-02: the 2025-11 firmware has no e-stop input) and SIGUSR2 unplugs /
+re-plugs the USB cable.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import signal
 import sys
 
 from .device import Faults, VirtualMcu
-from .firmware import DEFAULT_BATTERY1_VOLTAGE, DEFAULT_BATTERY2_VOLTAGE, REVISIONS
+from .firmware import BOOT_DELAY, DEFAULT_BATTERY1_VOLTAGE, DEFAULT_BATTERY2_VOLTAGE, FLASH_WRITE_TIME, REVISIONS
 from .flash import FlashError
 
 PROG = "mcu-bridge simulate"
@@ -54,6 +55,13 @@ def _voltage(text: str) -> float:
     value = _number(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    value = _number(text)
+    if not 0 <= value <= 3600:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 3600 seconds, got {text!r}")
     return value
 
 
@@ -101,6 +109,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sequence", action="store_true", help="response_time carries a frame counter 0, 1, 2, ..."
     )
+    boot = ", ".join(f"{r}: {v:g}" for r, v in BOOT_DELAY.items())
+    parser.add_argument(
+        "--boot-delay", metavar="SECONDS", type=_seconds, default=None,
+        help=f"no telemetry for this long after start, like the firmware's IMU calibration (default: the revision's, {boot})",
+    )
+    write = ", ".join(f"{r}: {v:.4f}" for r, v in FLASH_WRITE_TIME.items())
+    parser.add_argument(
+        "--flash-write-time", metavar="SECONDS", type=_seconds, default=None,
+        help=f"how long save_pid (R) stalls the firmware: no ticks, frames or commands (default: the revision's, {write})",
+    )
+    parser.add_argument(
+        "--usb-packets", action="store_true",
+        help="parse commands like the firmware, one per USB packet at its first byte (each read of the pty is one transfer)",
+    )
+    parser.add_argument(
+        "--usb-busy-drop", action="store_true",
+        help="drop a frame or reply sent while the previous one is still going out (CDC_Transmit_FS busy)",
+    )
 
 
 def _error(message: str) -> int:
@@ -139,6 +165,10 @@ def run(args: argparse.Namespace) -> int:
             battery2_voltage=opt("battery2_voltage", DEFAULT_BATTERY2_VOLTAGE),
             hardware_estop=bool(opt("hardware_estop", False)),
             faults=faults,
+            boot_delay=opt("boot_delay"),
+            flash_write_time=opt("flash_write_time"),
+            usb_packets=bool(opt("usb_packets", False)),
+            usb_busy_drop=bool(opt("usb_busy_drop", False)),
             **kwargs,
         )
     except FlashError as exc:
@@ -159,7 +189,11 @@ async def _serve(mcu: VirtualMcu) -> int:
 
     def toggle_estop() -> None:
         mcu.set_hardware_estop(not mcu.model.hardware_estop)
-        log.info("hardware emergency stop %s", "pressed" if mcu.model.hardware_estop else "released")
+        if mcu.model.has_imu:
+            log.info("hardware emergency stop %s", "pressed" if mcu.model.hardware_estop else "released")
+        else:
+            log.info("hardware emergency stop button %s: the 2025-11 firmware has no e-stop input, "
+                     "its hardware flag is the over-current stop", "pressed" if mcu.model.hardware_estop else "released")
 
     def toggle_plug() -> None:
         if mcu.plugged:
