@@ -43,6 +43,8 @@ class Client:
         self.decoder = FrameDecoder()
         self.queue: asyncio.Queue = asyncio.Queue()
         self.chunks: list[bytes] = []
+        #: (time.monotonic() when read, frame) for every frame, oldest first.
+        self.arrivals: list[tuple[float, object]] = []
         self.error: BaseException | None = None  # set when a read fails (or EOF)
         self.closed = asyncio.Event()
         self._loop = asyncio.get_running_loop()
@@ -60,7 +62,9 @@ class Client:
             self._gone(EOFError("end of file"))
             return
         self.chunks.append(data)
+        now = time.monotonic()
         for frame in self.decoder.feed(data):
+            self.arrivals.append((now, frame))
             self.queue.put_nowait(frame)
 
     def _gone(self, exc: BaseException) -> None:

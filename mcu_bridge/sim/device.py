@@ -225,6 +225,12 @@ class VirtualMcu:
         return self._running
 
     @property
+    def usb_packets_ignored(self) -> int:
+        """USB packets that ran no command (usb_packets mode), since the last plug."""
+        d = self._decoder
+        return d.packets_ignored if isinstance(d, UsbPacketParser) else 0
+
+    @property
     def revision(self) -> str:
         return self.model.revision
 
@@ -442,6 +448,10 @@ class VirtualMcu:
         assert loop is not None
         now = loop.time()
         self.stalls += 1
+        if not self.booting and now >= self._t0 + (self._k + 1) * self._period:
+            # A tick the loop has not run yet was due before the R: on the
+            # firmware it would have come first.
+            self._on_tick()
         if self._tick_handle is not None:
             self._tick_handle.cancel()
             self._tick_handle = None

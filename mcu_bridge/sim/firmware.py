@@ -717,7 +717,7 @@ class FirmwareModel:
 
     def _sample_power(self, dt: float) -> None:
         """The power monitor: 2025-11 INA over I2C, 2026-02 the ADC."""
-        current2 = self._physical_current2()
+        current2 = self._current2 = self._physical_current2()
         current1 = max(0.0, LOGIC_CURRENT + self._noise(0.005))
         v1 = self.battery1_voltage - BATTERY1_RESISTANCE * current1 + self._noise(0.002)
         v2 = self.battery2_voltage - BATTERY2_RESISTANCE * current2 + self._noise(0.002)
