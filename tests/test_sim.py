@@ -614,3 +614,20 @@ def test_standalone_corrupt_flash_exits_2(tmp_path):
     assert proc.returncode == 2 and proc.stdout == ""
     errors = [l for l in proc.stderr.splitlines() if "error" in l]
     assert len(errors) == 1 and str(bad) in errors[0]
+
+
+def test_firmware_fidelity_options_are_in_help_and_readme():
+    import argparse
+
+    from mcu_bridge.sim import standalone
+
+    parser = argparse.ArgumentParser()
+    standalone.add_arguments(parser)
+    text = parser.format_help()
+    readme = (REPO / "README.md").read_text()
+    for option in ("--boot-delay", "--flash-write-time", "--usb-packets", "--usb-busy-drop"):
+        assert option in text and option in readme, option
+    args = parser.parse_args([])
+    assert args.boot_delay is None and args.flash_write_time is None  # None: the revision's
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--boot-delay", "-1"])
