@@ -497,3 +497,27 @@ def test_any_wire_command_sequence_never_crashes_the_model(stream, revision):
         assert all(0 <= c <= 9599 for c in frame.motors_ccr)
         assert all(math.isfinite(v) for v in frame.motors_actual_velocity)
         assert all(math.isfinite(v) for v in (frame.transform.x, frame.transform.y, frame.transform.rotation))
+
+
+@pytest.mark.parametrize("revision", ["2025-11", "2026-02"])
+def test_a_save_in_the_millisecond_after_a_tick_poisons_a_still_robots_odometry(revision):
+    # After a flash-write stall that began before the HAL tick moved on,
+    # pid_elapsed is 0 (motor.c ee6cd89 506-507, bd51d53 394-395): a still
+    # wheel reads 0 / (3960 * 0) = NaN, which the anomaly test (> max, < -max)
+    # lets through, and the transform integrates NaN until reset_transform.
+    m = model(revision=revision)
+    run(m, 5)
+    f = m.tick(1.0, elapsed_ms=0)
+    assert all(math.isnan(v) for v in f.motors_actual_velocity)
+    assert f.response_time == 0 and f.motors_ccr == [0] * 4
+    f = run(m, 5)
+    assert math.isnan(f.transform.x) and f.motors_actual_velocity == [0.0] * 4
+    m.handle(ResetTransform())
+    assert m.tick(DT).transform.x == 0.0
+    # Moving wheels read +-inf there, which the anomaly test replaces; one
+    # still wheel is enough for the NaN.
+    m = model(revision=revision)
+    m.handle(InverseKinematics(0.2, 0.0, 0.0))
+    run(m, 50)
+    f = m.tick(1.0, elapsed_ms=0)
+    assert math.isfinite(f.motors_actual_velocity[0]) and math.isfinite(f.transform.x)
