@@ -121,7 +121,8 @@ async def test_set_pid_then_get_pid_sees_new_values(bridge, mcu):
 
 
 async def test_mag_calibration_on_2026_02_firmware():
-    async with VirtualMcu(revision="2026-02", seed=2) as mcu, RunningBridge(mcu.path) as rb:
+    # boot_delay 0: this test is not about the 2026-02 boot window (tests/test_sim_rows.py is)
+    async with VirtualMcu(revision="2026-02", seed=2, boot_delay=0) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         with rb.subscribe("data") as sub:
             data = json.loads((await sub.next(3)).payload.to_bytes())
