@@ -762,7 +762,9 @@ class FirmwareModel:
         dt = max(0.0, dt)
         if self.booting:
             raise RuntimeError("the firmware is booting: TIM9 has not started yet")
-        ms = int(round(dt * 1000)) if elapsed_ms is None else int(elapsed_ms)
+        # The HAL tick counts whole ms; faster tick rates than the firmware's
+        # (the simulator allows up to 10 kHz) keep 1 ms rather than divide by 0.
+        ms = max(1, int(round(dt * 1000))) if elapsed_ms is None else int(elapsed_ms)
         ms = max(0, min(0xFFFFFFFF, ms))
         self._plant(dt)
         if not self.has_imu:

@@ -95,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--battery2-voltage", metavar="V", type=_voltage, default=DEFAULT_BATTERY2_VOLTAGE,
         help=f"actuator battery voltage (default {DEFAULT_BATTERY2_VOLTAGE}); below 12 V: battery-low stop",
     )
-    parser.add_argument("--hardware-estop", action="store_true", help="start with the e-stop button pressed")
+    parser.add_argument("--hardware-estop", action="store_true", help="start with the e-stop button pressed (2026-02; 2025-11 has no e-stop input)")
     parser.add_argument("--rate", metavar="HZ", type=_rate, default=100.0, help="PID tick rate (default 100)")
     parser.add_argument(
         "--drop-replies", metavar="RATIO", type=_ratio, default=0.0, help="fraction of P/S/G replies to drop"
