@@ -521,3 +521,18 @@ def test_a_save_in_the_millisecond_after_a_tick_poisons_a_still_robots_odometry(
     run(m, 50)
     f = m.tick(1.0, elapsed_ms=0)
     assert math.isfinite(f.motors_actual_velocity[0]) and math.isfinite(f.transform.x)
+
+
+def test_battery_low_on_2026_02_trips_at_adc_count_1909_and_releases_at_1910():
+    # bd51d53 power.c:17 voltage = count * VOLTAGE_PER_VALUE (power.h:5),
+    # 20-27: below POWER_MINIMUM_VOLTAGE 12.0 (configuation.h:24) trips.
+    lsb = f32(0.00628571428)
+    assert f32(1909 * lsb) < 12.0 <= f32(1910 * lsb)
+    m = model(revision="2026-02")
+    sag = 0.04 * 0.08  # the simulator's idle driver current through its 0.04 ohm
+    for count, low in ((1910, False), (1909, True), (1910, False)):
+        m.battery2_voltage = count * 0.00628571428 + sag
+        run(m, 1)
+        f = m.tick(DT)  # the ADC samples after each tick: the next frame shows it
+        assert f.battery2.voltage == f32(count * lsb)
+        assert f.battery_low_emergency_stop_enabled is low
