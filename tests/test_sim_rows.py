@@ -446,7 +446,8 @@ async def test_row12_save_pid_stalls_the_firmware(revision, tmp_path):
     async with sim(revision, flash=tmp_path / "flash.json", flash_write_time=stall) as (mcu, c):
         await cmd(mcu, c, "inverse_kinematics", {"x": 0.2, "y": 0.0, "rotation": 0.0})
         await c.frame(pred=lambda f: f.forward_kinematic.x > 0.19, timeout=3)
-        c.drain()
+        made: list[tuple[float, McuData]] = []
+        mcu.on_frame.append(lambda f: made.append((time.monotonic(), f)))
         c.write(encode_command("save_pid"))
         await mcu.wait_for_command(lambda x: x.code == b"R", timeout=2)
         c.write(encode_command("software_emergency_stop", {"enabled": False}))
@@ -454,11 +455,12 @@ async def test_row12_save_pid_stalls_the_firmware(revision, tmp_path):
         assert mcu.stalls == 1 and mcu.flash_writes == 1
         (t_r, _), (t_e, _) = mcu.commands[-2:]
         assert t_e - t_r >= stall  # the E waited in the pty: the USB interrupt was busy
-        await c.frame(pred=lambda f: c.arrivals[-1][0] > t_e)  # frames after the stall
-        data = [(t, f) for t, f in c.arrivals if isinstance(f, McuData)]
-        gap = max(range(1, len(data)), key=lambda k: data[k][0] - data[k - 1][0])
-        assert data[gap][0] - data[gap - 1][0] >= stall * 0.8  # no frame during the stall
-        before, first = data[gap - 1][1], data[gap][1]
+        await until(lambda: any(t > t_r for t, _ in made))
+        t_first, first = next((t, f) for t, f in made if t > t_r)
+        assert t_first - t_r >= stall  # no tick during the stall
+        await c.frame(pred=lambda f: f == first)  # the host gets that frame...
+        data = [f for _, f in c.arrivals if isinstance(f, McuData)]
+        before = data[data.index(first) - 1]  # ...right after the last one before the R
         assert first.response_time <= 20  # the HAL tick stood still: not ~500
         # 0.2 m/s for 0.5 s is 0.1 m; the odometry saw ~dt of it (the encoder
         # jump reads as an anomaly: the last velocity is kept)

@@ -165,6 +165,8 @@ class VirtualMcu:
         self.reads: deque[bytes] = deque(maxlen=MAX_READS_KEPT)
         #: Called with each decoded command, after the model has applied it.
         self.on_command: list[Callable[[Command], object]] = []
+        #: Called with each McuData frame the model makes (sent or dropped).
+        self.on_frame: list[Callable[[object], object]] = []
         self.frames_sent = 0  # frames (telemetry and replies) fully written
         self.replies_dropped = 0  # by drop_reply_ratio or while stalled
         self.frames_dropped = 0  # not written: buffer full, stalled or unplugged
@@ -433,20 +435,24 @@ class VirtualMcu:
 
     def _process(self, commands: list[Command]) -> None:
         now = time.monotonic()
+        assert self._loop is not None
+        received = self._loop.time()
         for n, cmd in enumerate(commands):
             self._received(now, cmd)
             if isinstance(cmd, SavePid) and self.flash_write_time > 0 and self._running:
                 # Nothing else runs until the flash is written: the rest waits.
                 self._deferred = list(commands[n + 1 :])
-                self._stall()
+                self._stall(received)
                 return
 
     # --- the flash-write stall ---------------------------------------------------
 
-    def _stall(self) -> None:
+    def _stall(self, received: float) -> None:
+        """The R came in at loop time `received`; the stall runs from there
+        (writing the flash file in the shell may have taken a while already)."""
         loop = self._loop
         assert loop is not None
-        now = loop.time()
+        now = received
         self.stalls += 1
         if not self.booting and now >= self._t0 + (self._k + 1) * self._period:
             # A tick the loop has not run yet was due before the R: on the
@@ -460,7 +466,7 @@ class VirtualMcu:
         # SysTick (priority 15) cannot preempt the USB interrupt: HAL_GetTick()
         # stands still, so the next PID tick sees only the time up to the R.
         self._stall_ms = int((now - self._last_tick) * 1000) if not self.booting else None
-        self._stall_handle = loop.call_at(now + self.flash_write_time, self._stall_done)
+        self._stall_handle = loop.call_at(received + self.flash_write_time, self._stall_done)
 
     def _stall_done(self) -> None:
         loop = self._loop
@@ -566,6 +572,12 @@ class VirtualMcu:
         except Exception:
             log.exception("model tick failed")
             data = None
+        else:
+            for hook in list(self.on_frame):
+                try:
+                    hook(frame)
+                except Exception:
+                    log.exception("on_frame hook failed")
         if data is not None:
             f = self.faults
             if not self.plugged or f.stalled:
