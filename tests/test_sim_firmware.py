@@ -536,3 +536,17 @@ def test_battery_low_on_2026_02_trips_at_adc_count_1909_and_releases_at_1910():
         f = m.tick(DT)  # the ADC samples after each tick: the next frame shows it
         assert f.battery2.voltage == f32(count * lsb)
         assert f.battery_low_emergency_stop_enabled is low
+
+
+def test_slow_down_from_10_to_2_shows_9_796_first_as_in_issue_13():
+    # The issue's figure: at 10 rad/s the encoder reads 9.996 (63 counts of
+    # 2 pi / 39.6), the command makes desired 9.896 (motor.c bd51d53:162) and
+    # the tick takes 0.1 more (455-460).
+    m = model()
+    m.handle(Motor(0, 10.0))
+    f = run(m, 200)
+    assert f.motors_actual_velocity[0] == f32(f32(63 / f32(3960 * f32(0.01))) * (2 * math.pi))
+    m.handle(Motor(0, 2.0))
+    f = m.tick(DT)
+    assert f.motors_desired_velocity[0] == pytest.approx(9.796, abs=5e-4)
+    assert sum(1 for _ in iter(lambda: m.tick(DT).motors_desired_velocity[0] > 2.0, False)) == 77  # 78 ticks in all
