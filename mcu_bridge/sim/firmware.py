@@ -741,7 +741,8 @@ class FirmwareModel:
         def ina(value: float, lsb: float) -> float:
             return f32(min(65535, max(0, round(value / lsb))) * lsb)
 
-        b1 = McuPower(ina(v1, INA_VOLTAGE_LSB), ina(current1, INA_CURRENT_LSB))
+        c1 = ina(current1, INA_CURRENT_LSB)
+        b1 = McuPower(ina(v1, INA_VOLTAGE_LSB), 0.0 if c1 > OVERCURRENT_LIMIT else c1)
         voltage2 = ina(v2, INA_VOLTAGE_LSB)
         self.battery_low_estop = voltage2 < BATTERY_LOW_VOLTAGE
         current = ina(current2, INA_CURRENT_LSB)
