@@ -193,6 +193,8 @@ class Bridge:
             read_only=cfg.read_only,
             is_connected=lambda: self.link is not None and self.link.connected,
             on_change=self._status_dirty.set,
+            has_telemetry=lambda: self.link.telemetry_since_connect,
+            on_flash_write=self.link.hold_silence,
         )
         self._spawn(self.link.run(), "serial-link")
 

@@ -23,13 +23,17 @@ import logging
 import time
 from collections.abc import Callable
 
-from .protocol import Command, CommandError, InverseKinematics, Motor, SetMotorMaximumSpeed, SoftwareEmergencyStop
+from .protocol import Command, CommandError, InverseKinematics, Motor, SavePid, SetMotorMaximumSpeed, SoftwareEmergencyStop
 from .requests import RequestError
 from .serial_link import MotionRefused, NotConnected, WriteTimeout
 
 log = logging.getLogger(__name__)
 
 STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
+#: After `save_pid` the MCU erases and programs flash inside its USB
+#: interrupt: no telemetry, no replies, no commands for about 1 s (2 s at the
+#: chip's worst-case erase). Gets wait this long after it before asking.
+FLASH_WRITE_HOLD = 2.5
 
 
 def moves(cmd: Command) -> bool:
@@ -58,6 +62,8 @@ class CommandRouter:
         read_only: bool = False,
         is_connected: Callable[[], bool] = lambda: True,
         on_change: Callable[[], None] = lambda: None,
+        has_telemetry: Callable[[], bool] = lambda: True,
+        on_flash_write: Callable[[float], None] = lambda seconds: None,
     ) -> None:
         self._send = send
         self._close_motion = close_motion
@@ -68,6 +74,9 @@ class CommandRouter:
         self.read_only = read_only
         self._is_connected = is_connected
         self._on_change = on_change
+        self._has_telemetry = has_telemetry
+        self._on_flash_write = on_flash_write
+        self._flash_busy_until = 0.0  # monotonic
         # One in-flight request per reply type; every concurrent caller awaits it.
         self._pending: dict[type, asyncio.Future] = {}
         self._waiters: dict[type, list[asyncio.Future]] = {}
@@ -104,10 +113,15 @@ class CommandRouter:
                 raise RequestError("read_only", f"{name} refused: the bridge runs in read-only mode")
             if not self._is_connected():
                 raise RequestError("not_connected", f"{name}: serial link to the MCU is down")
+            if isinstance(cmd, SavePid):
+                self._check_save_pid()
             if cmd.reply is not None:
                 result = await self._get(cmd)
             else:
                 await self._write(cmd)
+                if isinstance(cmd, SavePid):
+                    self._flash_busy_until = time.monotonic() + FLASH_WRITE_HOLD
+                    self._on_flash_write(FLASH_WRITE_HOLD)
                 self._after_motion(cmd)
                 result = None
         except RequestError:
@@ -141,6 +155,25 @@ class CommandRouter:
                 "timeout", f"{cmd.name}: not written within motion_timeout ({self.motion_timeout:g} s); dropped as stale"
             ) from None
 
+    def _check_save_pid(self) -> None:
+        # While the flash is written the control loop stops: the wheels keep
+        # their last PWM and no stop (watchdog, e-stop) is taken until it
+        # ends. So never while moving.
+        if any(self._moving):
+            raise RequestError(
+                "invalid_request",
+                "save_pid refused while the robot moves: the MCU pauses its control loop for about 1 s "
+                "while it writes flash; stop it first (inverse_kinematics 0,0,0)",
+            )
+        # The 2026-02 firmware loads the stored PID after its ~6 s boot: a
+        # save before the first telemetry frame would store the defaults.
+        if not self._has_telemetry():
+            raise RequestError(
+                "invalid_request",
+                "save_pid refused: no telemetry since the MCU connected (it is still booting), "
+                "and a save now would store its compile-time defaults",
+            )
+
     async def _get(self, cmd: Command):
         kind = cmd.reply
         pending = self._pending.get(kind)
@@ -165,6 +198,9 @@ class CommandRouter:
         # or a later one, never a frame from before it was asked for.
         self._waiters.setdefault(kind, []).append(fut)
         try:
+            wait = self._flash_busy_until - time.monotonic()
+            if wait > 0:  # the MCU cannot answer while it writes flash
+                await asyncio.sleep(min(wait, FLASH_WRITE_HOLD))
             for attempt in range(self.get_attempts):
                 if attempt:
                     self.gets_retried += 1

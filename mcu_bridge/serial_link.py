@@ -31,6 +31,11 @@ log = logging.getLogger(__name__)
 USB_IDS = ((0x0483, 0x5740), (0x1209, 0x7689))
 
 
+#: The 2026-02 firmware sends no telemetry for about 6 s after USB comes up
+#: (IMU calibration): a silence timeout does not count that window.
+BOOT_GRACE = 7.0
+
+
 class NotConnected(Exception):
     """The serial link is down: nothing is queued."""
 
@@ -185,6 +190,8 @@ class SerialLink:
         self.last_error: str | None = None
         self.last_frame_time: float | None = None  # monotonic
         self.connected_since: float | None = None
+        self._silence_hold_until = 0.0  # monotonic; see hold_silence()
+        self._data_at_connect = 0
         self._transport = None
         self._protocol: _Protocol | None = None
         self._queue: collections.deque[_Item] = collections.deque()
@@ -341,6 +348,7 @@ class SerialLink:
         if self.connects > 1:
             self.reconnects += 1
         frames_before = sum(self.decoder.frames.values())
+        self._data_at_connect = self.decoder.frames["D"]
         self.connected = True
         self.connected_since = time.monotonic()
         self.last_frame_time = None
@@ -379,14 +387,29 @@ class SerialLink:
             self.on_state(False)
         return sum(self.decoder.frames.values()) > frames_before
 
+    @property
+    def telemetry_since_connect(self) -> bool:
+        """Whether a McuData frame came since the port opened (the 2026-02
+        firmware is still booting until one does)."""
+        return self.connected and self.decoder.frames["D"] > self._data_at_connect
+
+    def hold_silence(self, seconds: float) -> None:
+        """The MCU is known to go quiet now (a flash write stops its loop):
+        the silence timeout does not count the next `seconds`."""
+        self._silence_hold_until = max(self._silence_hold_until, time.monotonic() + seconds)
+
     async def _silence_watch(self, transport) -> None:
         if self.silence_timeout <= 0:
             return
         period = min(self.silence_timeout / 4, 0.25)
         while True:
             await asyncio.sleep(period)
-            last = self.last_frame_time or self.connected_since or time.monotonic()
-            if time.monotonic() - last > self.silence_timeout:
+            now = time.monotonic()
+            if not self.telemetry_since_connect:  # no McuData yet: the MCU may be booting (it answers gets meanwhile)
+                last, limit = self.connected_since or now, max(self.silence_timeout, BOOT_GRACE)
+            else:
+                last, limit = max(self.last_frame_time, self._silence_hold_until), self.silence_timeout
+            if now - last > limit:
                 self.last_error = f"no frame for {self.silence_timeout} s"
                 log.warning("serial link silent for %.1f s: reopening %s", self.silence_timeout, self.device)
                 transport.abort()

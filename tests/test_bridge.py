@@ -149,6 +149,8 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
     for vec in vectors["commands"]:
         if vec["name"] in ("get_mag_calibration",):
             continue  # no reply on 2025-11 firmware: covered by the timeout test
+        if vec["name"] == "save_pid":  # refused while the robot moves: stop it first
+            assert (await bridge.call("inverse_kinematics", {"x": 0, "y": 0, "rotation": 0}))[0]
         mcu.reads.clear()
         since = time.monotonic()
         ok, _ = await bridge.call(vec["name"], vec["args"] or None)
@@ -495,8 +497,11 @@ async def test_shutdown_stops_the_robot(mcu):
         since = time.monotonic()
         rb.stop.set()
         await asyncio.wait_for(rb.task, 10)
-    stops = [c for c in commands_of(mcu, InverseKinematics, since) if (c.x, c.y, c.rotation) == (0, 0, 0)]
-    assert len(stops) == 1
+    def stops():
+        return [c for c in commands_of(mcu, InverseKinematics, since) if (c.x, c.y, c.rotation) == (0, 0, 0)]
+
+    await until(stops)  # written before run() returned; the MCU reads it a moment later
+    assert len(stops()) == 1
 
 
 async def test_reset_transform_on_connect(mcu):

@@ -54,7 +54,7 @@ def proc_rss_kb(pid: int) -> int:
 
 # --- unplug / replug ------------------------------------------------------------
 
-CYCLES = int(os.environ.get("MCU_BRIDGE_REPLUG_CYCLES", "50"))
+CYCLES = int(os.environ.get("MCUB_REPLUG_CYCLES", "50"))
 
 
 async def test_unplug_replug_cycles_with_the_real_daemon(tmp_path):

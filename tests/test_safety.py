@@ -614,3 +614,42 @@ async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatc
             await asyncio.wait({rb.task}, timeout=10)
         with pytest.raises(RuntimeError, match="a bug in the transport"):
             rb.task.result()
+
+
+# --- the firmware's quiet windows: boot and flash writes -------------------------------
+
+
+async def test_save_pid_is_refused_while_moving_and_gets_after_it_wait_for_the_flash(tmp_path):
+    async with VirtualMcu(seed=15, flash=tmp_path / "flash") as mcu, RunningBridge(mcu.path, motion_timeout=0) as rb:
+        await rb.wait_connected()
+        ok, _ = await rb.call("motor", {"motor": 0, "velocity": 2.0})
+        assert ok
+        n = len(mcu.commands)
+        ok, err = await rb.call("save_pid")
+        assert not ok and err["error"] == "invalid_request" and "moves" in err["message"]
+        assert not any(c.name == "save_pid" for _, c in mcu.commands[n:])
+        ok, _ = await rb.call("motor", {"motor": 0, "velocity": 0.0})
+        ok, _ = await rb.call("save_pid")
+        assert ok
+        # The MCU is writing flash for ~1 s: a get right now still gets its
+        # answer (it waits for the write instead of spending its 3 attempts).
+        ok, pid = await rb.call("get_pid")
+        assert ok and pid["pid_speed"] == [2.0, 5.0, 10.0]
+        assert mcu.flash_writes == 1
+
+
+async def test_save_pid_is_refused_while_the_2026_02_firmware_boots(tmp_path):
+    async with VirtualMcu(revision="2026-02", boot_delay=1.5, seed=16, flash=tmp_path / "flash") as mcu:
+        async with RunningBridge(mcu.path, motion_timeout=0, silence_timeout=1.0) as rb:
+            await until(lambda: rb.bridge.link.connected, 5)
+            ok, err = await rb.call("save_pid")
+            assert not ok and err["error"] == "invalid_request" and "booting" in err["message"], err
+            await until(lambda: rb.bridge.link.telemetry_since_connect, 5, "telemetry after boot")
+            # silence_timeout 1 s did not reopen the port during the 1.5 s boot.
+            assert rb.bridge.link.connects == 1
+            ok, _ = await rb.call("save_pid")
+            assert ok
+            await until(lambda: mcu.flash_writes == 1, 3)
+            await asyncio.sleep(2.0)  # the ~1 s flash write is over, and telemetry back
+            assert rb.bridge.link.connects == 1, "the silence timeout fired during the flash write"
+            assert rb.bridge.link.last_frame_time is not None
