@@ -48,8 +48,14 @@ MAX_QUERIES_IN_FLIGHT = 256
 ZENOH_RETRY = 1.0
 #: How long the start waits for an answer to "is another bridge alive here?".
 ALIVE_CHECK_TIMEOUT = 2.0
-#: Another bridge's status seen within this many seconds is a live conflict.
-CONFLICT_HOLD = 5.0
+#: A conflict seen this soon after the start (or after the first Zenoh link
+#: came up) is a start race: the bridge with the larger zid exits 2.
+START_WINDOW = 3.0
+#: At shutdown, how long to wait for a link that is down to come back (its
+#: reconnect writes the stop first).
+RECONNECT_WAIT = 2.5
+#: Replies waiting for the reply threads before new queries get none at all.
+MAX_PENDING_REPLIES = 4 * MAX_QUERIES_IN_FLIGHT
 
 
 class PrefixInUse(ConfigError):
@@ -75,11 +81,9 @@ def _finish(query) -> None:
         drop()
 
 
-class _StatusZid(msgspec.Struct):
-    zid: str | None = None
-
-
-_status_zid = msgspec.json.Decoder(_StatusZid)
+async def _until(pred, step: float = 0.02) -> None:
+    while not pred():
+        await asyncio.sleep(step)
 
 
 def _send_reply(query: zenoh.Query, payload: bytes) -> None:
@@ -147,7 +151,12 @@ class Bridge:
         self.ready = asyncio.Event()
         self.zid: str | None = None
         self.zenoh_connected = False
-        self._others: dict[str, float] = {}  # zid of another bridge on our prefix -> last seen
+        self._others: set[str] = set()  # zids of other bridges on our prefix
+        self._start_window_until = 0.0
+        self._had_links = False
+        self._bridge_token = None
+        self._replies_pending = 0
+        self.replies_dropped = 0
         self.queries_busy = 0
 
     # --- lifecycle --------------------------------------------------------
@@ -223,10 +232,16 @@ class Bridge:
             )
         self._declared.append(s.declare_queryable(f"{p}/cmd/**", self._zenoh_callback(self._on_query, None)))
         self._declared.append(s.declare_queryable(f"{p}/status", self._zenoh_callback(self._on_status_query)))
-        # Every bridge publishes its status at least once a second: another
-        # one on our prefix shows up here even where liveliness tokens with
-        # the same key are merged (a router forwards one of them).
-        self._declared.append(s.declare_subscriber(f"{p}/status", self._zenoh_callback(self._on_status_sample)))
+        # A token per bridge: two on one prefix are told apart here, where
+        # `<p>/alive` tokens with the same key are merged by a router.
+        self._bridge_token = s.liveliness().declare_token(f"{p}/bridges/{self.zid}")
+        self._start_window_until = time.monotonic() + START_WINDOW
+        self._had_links = self._zenoh_links() > 0
+        self._declared.append(
+            s.liveliness().declare_subscriber(
+                f"{p}/bridges/*", self._zenoh_callback(self._on_bridge_token), history=True
+            )
+        )
 
         self._spawn(self._status_loop(), "status")
         log.info(
@@ -328,10 +343,8 @@ class Bridge:
             # First, before any await: from here on nothing that moves is
             # accepted or written, so the stop below is the last word.
             self.router.begin_close()
-        if self.router is not None and self.link is not None and self.link.connected and not self.cfg.read_only:
-            with contextlib.suppress(asyncio.TimeoutError):
-                sent = await asyncio.wait_for(self.router.stop_robot(), 1.5)
-                log.info("sent inverse_kinematics 0,0,0" if sent else "could not stop the robot")
+        if self.router is not None and self.link is not None and not self.cfg.read_only:
+            await self._final_stop()
         for q in list(self._declared):
             with contextlib.suppress(Exception):
                 q.undeclare()
@@ -340,11 +353,11 @@ class Bridge:
             task.cancel()
         if self._queries:
             await asyncio.wait(self._queries, timeout=1.0)
-        for token in (self._connected_token, self._alive_token):
+        for token in (self._connected_token, self._alive_token, self._bridge_token):
             if token is not None:
                 with contextlib.suppress(Exception):
                     token.undeclare()
-        self._connected_token = self._alive_token = None
+        self._connected_token = self._alive_token = self._bridge_token = None
         if self.router is not None:
             self.router.close()
         if self.link is not None:
@@ -353,8 +366,11 @@ class Bridge:
             task.cancel()
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=2.0)
-        self._put_pool.shutdown(wait=True, cancel_futures=True)
-        self._reply_pool.shutdown(wait=True)  # every query gets its answer
+        # Off the loop, bounded: a reply stuck on a congested querier must not
+        # hold the shutdown (Zenoh closes that link in the end anyway).
+        for pool, cancel in ((self._put_pool, True), (self._reply_pool, False)):
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=cancel), 5.0)
         for pub in self._publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()
@@ -368,6 +384,25 @@ class Bridge:
                 await self._sim.stop()
             self._sim = None
         log.info("stopped")
+
+    async def _final_stop(self) -> None:
+        link = self.link
+        if not link.connected and link.connects and not link._closing:
+            # Down right now (a write timeout reset it, a replug): the
+            # reconnect writes the stop first, so give it a moment.
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(_until(lambda: link.connected), RECONNECT_WAIT)
+        if not link.connected:
+            log.warning("could not stop the robot: the serial link is down")
+            return
+        # Long enough for one write to time out; short of systemd's stop timeout.
+        budget = min(max(1.5, self.cfg.write_timeout + 1.0), 8.0)
+        try:
+            sent = await asyncio.wait_for(self.router.stop_robot(), budget)
+        except asyncio.TimeoutError:
+            log.warning("the stop was not written within %.1f s (the port is not taking bytes)", budget)
+            return
+        log.info("sent inverse_kinematics 0,0,0" if sent else "could not stop the robot")
 
     # --- serial side ------------------------------------------------------
 
@@ -480,7 +515,13 @@ class Bridge:
             self.invalid_requests += 1
             self._reply_err(query, err)
             return
-        if len(self._queries) >= MAX_QUERIES_IN_FLIGHT:
+        if self._replies_pending >= MAX_PENDING_REPLIES:
+            # Replies are stuck behind congested queriers: answering this one
+            # would only queue more. Dropped unanswered, its querier times out.
+            self.replies_dropped += 1
+            _finish(query)
+            return
+        if len(self._queries) + self._replies_pending >= MAX_QUERIES_IN_FLIGHT:
             self.queries_busy += 1
             self._reply_err(query, RequestError("busy", f"{name}: {MAX_QUERIES_IN_FLIGHT} commands already in flight; retry later"))
             return
@@ -511,35 +552,59 @@ class Bridge:
 
     def _submit_reply(self, fn, query, body: bytes) -> None:
         # Off the loop: a congested querier must not stall the serial side.
+        # Counted until sent, so replies stuck behind one count as in flight.
+        self._replies_pending += 1
         try:
-            self._reply_pool.submit(fn, query, body)
+            self._reply_pool.submit(self._send_pooled, fn, query, body)
         except RuntimeError:  # the pool is shut down: answer inline, we are closing
+            self._replies_pending -= 1
             fn(query, body)
+
+    def _send_pooled(self, fn, query, body: bytes) -> None:
+        try:
+            fn(query, body)
+        finally:
+            with contextlib.suppress(RuntimeError):  # the loop is closed
+                self._loop.call_soon_threadsafe(self._reply_sent)
+
+    def _reply_sent(self) -> None:
+        self._replies_pending -= 1
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         self._reply(query, self._encoder.encode(self.status()))
 
-    def _on_status_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            zid = _status_zid.decode(sample.payload.to_bytes()).zid
-        except (msgspec.DecodeError, msgspec.ValidationError):
+    def _on_bridge_token(self, sample: zenoh.Sample) -> None:
+        zid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if zid == self.zid:
             return
-        if zid is None or zid == self.zid:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            if zid in self._others:
+                self._others.discard(zid)
+                log.warning("the other bridge on prefix %r (zid %s) is gone", self.prefix, zid)
+                self._status_dirty.set()
             return
-        if zid not in self._others:
-            log.error(
-                "another bridge (zid %s) serves prefix %r too: commands may reach both robots; "
-                "give each robot its own prefix", zid, self.prefix,
-            )
-            self._status_dirty.set()
-        self._others[zid] = time.monotonic()
+        if zid in self._others:
+            return
+        self._others.add(zid)
+        self._status_dirty.set()
+        if time.monotonic() < self._start_window_until and self.zid > zid:
+            # Two bridges that started together (or met as soon as their
+            # router came up): the larger zid gives way, so exactly one
+            # keeps the prefix, and stops its own robot on the way out.
+            log.error("another bridge (zid %s) serves prefix %r too: giving way", zid, self.prefix)
+            if self.fatal is None:
+                self.fatal = PrefixInUse(
+                    f"another bridge (zid {zid}) serves prefix {self.prefix!r}; "
+                    "give this robot its own prefix with --prefix or MCU_BRIDGE_PREFIX"
+                )
+                self._stop.set()
+            return
+        log.error(
+            "another bridge (zid %s) serves prefix %r too: commands may reach both robots; "
+            "give each robot its own prefix", zid, self.prefix,
+        )
 
     def conflicts(self) -> list[str]:
-        now = time.monotonic()
-        for zid, seen in list(self._others.items()):
-            if now - seen > CONFLICT_HOLD:
-                del self._others[zid]
-                log.warning("the other bridge on prefix %r (zid %s) is gone", self.prefix, zid)
         return sorted(self._others)
 
     # --- status -----------------------------------------------------------
@@ -582,6 +647,7 @@ class Bridge:
             closing=router.closing if router else False,
             motion_refused=router.motion_refused if router else 0,
             queries_busy=self.queries_busy,
+            replies_dropped=self.replies_dropped,
             tasks=len(asyncio.all_tasks()),
             open_fds=_open_fds(),
             prefix=self.prefix,
@@ -589,9 +655,15 @@ class Bridge:
         )
 
     def _watch_zenoh_links(self) -> None:
-        if not self._expects_links():
-            return
         up = self._zenoh_links() > 0
+        if up and not self._had_links:
+            # The first link after a start without one: another bridge on
+            # the prefix may only become visible now, so the start's rule
+            # (one bridge per prefix) holds a little longer.
+            self._had_links = True
+            self._start_window_until = time.monotonic() + START_WINDOW
+        if not self._expects_links():
+            return  # a listening peer may serve clients alone: no link is not an error
         if up != self.zenoh_connected:
             self.zenoh_connected = up
             if up:

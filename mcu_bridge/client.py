@@ -137,7 +137,14 @@ class McuClient:
         return decode_frame_json(body, reply_type)
 
     async def _query(self, selector: str, payload: bytes | None) -> bytes:
-        replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout)
+        replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout, every_reply=True)
+        if len(replies) > 1 and "*" not in selector:
+            # Two bridges serve this prefix: the command reached both robots.
+            raise McuError(
+                "conflict",
+                f"{len(replies)} bridges answered {selector}: more than one robot uses prefix {self.prefix!r} "
+                "(see `conflict` in their status)",
+            )
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()

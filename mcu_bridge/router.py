@@ -259,7 +259,8 @@ class CommandRouter:
 
     async def _send_stop(self, why: str) -> bool:
         try:
-            await self._send(STOP.encode(), moves=False, deadline=None)
+            # must: written even if whoever waits for it gives up first.
+            await self._send(STOP.encode(), moves=False, deadline=None, must=True)
             return True
         except (NotConnected, WriteTimeout) as e:
             log.warning("could not send the %s stop: %s", why, e)

@@ -65,16 +65,18 @@ def _settle(fut: asyncio.Future, exc: BaseException | None = None) -> None:
 
 
 class _Item:
-    """One queued command: its bytes, the caller's future, and whether it
-    moves the robot (only those are dropped on shutdown or when stale)."""
+    """One queued command: its bytes, the caller's future, whether it moves
+    the robot (only those are dropped on shutdown or when stale), and
+    whether it is written even when its caller stopped waiting (a stop)."""
 
-    __slots__ = ("data", "fut", "moves", "deadline")
+    __slots__ = ("data", "fut", "moves", "deadline", "must")
 
-    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None) -> None:
+    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None, must: bool = False) -> None:
         self.data = data
         self.fut = fut
         self.moves = moves
         self.deadline = deadline
+        self.must = must
 
 
 def find_mcu_port() -> str | None:
@@ -212,7 +214,7 @@ class SerialLink:
 
     # --- writing ----------------------------------------------------------
 
-    async def send(self, data: bytes, *, moves: bool = False, deadline: float | None = None) -> None:
+    async def send(self, data: bytes, *, moves: bool = False, deadline: float | None = None, must: bool = False) -> None:
         """Write one command and wait until it has drained to the device.
 
         Raises NotConnected at once when the link is down (commands are
@@ -220,13 +222,14 @@ class SerialLink:
         command was written. Raises WriteTimeout if it does not drain.
         A command that `moves` the robot raises MotionRefused instead of
         being written once motion is closed, or when its turn comes after
-        `deadline` (monotonic): a backlog must not replay old velocities."""
+        `deadline` (monotonic): a backlog must not replay old velocities.
+        A `must` command (a stop) is written even if the caller gave up."""
         if not self.connected:
             raise NotConnected("serial link is down")
         if moves and self._motion_closed:
             raise MotionRefused("closing", "the bridge is shutting down")
         fut = asyncio.get_running_loop().create_future()
-        self._queue.append(_Item(data, fut, moves, deadline))
+        self._queue.append(_Item(data, fut, moves, deadline, must))
         self._queued.set()
         return await fut
 
@@ -255,11 +258,11 @@ class SerialLink:
             # must not leave the wheels at the last velocity they were given.
             fut = asyncio.get_running_loop().create_future()
             fut.add_done_callback(lambda f: f.cancelled() or f.exception())  # nobody awaits it
-            self._queue.appendleft(_Item(self.connect_command, fut, False, None))
+            self._queue.appendleft(_Item(self.connect_command, fut, False, None, True))
         while True:
             item = await self._next()
             fut = item.fut
-            if fut.done():  # the caller gave up (cancelled)
+            if fut.done() and not item.must:  # the caller gave up (cancelled)
                 continue
             if item.moves:
                 if self._motion_closed:

@@ -48,6 +48,8 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     motion_refused: int = 0
     #: Queries answered `busy` because too many were in flight.
     queries_busy: int = 0
+    #: Queries left unanswered because replies were stuck behind congested queriers.
+    replies_dropped: int = 0
     #: asyncio tasks and open file descriptors of the daemon: flat over time, or a leak.
     tasks: int
     open_fds: int

@@ -17,9 +17,12 @@ async def get_replies(
     payload: bytes | None = None,
     timeout: float = 5.0,
     liveliness: bool = False,
+    every_reply: bool = False,
 ) -> list[zenoh.Reply]:
     """All replies to one query, once Zenoh says the query is finished
-    (with `liveliness`, one reply per live token matching `selector`)."""
+    (with `liveliness`, one reply per live token matching `selector`; with
+    `every_reply`, replies with the same key are not merged into one, so two
+    answerers are seen as two)."""
     loop = asyncio.get_running_loop()
     replies: list[zenoh.Reply] = []
     done = loop.create_future()
@@ -43,6 +46,8 @@ async def get_replies(
     kwargs = {"timeout": timeout}
     if payload is not None:
         kwargs["payload"] = payload
+    if every_reply:
+        kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
     # With a callback handler, get() returns at once; replies arrive on Zenoh threads.
     getter = session.liveliness().get if liveliness else session.get
     getter(selector, zenoh.handlers.Callback(on_reply, on_done), **kwargs)

@@ -23,7 +23,7 @@ import pytest
 from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix, until
 from procs import Daemon, Router, reap, run_cli, spawn
 
-from mcu_bridge.client import McuClient
+from mcu_bridge.client import McuClient, McuError
 from mcu_bridge.protocol import CommandDecoder, GetPid, InverseKinematics, Motor, SetPid, encode_frame
 from mcu_bridge.requests import RequestError
 from mcu_bridge.router import CommandRouter
@@ -192,28 +192,73 @@ async def test_second_bridge_on_a_live_prefix_exits_2_and_the_first_is_unaffecte
             assert not [c for _, c in mcu_b.commands if moving(c)]
 
 
-async def test_a_conflict_that_appears_later_is_logged_and_shown_in_status(caplog):
-    prefix = unique_prefix("conflict")
+async def _router(listen: int | None = None, connect=()):
+    import zenoh
+
+    from mcu_bridge.config import zenoh_config
+
+    conf = zenoh_config(
+        mode="router", listen=[endpoint(listen)] if listen else [], connect=[endpoint(p) for p in connect]
+    )
+    return await asyncio.to_thread(zenoh.open, conf)
+
+
+async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one():
+    """Two islands (a peer start finds nobody to ask) joined by a router
+    soon after: the start rule still holds, the larger zid exits 2."""
+    from mcu_bridge.bridge import PrefixInUse
+
+    prefix = unique_prefix("race")
     async with VirtualMcu(seed=7) as m1, VirtualMcu(seed=8) as m2:
         async with RunningBridge(m1.path, prefix=prefix) as b1, RunningBridge(m2.path, prefix=prefix) as b2:
-            # Two islands so far; a router that reaches both joins them.
             assert b1.bridge.conflicts() == [] and b2.bridge.conflicts() == []
-            rport = free_port()
-            import zenoh
-            from mcu_bridge.config import zenoh_config
-
-            conf = zenoh_config(mode="router", listen=[endpoint(rport)], connect=[endpoint(b1.zport), endpoint(b2.zport)])
-            router = await asyncio.to_thread(zenoh.open, conf)
+            router = await _router(free_port(), connect=(b1.zport, b2.zport))
             try:
-                await until(lambda: b1.bridge.conflicts() and b2.bridge.conflicts(), 10, "conflict seen")
-                assert b1.bridge.conflicts() == [b2.bridge.zid]
-                # Each one says so in its status (the published document is this one).
-                for me, other in ((b1, b2), (b2, b1)):
-                    st = me.bridge.status()
-                    assert st.zid == me.bridge.zid and st.conflict == [other.bridge.zid]
-                assert "another bridge" in caplog.text
+                loser, winner = sorted((b1, b2), key=lambda b: b.bridge.zid, reverse=True)
+                await asyncio.wait({loser.task}, timeout=15)
+                assert loser.task.done()
+                with pytest.raises(PrefixInUse, match=prefix):
+                    loser.task.result()
+                assert not winner.task.done()
+                await until(lambda: winner.bridge.conflicts() == [], 10, "the loser's token gone")
+                ok, _ = await winner.call("motor", {"motor": 0, "velocity": 0.5})
+                assert ok
             finally:
                 await asyncio.to_thread(router.close)
+
+
+async def test_a_conflict_after_the_start_is_logged_shown_and_reported_to_clients(caplog, monkeypatch):
+    from mcu_bridge import bridge as bridge_module
+
+    monkeypatch.setattr(bridge_module, "START_WINDOW", 0.5)
+    prefix = unique_prefix("conflict")
+    r1, r2 = free_port(), free_port()
+    router1, router2 = await _router(r1), await _router(r2)
+    try:
+        async with VirtualMcu(seed=9) as m1, VirtualMcu(seed=10) as m2:
+            async with RunningBridge(m1.path, prefix=prefix, zenoh__connect=[endpoint(r1)]) as b1, RunningBridge(
+                m2.path, prefix=prefix, zenoh__connect=[endpoint(r2)]
+            ) as b2:
+                await asyncio.sleep(1.0)  # both past their start window, each with its own router
+                joiner = await _router(connect=(r1, r2))
+                try:
+                    await until(lambda: b1.bridge.conflicts() and b2.bridge.conflicts(), 10, "conflict seen")
+                    for me, other in ((b1, b2), (b2, b1)):
+                        st = me.bridge.status()
+                        assert st.zid == me.bridge.zid and st.conflict == [other.bridge.zid]
+                        assert not me.task.done(), "a conflict after the start keeps both serving"
+                    assert "another bridge" in caplog.text
+                    # A client sees two answers to one command, and says so.
+                    async with McuClient(prefix, connect=[endpoint(b1.zport)], stop_on_exit=False) as client:
+                        with pytest.raises(McuError) as e:
+                            await client.get_pid()
+                        assert e.value.code == "conflict" and prefix in e.value.message
+                finally:
+                    await asyncio.to_thread(joiner.close)
+                await until(lambda: not b1.bridge.conflicts(), 10, "conflict cleared once apart")
+    finally:
+        for r in (router1, router2):
+            await asyncio.to_thread(r.close)
 
 
 # --- 4. bad float settings ----------------------------------------------------------
@@ -245,7 +290,11 @@ async def test_bad_float_settings_exit_2_with_one_line(tmp_path, args, env, toml
     lines = err.decode().strip().splitlines()
     assert proc.returncode == 2, err
     assert len(lines) == 1 and needle in lines[0], lines
-    if needle.endswith("timeout") and "61" not in args and "-1" not in args:
+    if needle.startswith("MCU_BRIDGE_"):
+        assert "unknown environment variable" in lines[0]
+    elif "61" in args or "-1" in args:
+        assert "(0, 60]" in lines[0]
+    else:
         assert "finite" in lines[0]
 
 
@@ -393,11 +442,28 @@ async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer(
                 got += os.read(master, 65536)
             await asyncio.sleep(0.01)
         assert b"hello" in got
-        # A cancelled caller whose command is then written: no error either.
-        waiting = asyncio.create_task(link.send(b"x"))
+        # A caller cancelled while its command is being written (the write
+        # waits for the pty to drain): the writer finishes it and goes on.
+        os.set_blocking(slave, False)
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                os.write(slave, b"\0" * 4096)  # fill the pty: the next write cannot drain
+        waiting = asyncio.create_task(link.send(b"x" * 100))
+        await until(lambda: not link._queue, 2, "the writer took it")
         waiting.cancel()
-        await asyncio.wait_for(link.send(b"after"), 5)
-        assert not task.done()
+        with contextlib.suppress(asyncio.CancelledError):
+            await waiting
+        after = asyncio.create_task(link.send(b"after"))
+        with contextlib.suppress(BlockingIOError):
+            while os.read(master, 65536):  # drain it in time (before the 0.5 s write timeout)
+                pass
+        got = b""
+        while not after.done():
+            with contextlib.suppress(BlockingIOError):
+                got += os.read(master, 65536)
+            await asyncio.sleep(0.005)
+        await after
+        assert not task.done() and link.connected
     finally:
         await link.close()
         task.cancel()
@@ -653,3 +719,79 @@ async def test_save_pid_is_refused_while_the_2026_02_firmware_boots(tmp_path):
             await asyncio.sleep(2.0)  # the ~1 s flash write is over, and telemetry back
             assert rb.bridge.link.connects == 1, "the silence timeout fired during the flash write"
             assert rb.bridge.link.last_frame_time is not None
+
+
+# --- the stop itself: written even when nobody waits for it any more ---------------------
+
+
+async def test_the_shutdown_stop_is_written_even_after_its_wait_gave_up():
+    master, slave, path = _raw_pty()
+    try:
+        os.set_blocking(slave, False)
+        link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=30.0)
+        router = CommandRouter(link.send, close_motion=link.close_motion, motion_timeout=0,
+                               is_connected=lambda: link.connected)
+        task = asyncio.create_task(link.run())
+        await until(lambda: link.connected, 5)
+        with contextlib.suppress(BlockingIOError):
+            while True:  # a port that takes no more bytes for now
+                os.write(slave, b"\0" * 4096)
+        moving = [asyncio.create_task(router.execute(Motor(motor=1, velocity=float(v)))) for v in (1, 2, 3)]
+        await asyncio.sleep(0.1)
+        with pytest.raises(asyncio.TimeoutError):
+            await asyncio.wait_for(router.stop_robot(), 0.3)  # the caller gives up
+        received, dec = [], CommandDecoder()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not (received and is_stop(received[-1])):
+            with contextlib.suppress(BlockingIOError):
+                received += dec.feed(os.read(master, 65536))
+            await asyncio.sleep(0.01)
+        # The first moving command was already being written; the queued ones
+        # were dropped at close; the stop came last although nobody waited.
+        assert [c for c in received if isinstance(c, (Motor, InverseKinematics))] == [
+            Motor(motor=1, velocity=1.0), InverseKinematics(x=0, y=0, rotation=0),
+        ]
+        codes = []
+        for m in moving:
+            try:
+                await m
+                codes.append("ok")
+            except RequestError as e:
+                codes.append(e.code)
+        assert codes == ["ok", "shutting_down", "shutting_down"]
+        await link.close()
+        await asyncio.wait_for(task, 5)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_shutdown_with_the_link_down_waits_for_the_reconnect_and_its_stop(tmp_path):
+    link = tmp_path / "tty"
+    async with VirtualMcu(link=link, seed=17) as mcu:
+        rb = RunningBridge(link, motion_timeout=0)
+        async with rb:
+            await rb.wait_connected()
+            await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
+            mcu.unplug()
+            await until(lambda: not rb.bridge.link.connected, 5)
+            n = len(mcu.commands)
+            rb.stop.set()  # shut down while the MCU is away...
+            await asyncio.sleep(0.3)
+            await mcu.replug()  # ...and it comes back before the bridge gives up
+            await asyncio.wait({rb.task}, timeout=10)
+        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "the reconnect's stop")
+
+
+async def test_a_peer_whose_connect_endpoint_is_down_says_so_and_recovers(caplog):
+    rport = free_port()
+    async with VirtualMcu(seed=18) as mcu, RunningBridge(mcu.path, zenoh__connect=[endpoint(rport)]) as rb:
+        assert rb.bridge.status().zenoh_connected is False
+        assert "no Zenoh link to" in caplog.text
+        router = await _router(rport)
+        try:
+            await until(lambda: rb.bridge.status().zenoh_connected, 15, "zenoh_connected")
+        finally:
+            await asyncio.to_thread(router.close)
+        await until(lambda: not rb.bridge.status().zenoh_connected, 15, "link lost")
+        assert "lost every Zenoh router/peer link" in caplog.text
