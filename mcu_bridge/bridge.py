@@ -43,7 +43,9 @@ MAX_PENDING_PUTS = 16384  # about 10 MB of JSON; minutes of replies, 160 s of da
 STALL_AFTER = 0.5
 #: Commands being executed at once; beyond this a query is answered `busy`
 #: at once instead of becoming one more task (a flood must stay bounded).
-MAX_QUERIES_IN_FLIGHT = 256
+#: (Replies count until sent, and the count drops on the loop a moment after
+#: a reply left, so a client with N queries outstanding can look like 2N.)
+MAX_QUERIES_IN_FLIGHT = 512
 #: Retry period of zenoh.open in client mode while no router answers.
 ZENOH_RETRY = 1.0
 #: How long the start waits for an answer to "is another bridge alive here?".

@@ -150,7 +150,9 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
         if vec["name"] in ("get_mag_calibration",):
             continue  # no reply on 2025-11 firmware: covered by the timeout test
         if vec["name"] == "save_pid":  # refused while the robot moves: stop it first
+            n = len(mcu.commands)
             assert (await bridge.call("inverse_kinematics", {"x": 0, "y": 0, "rotation": 0}))[0]
+            await until(lambda: len(mcu.commands) > n)
         mcu.reads.clear()
         since = time.monotonic()
         ok, _ = await bridge.call(vec["name"], vec["args"] or None)

@@ -32,7 +32,7 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
         await d.wait_state("connected")
         ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
         assert ok
-        with Subscription(d.session, f"{d.prefix}/**", liveliness=True) as tokens:
+        with Subscription(d.session, f"{d.prefix}/*", liveliness=True) as tokens:
             alive = set()
             while len(alive) < 2:
                 s = await tokens.next(3)
