@@ -87,6 +87,7 @@ class Bridge:
         self.router: CommandRouter | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._sim = None
+        self.ros2 = None  # the ROS 2 side (mcu_bridge/ros2/), with --ros2
 
     # --- lifecycle --------------------------------------------------------
 
@@ -141,6 +142,12 @@ class Bridge:
             on_change=self._status_dirty.set,
         )
 
+        if cfg.ros2.enabled:
+            from .ros2.adapter import Ros2Adapter
+
+            self.ros2 = Ros2Adapter(s, cfg.ros2, self.router, loop=self._loop)
+            log.info("ROS 2 (rmw_zenoh): domain %d, node %s", cfg.ros2.domain_id, self.ros2.status().node)
+
         loop = self._loop
         for name in COMMANDS:
             self._declared.append(
@@ -189,6 +196,9 @@ class Bridge:
 
     async def _shutdown(self) -> None:
         log.info("shutting down")
+        if self.ros2 is not None:
+            # No ROS command may arrive after the final stop.
+            await self.ros2.close()
         if self.router is not None and self.link is not None and self.link.connected:
             with contextlib.suppress(asyncio.TimeoutError):
                 sent = await asyncio.wait_for(self.router.stop_robot(), 1.5)
@@ -232,6 +242,7 @@ class Bridge:
     # --- serial side ------------------------------------------------------
 
     def _on_frames(self, frames: list, rx_ns: int) -> None:
+        ros2 = self.ros2
         for frame in frames:
             key = FRAME_KEY[type(frame)]
             payload = self._encoder.encode(frame)
@@ -250,6 +261,8 @@ class Bridge:
             else:
                 self._put(pub, payload, att)
             self.frames_published += 1
+            if ros2 is not None and key == "data":
+                ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
             if key != "data":
                 self.router.on_frame(frame)
                 if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
@@ -406,6 +419,7 @@ class Bridge:
             open_fds=_open_fds(),
             prefix=self.prefix,
             version=__version__,
+            ros2=self.ros2.status() if self.ros2 is not None else None,
         )
 
     async def _status_loop(self) -> None:

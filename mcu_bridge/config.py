@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +41,22 @@ class ZenohOptions(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     multicast_scouting: bool = False
 
 
+class Ros2Options(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The `[ros2]` table: the upstream agent's topics over rmw_zenoh (mcu_bridge/ros2/)."""
+
+    enabled: bool = False
+    #: Unset: $ROS_DOMAIN_ID, else 0 (resolved by load_config).
+    domain_id: int = 0
+    namespace: str = ""
+    node_name: str = "lgdxrobot2_agent_node"
+    frame_odom: str = "odom"
+    frame_base: str = "base_link"
+    #: Off as upstream: the nav stack's robot_localization publishes odom->base_link.
+    publish_tf: bool = False
+    #: cmd_vel as geometry_msgs/TwistStamped instead of Twist.
+    cmd_vel_stamped: bool = False
+
+
 class BridgeConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     port: str = "auto"
     prefix: str = "mcu"
@@ -58,13 +75,14 @@ class BridgeConfig(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     data_congestion: Literal["drop", "block"] = "drop"
     reply_congestion: Literal["drop", "block"] = "block"
     zenoh: ZenohOptions = msgspec.field(default_factory=ZenohOptions)
+    ros2: Ros2Options = msgspec.field(default_factory=Ros2Options)
     #: Options given explicitly (file, env or flag), as "name" or "zenoh.name".
     explicit: frozenset[str] = frozenset()
 
 
 @dataclass(frozen=True)
 class Option:
-    name: str  # the TOML key; "zenoh.x" lives in the [zenoh] table
+    name: str  # the TOML key; "zenoh.x" lives in the [zenoh] table, "ros2.x" in [ros2]
     kind: str  # "str", "float", "int", "bool", "list", "choice"
     help: str
     flag: str | None = None  # CLI flag, when it has one
@@ -73,6 +91,8 @@ class Option:
     @property
     def env(self) -> str:
         # Named like the flag where there is one (--zenoh-config -> MCU_BRIDGE_ZENOH_CONFIG).
+        if self.name.startswith("ros2."):  # [ros2] keeps its table: MCU_BRIDGE_ROS2_DOMAIN_ID
+            return ENV_PREFIX + self.name.replace(".", "_").upper()
         base = self.flag[2:] if self.flag else self.name.split(".")[-1]
         return ENV_PREFIX + base.replace("-", "_").upper()
 
@@ -99,6 +119,14 @@ OPTIONS: tuple[Option, ...] = (
     Option("zenoh.listen", "list", "Zenoh endpoint to listen on (repeatable; replaces the default)", "--listen"),
     Option("zenoh.config_file", "str", "path of a full Zenoh JSON5 config", "--zenoh-config"),
     Option("zenoh.multicast_scouting", "bool", "enable Zenoh multicast scouting"),
+    Option("ros2.enabled", "bool", "also speak ROS 2 (rmw_zenoh): the upstream agent's topics", "--ros2"),
+    Option("ros2.domain_id", "int", "ROS domain id (default: $ROS_DOMAIN_ID, else 0)", "--ros2-domain-id"),
+    Option("ros2.namespace", "str", "ROS namespace of the node and its topics (empty: none)", "--ros2-namespace"),
+    Option("ros2.node_name", "str", "ROS node name"),
+    Option("ros2.frame_odom", "str", "frame_id of agent/odom (and of tf)"),
+    Option("ros2.frame_base", "str", "child_frame_id of agent/odom (and of tf), frame_id of agent/imu and agent/mag"),
+    Option("ros2.publish_tf", "bool", "publish odom->base_link on /tf"),
+    Option("ros2.cmd_vel_stamped", "bool", "cmd_vel is geometry_msgs/TwistStamped instead of Twist"),
 )
 OPTIONS_BY_NAME = {o.name: o for o in OPTIONS}
 
@@ -174,11 +202,11 @@ def _show(value) -> str:
 def _flatten_toml(data: dict, source: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in data.items():
-        if key == "zenoh":
+        if key in ("zenoh", "ros2"):
             if not isinstance(value, dict):
-                raise ConfigError(f"{source}: [zenoh] must be a table")
+                raise ConfigError(f"{source}: [{key}] must be a table")
             for sub, subval in value.items():
-                out[f"zenoh.{sub}"] = subval
+                out[f"{key}.{sub}"] = subval
         else:
             out[key] = value
     for name in out:
@@ -216,13 +244,24 @@ def load_config(
             if value is not None:
                 values[opt.name] = value
 
+    if "ros2.domain_id" not in values and env.get("ROS_DOMAIN_ID", "").strip():
+        # As a ROS node would: the domain of the environment it runs in.
+        raw = env["ROS_DOMAIN_ID"]
+        try:
+            values["ros2.domain_id"] = int(raw)
+        except ValueError:
+            raise ConfigError(f"ROS_DOMAIN_ID={raw!r}: expected an integer") from None
+
     return build_config(values)
 
 
 def build_config(values: dict[str, Any]) -> BridgeConfig:
     """A validated BridgeConfig from flat option values ("zenoh.mode" style keys)."""
-    top = {k: v for k, v in values.items() if not k.startswith("zenoh.")}
+    top = {k: v for k, v in values.items() if not k.startswith(("zenoh.", "ros2."))}
     zen = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith("zenoh.")}
+    ros2 = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith("ros2.")}
+    if ros2:
+        top["ros2"] = ros2
     if zen.get("mode") == "client" and "listen" not in zen:
         # A client connects out and accepts no one: the default listener would
         # only collide with the next client-mode bridge on the same machine.
@@ -261,6 +300,22 @@ def _check_ranges(cfg: BridgeConfig) -> None:
     need(_valid_prefix(cfg.prefix), f"prefix {cfg.prefix!r} is not a valid Zenoh key (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
     if cfg.zenoh.config_file and not Path(cfg.zenoh.config_file).is_file():
         raise ConfigError(f"zenoh config file not found: {cfg.zenoh.config_file}")
+    _check_ros2(cfg.ros2, need)
+
+
+def _check_ros2(r: Ros2Options, need) -> None:
+    # ROS's own rules for names, so that the graph tools accept the node.
+    ros_name = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+    need(0 <= r.domain_id <= 232, "ros2.domain_id must be 0..232 (ROS domain ids)")
+    need(bool(ros_name.match(r.node_name)), f"ros2.node_name {r.node_name!r} is not a ROS name (letters, digits, _; not starting with a digit)")
+    parts = [p for p in r.namespace.split("/") if p]
+    need(all(ros_name.match(p) for p in parts), f"ros2.namespace {r.namespace!r} is not a ROS namespace (/a/b, each part letters, digits, _)")
+    need(bool(r.frame_odom) and bool(r.frame_base), "ros2.frame_odom and ros2.frame_base must not be empty")
+    if r.enabled:
+        import importlib.util
+
+        missing = [m for m in ("rosbags", "xxhash") if importlib.util.find_spec(m) is None]
+        need(not missing, f"ros2.enabled needs the ros2 extra ({', '.join(missing)} missing): pip install 'mcu-bridge[ros2]'")
 
 
 def _valid_prefix(prefix: str) -> bool:

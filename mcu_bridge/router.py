@@ -11,13 +11,18 @@ import asyncio
 import logging
 from collections.abc import Callable
 
-from .protocol import Command, InverseKinematics, Motor, SetMotorMaximumSpeed
+from .protocol import Command, InverseKinematics, Motor, SetMotorMaximumSpeed, SoftwareEmergencyStop
 from .requests import RequestError
 from .serial_link import NotConnected, WriteTimeout
 
 log = logging.getLogger(__name__)
 
 STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
+
+
+def _engages_estop(cmd: Command) -> bool:
+    # Anyone allowed to watch may stop the robot (CONTRACT, second release).
+    return isinstance(cmd, SoftwareEmergencyStop) and cmd.enabled is True
 
 
 class CommandRouter:
@@ -68,7 +73,7 @@ class CommandRouter:
         for gets. Raises RequestError with the contract's codes."""
         name = cmd.name
         try:
-            if self.read_only and cmd.kind != "get":
+            if self.read_only and cmd.kind != "get" and not _engages_estop(cmd):
                 raise RequestError("read_only", f"{name} refused: the bridge runs in read-only mode")
             if not self._is_connected():
                 raise RequestError("not_connected", f"{name}: serial link to the MCU is down")

@@ -7,6 +7,8 @@ from typing import Literal
 
 import msgspec
 
+from .ros2.stats import Ros2Status
+
 
 class BridgeStatus(msgspec.Struct, kw_only=True):
     state: Literal["connected", "disconnected"]
@@ -39,6 +41,8 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     open_fds: int
     prefix: str
     version: str
+    #: The ROS 2 side's counters; null unless the bridge runs with --ros2.
+    ros2: Ros2Status | None = None
 
 
 class RateMeter:

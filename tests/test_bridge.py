@@ -406,7 +406,7 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
         await rb.wait_connected()
         before = len(mcu.commands)
         refused = {
-            "software_emergency_stop": {"enabled": True},
+            "software_emergency_stop": {"enabled": False},  # releasing it; engaging is allowed (below)
             "inverse_kinematics": {"x": 0.1, "y": 0, "rotation": 0},
             "motor": {"motor": 0, "velocity": 1},
             "set_pid_speed": {"pid_speed": [1, 2, 3]},
@@ -426,6 +426,10 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
         assert ok and pid["pid_speed"] == [2.0, 5.0, 10.0]
         with rb.subscribe("data") as sub:
             await sub.next(2)
+        # Anyone allowed to watch may stop the robot (CONTRACT, second release).
+        ok, reply = await rb.call("software_emergency_stop", {"enabled": True})
+        assert ok, reply
+        assert [c for _, c in mcu.commands[before:] if c.name == "software_emergency_stop"][-1].enabled is True
 
 
 # --- status and liveliness -------------------------------------------------------

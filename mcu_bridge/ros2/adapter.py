@@ -1,0 +1,284 @@
+"""The Zenoh shell of the ROS 2 side: rmw_zenoh publishers, subscriptions and
+graph tokens on the bridge's own session.
+
+Frames come in from the bridge on the event loop (`on_data`); subscribed
+samples come in on Zenoh threads and are only handed to the loop. Every
+command goes through the bridge's CommandRouter, like a Zenoh query: the
+same validation (the protocol's `parse_command`), read-only mode and motion
+watchdog apply.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+
+import zenoh
+
+from ..protocol import CommandError, McuData
+from ..requests import RequestError
+from . import messages as m
+from .attachment import AttachmentError, decode_attachment, encode_attachment
+from .names import (
+    AGENT_QOS,
+    PUBLISHER,
+    SUBSCRIPTION,
+    NodeIdentity,
+    Qos,
+    data_keyexpr,
+    entity_gid,
+    fully_qualified,
+    normalize_namespace,
+)
+from .stats import Ros2Status
+
+log = logging.getLogger(__name__)
+
+#: tf2_ros' DynamicBroadcasterQoS: keep last 100, reliable, volatile.
+TF_QOS = Qos(depth=100)
+
+
+class _Publisher:
+    __slots__ = ("topic", "key", "token_key", "gid", "seq", "writer", "pub", "token")
+
+    def __init__(self, topic: str, key: str, token_key: str, type_name: str) -> None:
+        self.topic, self.key, self.token_key = topic, key, token_key
+        self.gid = entity_gid(token_key)
+        self.seq = 0
+        self.writer = m.CdrWriter(type_name)
+        self.pub = None
+        self.token = None
+
+
+class Ros2Adapter:
+    def __init__(self, session: zenoh.Session, opts, router, *, loop: asyncio.AbstractEventLoop) -> None:
+        self._session = session
+        self._router = router
+        self._loop = loop
+        self._opts = opts
+        self.identity = NodeIdentity(
+            domain_id=opts.domain_id,
+            zid=str(session.zid()),
+            namespace=normalize_namespace(opts.namespace),
+            name=opts.node_name,
+        )
+        self._msgs = m.McuDataMessages(frame_odom=opts.frame_odom, frame_base=opts.frame_base)
+        self._entity_id = 0
+        self._tokens: list = []
+        self._subscribers: list = []
+        self.published: dict[str, int] = {}
+        self.received: dict[str, int] = {}
+        self.invalid = 0
+        self.refused_read_only = 0
+        self.commands_failed = 0
+        self._warned: set[str] = set()
+        self._pending_motion = None
+        self._motion_task: asyncio.Task | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._closed = False
+
+        ident = self.identity
+        self._tokens.append(session.liveliness().declare_token(ident.node_token()))
+        self._odom = self._publisher(m.ODOM, AGENT_QOS)
+        self._joints = self._publisher(m.JOINT_STATES, AGENT_QOS)
+        self._system = self._publisher(m.SYSTEM, AGENT_QOS)
+        # The IMU and magnetometer exist on 2026-02 firmware only: declared
+        # (and shown in the graph) when the first frame with an IMU block comes.
+        self._imu: _Publisher | None = None
+        self._mag: _Publisher | None = None
+        self._tf = self._publisher(m.TF, TF_QOS) if opts.publish_tf else None
+        cmd_vel = m.CMD_VEL_STAMPED if opts.cmd_vel_stamped else m.CMD_VEL
+        self._subscribe(cmd_vel, self._on_cmd_vel)
+        self._subscribe(m.ESTOP, self._on_estop)
+
+    # --- declarations -----------------------------------------------------
+
+    def _next_id(self) -> int:
+        self._entity_id += 1
+        return self._entity_id
+
+    def _names(self, topic: m.Topic) -> tuple[str, str, str]:
+        fq = fully_qualified(self.identity.namespace, topic.name)
+        h = m.type_hash(topic.type_name)
+        return fq, data_keyexpr(self.identity.domain_id, fq, topic.type_name, h), h
+
+    def _publisher(self, topic: m.Topic, qos: Qos) -> _Publisher:
+        fq, key, h = self._names(topic)
+        token_key = self.identity.entity_token(self._next_id(), PUBLISHER, fq, topic.type_name, h, qos)
+        p = _Publisher(fq, key, token_key, topic.type_name)
+        # As rmw_zenoh declares a reliable keep-last publisher: drop under congestion.
+        p.pub = self._session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
+        )
+        p.token = self._session.liveliness().declare_token(token_key)
+        self.published[fq] = 0
+        return p
+
+    def _subscribe(self, topic: m.Topic, handler) -> None:
+        fq, key, h = self._names(topic)
+        token_key = self.identity.entity_token(self._next_id(), SUBSCRIPTION, fq, topic.type_name, h, AGENT_QOS)
+        loop = self._loop
+
+        def callback(sample: zenoh.Sample) -> None:
+            # On a Zenoh thread: hand over and return.
+            try:
+                loop.call_soon_threadsafe(handler, sample)
+            except RuntimeError:
+                pass  # the loop is closed: shutting down
+
+        self._subscribers.append(self._session.declare_subscriber(key, callback))
+        self._tokens.append(self._session.liveliness().declare_token(token_key))
+        self.received[fq] = 0
+
+    # --- publishing (on the loop, from Bridge._on_frames) -----------------
+
+    def on_data(self, d: McuData, rx_ns: int) -> None:
+        if self._closed:
+            return
+        now = time.time_ns()
+        msgs = self._msgs
+        self._put(self._odom, msgs.fill_odom(d, rx_ns), now)
+        self._put(self._joints, msgs.fill_joint_states(d, rx_ns), now)
+        self._put(self._system, msgs.fill_system(d, rx_ns), now)
+        if d.imu is not None:
+            if self._imu is None:
+                self._imu = self._publisher(m.IMU, AGENT_QOS)
+                self._mag = self._publisher(m.MAG, AGENT_QOS)
+            self._put(self._imu, msgs.fill_imu(d, rx_ns), now)
+            self._put(self._mag, msgs.fill_mag(d, rx_ns), now)
+        if self._tf is not None:
+            self._put(self._tf, msgs.fill_tf(d, rx_ns), now)
+
+    def _put(self, p: _Publisher, message, now_ns: int) -> None:
+        p.seq += 1
+        try:
+            p.pub.put(p.writer.serialize(message), attachment=encode_attachment(p.seq, now_ns, p.gid))
+        except Exception as e:  # a closing session must not kill the reader
+            log.debug("ros2 put on %s failed: %s", p.topic, e)
+            return
+        self.published[p.topic] += 1
+
+    # --- subscriptions (on the loop) ------------------------------------
+
+    def _take(self, sample: zenoh.Sample) -> bytes | None:
+        """The payload of a sample an rmw_zenoh subscription would accept."""
+        topic = self._topic_of(sample)
+        att = sample.attachment
+        try:
+            if att is None:
+                raise AttachmentError("no attachment")
+            decode_attachment(att.to_bytes())
+        except AttachmentError as e:
+            self._refuse(f"attachment:{topic}", f"{topic}: sample without a valid rmw_zenoh attachment ({e}); dropped, as rmw_zenoh does")
+            return None
+        self.received[topic] = self.received.get(topic, 0) + 1
+        return sample.payload.to_bytes()
+
+    def _topic_of(self, sample: zenoh.Sample) -> str:
+        # <domain>/<topic...>/<type>/<hash> -> /<topic...>
+        return "/" + "/".join(str(sample.key_expr).split("/")[1:-2])
+
+    def _refuse(self, kind: str, why: str) -> None:
+        self.invalid += 1
+        self._warn_once(kind, why)
+
+    def _warn_once(self, kind: str, text: str) -> None:
+        if kind not in self._warned:
+            self._warned.add(kind)
+            log.warning("%s (logged once)", text)
+
+    def _on_cmd_vel(self, sample: zenoh.Sample) -> None:
+        if self._closed:
+            return
+        payload = self._take(sample)
+        if payload is None:
+            return
+        try:
+            cmd = m.twist_command(payload, stamped=self._opts.cmd_vel_stamped)
+        except (m.MessageError, CommandError) as e:
+            self._refuse("cmd_vel", f"cmd_vel: {e}")
+            return
+        # Newest wins: a velocity queued behind a slow write is stale.
+        self._pending_motion = cmd
+        if self._motion_task is None:
+            self._motion_task = self._spawn(self._drain_motion(), "ros2-cmd_vel")
+
+    async def _drain_motion(self) -> None:
+        try:
+            while self._pending_motion is not None and not self._closed:
+                cmd, self._pending_motion = self._pending_motion, None
+                await self._execute(cmd)
+        finally:
+            self._motion_task = None
+
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        if self._closed:
+            return
+        payload = self._take(sample)
+        if payload is None:
+            return
+        try:
+            cmd = m.estop_command(payload)
+        except (m.MessageError, CommandError) as e:
+            self._refuse("estop", f"software_emergency_stop: {e}")
+            return
+        self._spawn(self._execute(cmd), "ros2-estop")
+
+    async def _execute(self, cmd) -> None:
+        try:
+            await self._router.execute(cmd)
+        except RequestError as e:
+            if e.code == "read_only":
+                self.refused_read_only += 1
+                self._warn_once(f"read_only:{cmd.name}", f"ROS 2 {cmd.name} refused: {e.message}")
+            else:
+                self.commands_failed += 1
+                self._warn_once(f"{e.code}:{cmd.name}", f"ROS 2 {cmd.name} failed: {e.code}: {e.message}")
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            self.commands_failed += 1
+            log.exception("ROS 2 %s failed", cmd.name)
+
+    def _spawn(self, coro, name: str) -> asyncio.Task:
+        task = self._loop.create_task(coro, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    # --- status and shutdown --------------------------------------------
+
+    def status(self) -> Ros2Status:
+        ns = self.identity.namespace
+        return Ros2Status(
+            domain_id=self.identity.domain_id,
+            node=(ns.rstrip("/") + "/" + self.identity.name),
+            published=dict(self.published),
+            received=dict(self.received),
+            invalid=self.invalid,
+            refused_read_only=self.refused_read_only,
+            commands_failed=self.commands_failed,
+        )
+
+    async def close(self) -> None:
+        """Stop taking commands first, then leave the graph."""
+        self._closed = True
+        for sub in self._subscribers:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subscribers.clear()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.wait(self._tasks, timeout=1.0)
+        pubs = [p for p in (self._odom, self._joints, self._system, self._imu, self._mag, self._tf) if p is not None]
+        for p in pubs:
+            for ent in (p.token, p.pub):
+                with contextlib.suppress(Exception):
+                    ent.undeclare()
+        for token in self._tokens:
+            with contextlib.suppress(Exception):
+                token.undeclare()
+        self._tokens.clear()
