@@ -44,8 +44,9 @@ DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 COMPOSE = ROOT / "compose.yaml"
 
-#: Options the sample TOML cannot set to their default: TOML has no null.
-UNSETTABLE_IN_TOML = {"zenoh.config_file"}
+#: Options the sample TOML cannot set to their default: TOML has no null,
+#: and ros2.domain_id's default comes from $ROS_DOMAIN_ID.
+UNSETTABLE_IN_TOML = {"zenoh.config_file", "ros2.domain_id"}
 
 #: Every environment variable the code reads.
 KNOWN_ENV = {o.env for o in OPTIONS} | {ENV_PREFIX + "CONFIG"}
@@ -57,9 +58,13 @@ def _without_explicit(cfg: BridgeConfig) -> dict:
     return out
 
 
+TABLES = ("zenoh", "ros2")
+
+
 def _flat_toml(data: dict) -> dict:
-    flat = {k: v for k, v in data.items() if k != "zenoh"}
-    flat.update({f"zenoh.{k}": v for k, v in data.get("zenoh", {}).items()})
+    flat = {k: v for k, v in data.items() if k not in TABLES}
+    for table in TABLES:
+        flat.update({f"{table}.{k}": v for k, v in data.get(table, {}).items()})
     return flat
 
 
@@ -84,8 +89,9 @@ def test_toml_sets_every_option_with_its_default():
     assert set(flat) == names - UNSETTABLE_IN_TOML, "the TOML must set every option (and nothing else)"
     defaults = msgspec.to_builtins(BridgeConfig())
     for name, value in flat.items():
-        if name.startswith("zenoh."):
-            assert value == defaults["zenoh"][name.split(".", 1)[1]], name
+        if "." in name:
+            table, key = name.split(".", 1)
+            assert value == defaults[table][key], name
         else:
             assert value == defaults[name], name
 
@@ -96,6 +102,8 @@ def test_toml_shows_the_unsettable_options_commented_out():
         key = name.split(".")[-1]
         assert re.search(rf"(?m)^#\s*{key}\s*=", text), f"{name} should appear as a commented example"
     assert BridgeConfig().zenoh.config_file is None  # why it cannot be set: the default is null
+    cfg = load_config(argparse.Namespace(config=str(TOML)), env={"ROS_DOMAIN_ID": "9"})
+    assert cfg.ros2.domain_id == 9  # the file leaves it to the environment
 
 
 def test_every_toml_option_is_documented_by_a_comment():
@@ -116,12 +124,13 @@ def test_toml_header_explains_precedence_env_and_security():
 
 
 def test_toml_env_examples_match_the_code():
-    examples = re.findall(r"(?m)^#\s+([a-z_.]+)\s+->\s+(MCU_BRIDGE_\w+)=", TOML.read_text())
+    examples = re.findall(r"(?m)^#\s+([a-z0-9_.]+)\s+->\s+(MCU_BRIDGE_\w+)=", TOML.read_text())
     assert len(examples) >= 5
     for name, env in examples:
         assert OPTIONS_BY_NAME[name].env == env, name
     # every [zenoh] option is shown, since their names drop the table
     assert {n for n, _ in examples} >= {o.name for o in OPTIONS if o.name.startswith("zenoh.")}
+    assert any(n.startswith("ros2.") for n, _ in examples)
 
 
 def test_env_names_mentioned_in_deploy_files_exist():
