@@ -1,0 +1,199 @@
+"""What `--ros2` costs: CPU of the daemon and serial -> subscriber latency
+at 100 Hz, with ROS 2 on against without, side by side in one run.
+
+    python benchmarks/ros2.py [--quick] [--frames N]
+
+Two daemons run at once on their own ptys, fed the same frames at 100 Hz,
+interleaved (the second half a period after the first), so noise on the
+machine hits both alike: `plain` (`run`) and `ros2` (`run --ros2`: on each
+McuData it also publishes agent/odom, joint_states and agent/system as CDR
+with rmw_zenoh attachments). One subscriber process (client mode, connected
+to both daemons) records `plain`'s <p>/data, `ros2`'s <p>/data and
+`ros2`'s rmw_zenoh agent/odom key.
+
+Latency = CLOCK_MONOTONIC in the subscriber's callback minus CLOCK_MONOTONIC
+just before the frame was written to the pty master. A ROS sample carries
+no sequence number of the frame, so it is matched through its stamp (the
+bridge's rx_ns) to the native sample of the same frame from the same daemon.
+CPU: utime+stime from /proc over the run, % of one core.
+
+Also, in this process: the per-frame cost of the ROS conversion and CDR
+serialization (templates filled in place, reused buffers) against rosbags'
+own `serialize_cdr` (a fresh buffer per message) and against the native
+path's msgspec JSON encode of the same McuData.
+
+Targets (issue 11): ROS 2 on adds at most 1x the bridge's own CPU (ros2/plain
+<= 2) and the ROS p50 is within 1.5x of the native <p>/data p50.
+"""
+
+from __future__ import annotations
+
+import collections
+import random
+import sys
+import threading
+import time
+
+from _common import Procs, Pty, cpu_seconds, json, lat_stats, log, module_main, ratio, script, table
+from _pubsub import BridgeSource
+
+RATE = 100.0
+FIRST = 1000
+
+
+def _cdr_cost(n: int) -> dict:
+    import msgspec
+
+    from mcu_bridge.ros2 import messages as m
+    from mcu_bridge.sim.random_frames import random_data
+
+    rng = random.Random(1)
+    frames = [random_data(rng, 10) for _ in range(256)]
+    msgs = m.McuDataMessages()
+    writers = [(m.CdrWriter(t.type_name), getattr(msgs, f"fill_{k}")) for t, k in
+               ((m.ODOM, "odom"), (m.JOINT_STATES, "joint_states"), (m.SYSTEM, "system"))]
+    ts = m.typestore()
+    names = [m.ODOM.type_name, m.JOINT_STATES.type_name, m.SYSTEM.type_name]
+    enc = msgspec.json.Encoder()
+
+    def best(fn) -> float:
+        out = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+        return min(out) / n * 1e6
+
+    def ours():
+        for i in range(n):
+            d = frames[i & 255]
+            for w, fill in writers:
+                w.serialize(fill(d, i))
+
+    def library():
+        for i in range(n):
+            d = frames[i & 255]
+            for (_, fill), name in zip(writers, names):
+                ts.serialize_cdr(fill(d, i), name)
+
+    def native():
+        for i in range(n):
+            enc.encode(frames[i & 255])
+
+    return {"frames": n, "ours_us": round(best(ours), 1), "serialize_cdr_us": round(best(library), 1),
+            "json_us": round(best(native), 1)}
+
+
+def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int], int]:
+    """Latencies of the ROS samples, through the native sample of the same frame."""
+    by_rx = collections.Counter(native["rx_ns"])
+    frame_of_rx = {rx: seq for seq, rx in zip(native["seq"], native["rx_ns"]) if by_rx[rx] == 1}
+    lat, unmatched = [], 0
+    for t, rx in zip(ros["mono"], ros["rx_ns"]):
+        seq = frame_of_rx.get(rx)
+        if seq is None or seq not in sent:
+            unmatched += 1
+            continue
+        lat.append(t - sent[seq])
+    return lat, unmatched
+
+
+def measure(quick: bool = False, frames: int | None = None) -> dict:
+    count = frames or int(RATE * (2 if quick else 10))
+    domain = random.Random().randrange(1, 200)
+    from mcu_bridge.ros2 import messages as m
+    from mcu_bridge.ros2.names import data_keyexpr
+
+    odom_key = data_keyexpr(domain, "/agent/odom", m.ODOM.type_name, m.type_hash(m.ODOM.type_name))
+    with Procs() as procs, Pty() as pty_a, Pty() as pty_b:
+        plain = BridgeSource(procs, pty_a)
+        ros2 = BridgeSource(procs, pty_b, extra=("--ros2", "--ros2-domain-id", str(domain)))
+        try:
+            subs = [(plain.zport, plain.key), (ros2.zport, ros2.key), (ros2.zport, odom_key)]
+            sub = procs.start("sub", script("_ros2_subscriber.py", *[x for p, k in subs for x in ("--sub", f"{p}={k}")]))
+            assert sub.readline(timeout=60) == "ready"
+            deadline = time.monotonic() + 30
+            while min(json.loads(sub.request("count"))) < 3:  # every subscription has reached its publisher
+                plain.warm()
+                ros2.warm()
+                time.sleep(0.02)
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"subscriber saw too little: {sub.request('count')}")
+            time.sleep(0.5)
+            sub.request("dump", timeout=60)
+
+            pids = {"plain": plain.proc.pid, "ros2": ros2.proc.pid}
+            c0 = {k: cpu_seconds(p) for k, p in pids.items()}
+            t0 = time.monotonic()
+            start = t0 + 0.05
+            sent: dict[str, dict[int, int]] = {}
+
+            def feed(name, src, offset):
+                sent[name] = src.run(FIRST, count, RATE, start + offset)
+
+            threads = [threading.Thread(target=feed, args=("plain", plain, 0.0)),
+                       threading.Thread(target=feed, args=("ros2", ros2, 0.5 / RATE))]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join()
+            elapsed = time.monotonic() - t0
+            c1 = {k: cpu_seconds(p) for k, p in pids.items()}
+            time.sleep(0.5)  # the last samples arrive
+            rec = json.loads(sub.request("dump", timeout=60))
+            st = ros2.status() or {}
+        finally:
+            plain.close()
+            ros2.close()
+
+    def native_lat(name: str, key: str) -> list[int]:
+        r = rec[key]
+        return [t - sent[name][s] for t, s in zip(r["mono"], r["seq"]) if s in sent[name]]
+
+    cpu = {k: round((c1[k] - c0[k]) / elapsed * 100, 2) for k in pids}
+    ros_lat, unmatched = _match_ros(sent["ros2"], rec[ros2.key], rec[odom_key])
+    out = {
+        "frames": count,
+        "seconds": round(elapsed, 1),
+        "plain": {"cpu_pct": cpu["plain"], "latency": lat_stats(native_lat("plain", plain.key))},
+        "ros2_native": {"cpu_pct": cpu["ros2"], "latency": lat_stats(native_lat("ros2", ros2.key))},
+        "ros2_odom": {"latency": lat_stats(ros_lat), "unmatched": unmatched,
+                      "published": (st.get("ros2") or {}).get("published")},
+        "cdr_cost": _cdr_cost(2000 if quick else 20000),
+    }
+    out["cpu_ratio"] = ratio(cpu["ros2"], cpu["plain"])
+    out["odom_vs_native_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["ros2_native"]["latency"]["p50_us"])
+    out["odom_vs_plain_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["plain"]["latency"]["p50_us"])
+    out["cpu_target_met"] = out["cpu_ratio"] is not None and out["cpu_ratio"] <= 2.0
+    out["latency_target_met"] = out["odom_vs_native_p50"] is not None and out["odom_vs_native_p50"] <= 1.5
+    return out
+
+
+def render(r: dict) -> str:
+    rows = []
+    for name, label in (("plain", "run: <p>/data"), ("ros2_native", "run --ros2: <p>/data"), ("ros2_odom", "run --ros2: agent/odom (CDR)")):
+        x = r[name]
+        L = x["latency"]
+        rows.append([label, L["n"], L["p50_us"], L["p99_us"], L["max_us"], x.get("cpu_pct")])
+    rows.append(["--ros2 / plain", None, None, None, None, r["cpu_ratio"]])
+    rows.append(["agent/odom / <p>/data (same daemon)", None, r["odom_vs_native_p50"], None, None, None])
+    rows.append(["targets (cpu <= 2x, p50 <= 1.5x)", None, "met" if r["latency_target_met"] else "MISSED", None, None,
+                 "met" if r["cpu_target_met"] else "MISSED"])
+    t1 = table(f"ROS 2: serial -> subscriber at 100 Hz over {r['seconds']} s, side by side",
+               ["path", "samples", "p50 us", "p99 us", "max us", "daemon cpu%"], rows)
+    c = r["cdr_cost"]
+    t2 = table(f"ROS 2: per-frame conversion cost, {c['frames']:,} frames (best of 3)", ["what", "us per frame"], [
+        ["odom + joint_states + system, templates + reused buffers", c["ours_us"]],
+        ["the same with rosbags serialize_cdr (fresh buffers)", c["serialize_cdr_us"]],
+        ["native path: msgspec JSON encode of the McuData", c["json_us"]],
+    ])
+    return t1 + "\n" + t2
+
+
+def main() -> None:
+    log("ros2 ...")
+    module_main("ros2", measure, render, frames=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
