@@ -10,9 +10,11 @@ tcp/127.0.0.1:PORT, multicast scouting off. Prints
 recorded, and starts over), `quit` (or EOF, or SIGTERM).
 
 Per sample, in the Zenoh callback: CLOCK_MONOTONIC ns at entry, and
-- JSON: the sequence number in `response_time` and the attachment's `rx_ns`;
+- JSON: the frame's sequence number in `response_time` (`seq`), the
+  attachment's `seq` (`aseq`: the bridge's count of McuData frames) and `rx_ns`;
 - CDR (a header-first message such as nav_msgs/Odometry): the attachment's
-  sequence number (i64 LE at 0) and header.stamp (= the bridge's rx_ns).
+  sequence number (`aseq`, i64 LE at 0: the same count) and header.stamp
+  (`rx_ns`: the bridge's receive time).
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def main() -> int:
 
     lock = threading.Lock()
     keys = [k for _, k in pairs]
-    rec = {k: {"mono": [], "seq": [], "rx_ns": []} for k in keys}
+    rec = {k: {"mono": [], "seq": [], "aseq": [], "rx_ns": []} for k in keys}
     mono = time.monotonic_ns
 
     def handler(k: str):
@@ -59,14 +61,17 @@ def main() -> int:
             a = sample.attachment.to_bytes() if sample.attachment is not None else b""
             if b[:1] == b"{":
                 seq = int(b[17 : b.index(b",", 17)])
+                aseq = int(a[7 : a.index(b",")]) if a else -1  # {"seq":N,"rx_ns":T}
                 rx = int(a[a.rindex(b":") + 1 : -1]) if a else -1
             else:
-                seq = int.from_bytes(a[:8], "little", signed=True) if len(a) >= 8 else -1
+                seq = -1
+                aseq = int.from_bytes(a[:8], "little", signed=True) if len(a) >= 8 else -1
                 sec, nsec = STAMP.unpack_from(b, 4)
                 rx = sec * 1_000_000_000 + nsec
             with lock:
                 r["mono"].append(t)
                 r["seq"].append(seq)
+                r["aseq"].append(aseq)
                 r["rx_ns"].append(rx)
 
         return on_sample
@@ -88,7 +93,7 @@ def main() -> int:
                 with lock:
                     out = {k: dict(v) for k, v in rec.items()}
                     for v in rec.values():
-                        v.update(mono=[], seq=[], rx_ns=[])
+                        v.update(mono=[], seq=[], aseq=[], rx_ns=[])
                 print(json.dumps(out, separators=(",", ":")), flush=True)
             elif cmd == "quit":
                 break

@@ -13,8 +13,10 @@ to both daemons) records `plain`'s <p>/data, `ros2`'s <p>/data and
 
 Latency = CLOCK_MONOTONIC in the subscriber's callback minus CLOCK_MONOTONIC
 just before the frame was written to the pty master. A ROS sample carries
-no sequence number of the frame, so it is matched through its stamp (the
-bridge's rx_ns) to the native sample of the same frame from the same daemon.
+no sequence number of the frame: it is matched through its attachment's
+sequence number (the bridge counts McuData frames the same way for <p>/data
+and for each ROS topic) to the native sample of the same frame from the same
+daemon, and its stamp is checked against that sample's rx_ns.
 CPU: utime+stime from /proc over the run, % of one core.
 
 Also, in this process: the per-frame cost of the ROS conversion and CDR
@@ -84,18 +86,22 @@ def _cdr_cost(n: int) -> dict:
             "json_us": round(best(native), 1)}
 
 
-def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int], int]:
-    """Latencies of the ROS samples, through the native sample of the same frame."""
-    by_rx = collections.Counter(native["rx_ns"])
-    frame_of_rx = {rx: seq for seq, rx in zip(native["seq"], native["rx_ns"]) if by_rx[rx] == 1}
-    lat, unmatched = [], 0
-    for t, rx in zip(ros["mono"], ros["rx_ns"]):
-        seq = frame_of_rx.get(rx)
+def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int], int, int]:
+    """Latencies of the ROS samples. The bridge counts McuData frames in the
+    attachment of <p>/data and of each ROS topic alike, so a ROS sample's
+    attachment seq names the native sample, hence the frame, it came with;
+    its stamp must then be that sample's rx_ns (checked, counted)."""
+    frame_of = {a: (seq, rx) for seq, a, rx in zip(native["seq"], native["aseq"], native["rx_ns"])}
+    lat, unmatched, stamp_mismatch = [], 0, 0
+    for t, a, rx in zip(ros["mono"], ros["aseq"], ros["rx_ns"]):
+        seq, native_rx = frame_of.get(a, (None, None))
         if seq is None or seq not in sent:
             unmatched += 1
             continue
+        if rx != native_rx:
+            stamp_mismatch += 1
         lat.append(t - sent[seq])
-    return lat, unmatched
+    return lat, unmatched, stamp_mismatch
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
@@ -151,13 +157,13 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         return [t - sent[name][s] for t, s in zip(r["mono"], r["seq"]) if s in sent[name]]
 
     cpu = {k: round((c1[k] - c0[k]) / elapsed * 100, 2) for k in pids}
-    ros_lat, unmatched = _match_ros(sent["ros2"], rec[ros2.key], rec[odom_key])
+    ros_lat, unmatched, mismatch = _match_ros(sent["ros2"], rec[ros2.key], rec[odom_key])
     out = {
         "frames": count,
         "seconds": round(elapsed, 1),
         "plain": {"cpu_pct": cpu["plain"], "latency": lat_stats(native_lat("plain", plain.key))},
         "ros2_native": {"cpu_pct": cpu["ros2"], "latency": lat_stats(native_lat("ros2", ros2.key))},
-        "ros2_odom": {"latency": lat_stats(ros_lat), "unmatched": unmatched,
+        "ros2_odom": {"latency": lat_stats(ros_lat), "unmatched": unmatched, "stamp_mismatch": mismatch,
                       "published": (st.get("ros2") or {}).get("published")},
         "cdr_cost": _cdr_cost(2000 if quick else 20000),
     }

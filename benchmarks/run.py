@@ -3,7 +3,7 @@ in the same run (absolute times drift on a shared machine; ratios hold).
 
     python benchmarks/run.py [--quick] [--only NAME ...] [--frames N]
 
-Measures (NAME): codec, latency, query, resources, throughput, fleet.
+Measures (NAME): codec, latency, query, resources, throughput, fleet, ros2.
 --quick runs in under a minute (shorter runs, fleet of 1 and 4);
 --frames N caps the frame/query counts of the latency, query, resources
 measures and of the fan-out (for smoke tests; the figures are then rough).
@@ -31,6 +31,7 @@ import fleet  # noqa: E402
 import latency  # noqa: E402
 import query  # noqa: E402
 import resources  # noqa: E402
+import ros2  # noqa: E402
 import throughput  # noqa: E402
 from _common import log, table  # noqa: E402
 
@@ -58,6 +59,7 @@ MEASURES = {
     "resources": (resources.measure, resources.render),
     "throughput": (throughput.measure, throughput.render),
     "fleet": (fleet.measure, fleet.render),
+    "ros2": (ros2.measure, ros2.render),
 }
 
 
@@ -73,6 +75,10 @@ def targets(res: dict) -> dict:
             for q in ("p50", "p99"):
                 x = v[f"{q}_ratio"]
                 t[f"latency_{name}_{q}_within_2x_bare"] = {"value": x, "met": x is not None and x <= 2.0}
+    r2 = res.get("ros2")
+    if r2 and "error" not in r2:
+        t["ros2_cpu_le_2x_plain"] = {"value": r2["cpu_ratio"], "met": r2["cpu_target_met"]}
+        t["ros2_odom_p50_le_1_5x_native"] = {"value": r2["odom_vs_native_p50"], "met": r2["latency_target_met"]}
     th = res.get("throughput")
     if th and "error" not in th:
         t["zero_loss_ge_5000fps"] = {"value": th["max_zero_loss_fps"], "met": th["target_met"]}
