@@ -73,3 +73,21 @@ def test_unknown_key_in_the_table(tmp_path):
     f.write_text("[ros2]\ndomain = 3\n")
     with pytest.raises(ConfigError, match="unknown option 'ros2.domain'"):
         load_config(argparse.Namespace(config=str(f)), env={})
+
+
+def test_readme_ros2_run_lines_parse_to_a_ros2_config():
+    import re
+    import shlex
+    from pathlib import Path
+
+    from mcu_bridge.cli import build_parser
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme.split("\n## ROS 2\n", 1)[1].split("\n## ", 1)[0]
+    lines = [re.sub(r"\s+#.*$", "", x).strip() for x in section.splitlines()]
+    runs = [x for x in lines if x.startswith("mcu-bridge run ")]
+    assert runs
+    for line in runs:
+        args = build_parser().parse_args(shlex.split(line)[1:])
+        cfg = load_config(args, env={})
+        assert cfg.ros2.enabled and cfg.zenoh.mode == "client" and cfg.zenoh.connect
