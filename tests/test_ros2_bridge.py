@@ -18,7 +18,7 @@ from procs import HERE, Daemon, Router, reap, spawn
 
 from mcu_bridge.protocol import InverseKinematics, SoftwareEmergencyStop
 from mcu_bridge.ros2 import messages as m
-from mcu_bridge.ros2.adapter import TF_QOS
+from mcu_bridge.ros2.graph import TF_QOS
 from mcu_bridge.ros2.attachment import decode_attachment, encode_attachment
 from mcu_bridge.ros2.names import AGENT_QOS, PUBLISHER, SUBSCRIPTION, NodeIdentity, data_keyexpr
 from mcu_bridge.sim import VirtualMcu
@@ -335,3 +335,28 @@ async def test_killed_ros_controller_is_stopped_by_the_watchdog(router, domain):
                 await reap(ctl)
             odom.close()
             await asyncio.to_thread(ros.close)
+
+
+async def test_cmd_vel_stamped_takes_twist_stamped_only(router, domain):
+    async with VirtualMcu(seed=8) as mcu, ros_bridge(mcu, router, domain, ros2__cmd_vel_stamped=True) as rb:
+        await rb.wait_connected()
+        ros_session = await open_session(router.zport)
+        ros = RosSide(ros_session, domain)
+        try:
+            t = TS.types
+            V = t["geometry_msgs/msg/Vector3"]
+            msg = t["geometry_msgs/msg/TwistStamped"](
+                header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="base_link"),
+                twist=t["geometry_msgs/msg/Twist"](linear=V(x=-0.1, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.5)),
+            )
+            ros.put(m.CMD_VEL_STAMPED, bytes(TS.serialize_cdr(msg, m.CMD_VEL_STAMPED.type_name)))
+            got = await mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics), timeout=3)
+            assert got is not None and (got.x, got.y, got.rotation) == pytest.approx((-0.1, 0.0, 0.5))
+            # A plain Twist's key is another key: nobody listens there.
+            ros.put(m.CMD_VEL, twist_cdr(0.3, 0.0, 0.0))
+            ros.put(m.ESTOP, bool_cdr(True))  # sent after it, on the same session
+            await until(lambda: mcu.model.software_estop)
+            assert not [c for _, c in mcu.commands if isinstance(c, InverseKinematics) and c.x == pytest.approx(0.3)]
+            assert rb.bridge.ros2.received["/cmd_vel"] == 1
+        finally:
+            await asyncio.to_thread(ros_session.close)

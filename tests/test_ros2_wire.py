@@ -27,7 +27,7 @@ import pytest
 import xxhash
 
 from mcu_bridge.ros2 import messages as m
-from mcu_bridge.ros2.adapter import TF_QOS
+from mcu_bridge.ros2.graph import TF_QOS
 from mcu_bridge.ros2.attachment import SIZE, AttachmentError, decode_attachment, encode_attachment
 from mcu_bridge.ros2.names import (
     AGENT_QOS,
@@ -228,3 +228,46 @@ def test_system_hash_depends_on_its_definition():
     other = get_typestore(Stores.ROS2_JAZZY)
     other.register(get_types_from_msg(m.SYSTEM_MSG.replace("bettery", "battery"), m.SYSTEM_TYPE))
     assert other.hash_rihs01(m.SYSTEM_TYPE) != m.type_hash(m.SYSTEM_TYPE)
+
+
+#: lgdxrobot2_msgs/msg/System from upstream's .msg text: not published
+#: anywhere we could read, so pinned from rosbags' hash_rihs01 (REP 2016),
+#: which the standard types above check against published values.
+SYSTEM_HASH = "RIHS01_b2967880081fdfb207be62a2d153116f615fa6a9c095662fccb2e0d81e972550"
+
+
+def test_system_hash_pinned():
+    assert m.type_hash(m.SYSTEM_TYPE) == SYSTEM_HASH
+
+
+def test_every_entity_of_the_bridge_written_out():
+    """The adapter's whole graph (2026-02 firmware, publish_tf on), each token
+    written out from the formats in liveliness_utils.cpp, in declaration order."""
+    from mcu_bridge.config import build_config
+    from mcu_bridge.ros2.graph import entity_plan
+
+    head = f"@ros2_lv/0/{ZID}/0"
+    node = "%/%/lgdxrobot2_agent_node"
+    q5, q100 = "::,5:,:,:,,", "::,100:,:,:,,"
+    expected = [
+        f"{head}/0/NN/{node}",
+        f"{head}/1/MP/{node}/%agent%odom/nav_msgs::msg::dds_::Odometry_/{ODOM_HASH}/{q5}",
+        f"{head}/2/MP/{node}/%joint_states/sensor_msgs::msg::dds_::JointState_/{JAZZY_HASHES['sensor_msgs/msg/JointState']}/{q5}",
+        f"{head}/3/MP/{node}/%agent%system/lgdxrobot2_msgs::msg::dds_::System_/{SYSTEM_HASH}/{q5}",
+        f"{head}/4/MP/{node}/%tf/tf2_msgs::msg::dds_::TFMessage_/{JAZZY_HASHES['tf2_msgs/msg/TFMessage']}/{q100}",
+        f"{head}/5/MS/{node}/%cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}/{q5}",
+        f"{head}/6/MS/{node}/%agent%software_emergency_stop/std_msgs::msg::dds_::Bool_/{JAZZY_HASHES['std_msgs/msg/Bool']}/{q5}",
+        f"{head}/7/MP/{node}/%agent%imu/sensor_msgs::msg::dds_::Imu_/{JAZZY_HASHES['sensor_msgs/msg/Imu']}/{q5}",
+        f"{head}/8/MP/{node}/%agent%mag/sensor_msgs::msg::dds_::MagneticField_/{JAZZY_HASHES['sensor_msgs/msg/MagneticField']}/{q5}",
+    ]
+    opts = build_config({"ros2.publish_tf": True}).ros2
+    plan = entity_plan(opts, ZID, imu=True)
+    assert [e.token for e in plan] == expected
+    keys = {e.topic: e.key for e in plan if e.key}
+    assert keys["/agent/odom"] == f"0/agent/odom/nav_msgs::msg::dds_::Odometry_/{ODOM_HASH}"
+    assert keys["/tf"] == f"0/tf/tf2_msgs::msg::dds_::TFMessage_/{JAZZY_HASHES['tf2_msgs/msg/TFMessage']}"
+    assert keys["/cmd_vel"] == f"0/cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}"
+    # TwistStamped when asked, and the tf publisher only with publish_tf.
+    stamped = entity_plan(build_config({"ros2.cmd_vel_stamped": True}).ros2, ZID, imu=False)
+    assert [e.topic for e in stamped] == [None, "/agent/odom", "/joint_states", "/agent/system", "/cmd_vel", "/agent/software_emergency_stop"]
+    assert "geometry_msgs::msg::dds_::TwistStamped_/" + JAZZY_HASHES["geometry_msgs/msg/TwistStamped"] in stamped[4].token

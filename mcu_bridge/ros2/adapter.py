@@ -21,33 +21,21 @@ from ..protocol import CommandError, McuData
 from ..requests import RequestError
 from . import messages as m
 from .attachment import AttachmentError, decode_attachment, encode_attachment
-from .names import (
-    AGENT_QOS,
-    PUBLISHER,
-    SUBSCRIPTION,
-    NodeIdentity,
-    Qos,
-    data_keyexpr,
-    entity_gid,
-    fully_qualified,
-    normalize_namespace,
-)
+from .graph import Entity, entity_plan, identity
+from .names import PUBLISHER, SUBSCRIPTION, entity_gid, fully_qualified
 from .stats import Ros2Status
 
 log = logging.getLogger(__name__)
 
-#: tf2_ros' DynamicBroadcasterQoS: keep last 100, reliable, volatile.
-TF_QOS = Qos(depth=100)
-
 
 class _Publisher:
-    __slots__ = ("topic", "key", "token_key", "gid", "seq", "writer", "pub", "token")
+    __slots__ = ("topic", "gid", "seq", "writer", "pub", "token")
 
-    def __init__(self, topic: str, key: str, token_key: str, type_name: str) -> None:
-        self.topic, self.key, self.token_key = topic, key, token_key
-        self.gid = entity_gid(token_key)
+    def __init__(self, entity: Entity) -> None:
+        self.topic = entity.topic
+        self.gid = entity_gid(entity.token)
         self.seq = 0
-        self.writer = m.CdrWriter(type_name)
+        self.writer = m.CdrWriter(entity.type_name)
         self.pub = None
         self.token = None
 
@@ -58,16 +46,12 @@ class Ros2Adapter:
         self._router = router
         self._loop = loop
         self._opts = opts
-        self.identity = NodeIdentity(
-            domain_id=opts.domain_id,
-            zid=str(session.zid()),
-            namespace=normalize_namespace(opts.namespace),
-            name=opts.node_name,
-        )
+        self._zid = str(session.zid())
+        self.identity = identity(opts, self._zid)
         self._msgs = m.McuDataMessages(frame_odom=opts.frame_odom, frame_base=opts.frame_base)
-        self._entity_id = 0
         self._tokens: list = []
         self._subscribers: list = []
+        self._publishers: dict[str, _Publisher] = {}
         self.published: dict[str, int] = {}
         self.received: dict[str, int] = {}
         self.invalid = 0
@@ -79,46 +63,43 @@ class Ros2Adapter:
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
 
-        ident = self.identity
-        self._tokens.append(session.liveliness().declare_token(ident.node_token()))
-        self._odom = self._publisher(m.ODOM, AGENT_QOS)
-        self._joints = self._publisher(m.JOINT_STATES, AGENT_QOS)
-        self._system = self._publisher(m.SYSTEM, AGENT_QOS)
+        handlers = {m.ESTOP.type_name: self._on_estop}
+        handlers[m.CMD_VEL.type_name] = handlers[m.CMD_VEL_STAMPED.type_name] = self._on_cmd_vel
+        for e in entity_plan(opts, self._zid, imu=False):
+            if e.kind == PUBLISHER:
+                self._declare_publisher(e)
+            elif e.kind == SUBSCRIPTION:
+                self._subscribe(e, handlers[e.type_name])
+            else:
+                self._tokens.append(session.liveliness().declare_token(e.token))
+        ns = self.identity.namespace
+        self._odom = self._publishers[fully_qualified(ns, m.ODOM.name)]
+        self._joints = self._publishers[fully_qualified(ns, m.JOINT_STATES.name)]
+        self._system = self._publishers[fully_qualified(ns, m.SYSTEM.name)]
+        self._tf = self._publishers.get(m.TF.name)
         # The IMU and magnetometer exist on 2026-02 firmware only: declared
         # (and shown in the graph) when the first frame with an IMU block comes.
         self._imu: _Publisher | None = None
         self._mag: _Publisher | None = None
-        self._tf = self._publisher(m.TF, TF_QOS) if opts.publish_tf else None
-        cmd_vel = m.CMD_VEL_STAMPED if opts.cmd_vel_stamped else m.CMD_VEL
-        self._subscribe(cmd_vel, self._on_cmd_vel)
-        self._subscribe(m.ESTOP, self._on_estop)
 
     # --- declarations -----------------------------------------------------
 
-    def _next_id(self) -> int:
-        self._entity_id += 1
-        return self._entity_id
-
-    def _names(self, topic: m.Topic) -> tuple[str, str, str]:
-        fq = fully_qualified(self.identity.namespace, topic.name)
-        h = m.type_hash(topic.type_name)
-        return fq, data_keyexpr(self.identity.domain_id, fq, topic.type_name, h), h
-
-    def _publisher(self, topic: m.Topic, qos: Qos) -> _Publisher:
-        fq, key, h = self._names(topic)
-        token_key = self.identity.entity_token(self._next_id(), PUBLISHER, fq, topic.type_name, h, qos)
-        p = _Publisher(fq, key, token_key, topic.type_name)
+    def _declare_publisher(self, e: Entity) -> _Publisher:
+        p = _Publisher(e)
         # As rmw_zenoh declares a reliable keep-last publisher: drop under congestion.
         p.pub = self._session.declare_publisher(
-            key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
+            e.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
         )
-        p.token = self._session.liveliness().declare_token(token_key)
-        self.published[fq] = 0
+        p.token = self._session.liveliness().declare_token(e.token)
+        self._publishers[e.topic] = p
+        self.published[e.topic] = 0
         return p
 
-    def _subscribe(self, topic: m.Topic, handler) -> None:
-        fq, key, h = self._names(topic)
-        token_key = self.identity.entity_token(self._next_id(), SUBSCRIPTION, fq, topic.type_name, h, AGENT_QOS)
+    def _declare_imu(self) -> None:
+        late = entity_plan(self._opts, self._zid, imu=True)[-2:]
+        self._imu, self._mag = (self._declare_publisher(e) for e in late)
+
+    def _subscribe(self, e: Entity, handler) -> None:
         loop = self._loop
 
         def callback(sample: zenoh.Sample) -> None:
@@ -128,9 +109,9 @@ class Ros2Adapter:
             except RuntimeError:
                 pass  # the loop is closed: shutting down
 
-        self._subscribers.append(self._session.declare_subscriber(key, callback))
-        self._tokens.append(self._session.liveliness().declare_token(token_key))
-        self.received[fq] = 0
+        self._subscribers.append(self._session.declare_subscriber(e.key, callback))
+        self._tokens.append(self._session.liveliness().declare_token(e.token))
+        self.received[e.topic] = 0
 
     # --- publishing (on the loop, from Bridge._on_frames) -----------------
 
@@ -144,8 +125,7 @@ class Ros2Adapter:
         self._put(self._system, msgs.fill_system(d, rx_ns), now)
         if d.imu is not None:
             if self._imu is None:
-                self._imu = self._publisher(m.IMU, AGENT_QOS)
-                self._mag = self._publisher(m.MAG, AGENT_QOS)
+                self._declare_imu()
             self._put(self._imu, msgs.fill_imu(d, rx_ns), now)
             self._put(self._mag, msgs.fill_mag(d, rx_ns), now)
         if self._tf is not None:
@@ -273,8 +253,7 @@ class Ros2Adapter:
             task.cancel()
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=1.0)
-        pubs = [p for p in (self._odom, self._joints, self._system, self._imu, self._mag, self._tf) if p is not None]
-        for p in pubs:
+        for p in self._publishers.values():
             for ent in (p.token, p.pub):
                 with contextlib.suppress(Exception):
                     ent.undeclare()
