@@ -9,7 +9,9 @@ machine hits both alike: `plain` (`run`) and `ros2` (`run --ros2`: on each
 McuData it also publishes agent/odom, joint_states and agent/system as CDR
 with rmw_zenoh attachments). One subscriber process (client mode, connected
 to both daemons) records `plain`'s <p>/data, `ros2`'s <p>/data and
-`ros2`'s rmw_zenoh agent/odom key.
+`ros2`'s rmw_zenoh agent/odom key. Twice: with 2025-11 frames (three ROS
+topics per frame, the issue's case) and with 2026-02 frames and publish_tf
+(six: also agent/imu, agent/mag, /tf).
 
 Latency = CLOCK_MONOTONIC in the subscriber's callback minus CLOCK_MONOTONIC
 just before the frame was written to the pty master. A ROS sample carries
@@ -104,16 +106,41 @@ def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int]
     return lat, unmatched, stamp_mismatch
 
 
-def measure(quick: bool = False, frames: int | None = None) -> dict:
-    count = frames or int(RATE * (2 if quick else 10))
-    domain = random.Random().randrange(1, 200)
+def imu_frames(n: int = 256) -> list[bytes]:
+    """2026-02 McuData frames (188 bytes, with the IMU block), random values."""
+    import msgspec
+
+    from mcu_bridge.protocol import McuAxis, McuImuData, encode_frame
+    from mcu_bridge.sim.firmware import f32
+    from mcu_bridge.sim.random_frames import random_data
+
+    rng = random.Random(2)
+
+    def ax(lo, hi):
+        return McuAxis(f32(rng.uniform(lo, hi)), f32(rng.uniform(lo, hi)), f32(rng.uniform(lo, hi)))
+
+    out = []
+    for i in range(n):
+        imu = McuImuData(ax(-20, 20), ax(0, 1), ax(-5, 5), ax(0, 1), ax(-60, 60), ax(0, 1))
+        out.append(encode_frame(msgspec.structs.replace(random_data(rng, i, bound=50.0), imu=imu)))
+    return out
+
+
+def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
+    """`run` and `run --ros2` side by side on `count` frames at 100 Hz."""
     from mcu_bridge.ros2 import messages as m
     from mcu_bridge.ros2.names import data_keyexpr
 
+    domain = random.Random().randrange(1, 200)
     odom_key = data_keyexpr(domain, "/agent/odom", m.ODOM.type_name, m.type_hash(m.ODOM.type_name))
+    conf = f"{tmp}/ros2-{domain}.toml"
+    with open(conf, "w") as f:
+        f.write(f"[ros2]\npublish_tf = {'true' if publish_tf else 'false'}\n")
     with Procs() as procs, Pty() as pty_a, Pty() as pty_b:
+        if imu:
+            pty_a.frames = pty_b.frames = imu_frames()
         plain = BridgeSource(procs, pty_a)
-        ros2 = BridgeSource(procs, pty_b, extra=("--ros2", "--ros2-domain-id", str(domain)))
+        ros2 = BridgeSource(procs, pty_b, extra=("--config", conf, "--ros2", "--ros2-domain-id", str(domain)))
         try:
             subs = [(plain.zport, plain.key), (ros2.zport, ros2.key), (ros2.zport, odom_key)]
             sub = procs.start("sub", script("_ros2_subscriber.py", *[x for p, k in subs for x in ("--sub", f"{p}={k}")]))
@@ -165,7 +192,6 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         "ros2_native": {"cpu_pct": cpu["ros2"], "latency": lat_stats(native_lat("ros2", ros2.key))},
         "ros2_odom": {"latency": lat_stats(ros_lat), "unmatched": unmatched, "stamp_mismatch": mismatch,
                       "published": (st.get("ros2") or {}).get("published")},
-        "cdr_cost": _cdr_cost(2000 if quick else 20000),
     }
     out["cpu_ratio"] = ratio(cpu["ros2"], cpu["plain"])
     out["odom_vs_native_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["ros2_native"]["latency"]["p50_us"])
@@ -175,16 +201,31 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     return out
 
 
+def measure(quick: bool = False, frames: int | None = None) -> dict:
+    """The issue's case at the top level (2025-11 firmware: odom, joint_states,
+    system); `imu_tf`: 2026-02 firmware with publish_tf (six topics)."""
+    import tempfile
+
+    count = frames or int(RATE * (2 if quick else 10))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = _pair(count, imu=False, publish_tf=False, tmp=tmp)
+        out["imu_tf"] = _pair(count, imu=True, publish_tf=True, tmp=tmp)
+    out["cdr_cost"] = _cdr_cost(2000 if quick else 20000)
+    return out
+
+
 def render(r: dict) -> str:
     rows = []
-    for name, label in (("plain", "run: <p>/data"), ("ros2_native", "run --ros2: <p>/data"), ("ros2_odom", "run --ros2: agent/odom (CDR)")):
-        x = r[name]
-        L = x["latency"]
-        rows.append([label, L["n"], L["p50_us"], L["p99_us"], L["max_us"], x.get("cpu_pct")])
-    rows.append(["--ros2 / plain", None, None, None, None, r["cpu_ratio"]])
-    rows.append(["agent/odom / <p>/data (same daemon)", None, r["odom_vs_native_p50"], None, None, None])
-    rows.append(["targets (cpu <= 2x, p50 <= 1.5x)", None, "met" if r["latency_target_met"] else "MISSED", None, None,
-                 "met" if r["cpu_target_met"] else "MISSED"])
+    for tag, x0 in (("2025-11", r), ("2026-02 +tf", r["imu_tf"])):
+        for name, label in (("plain", "run: <p>/data"), ("ros2_native", "run --ros2: <p>/data"),
+                            ("ros2_odom", "run --ros2: agent/odom (CDR)")):
+            x = x0[name]
+            L = x["latency"]
+            rows.append([f"{tag} {label}", L["n"], L["p50_us"], L["p99_us"], L["max_us"], x.get("cpu_pct")])
+        rows.append([f"{tag} --ros2 / plain", None, None, None, None, x0["cpu_ratio"]])
+        rows.append([f"{tag} agent/odom / <p>/data (same daemon)", None, x0["odom_vs_native_p50"], None, None, None])
+        rows.append([f"{tag} targets (cpu <= 2x, p50 <= 1.5x)", None, "met" if x0["latency_target_met"] else "MISSED",
+                     None, None, "met" if x0["cpu_target_met"] else "MISSED"])
     t1 = table(f"ROS 2: serial -> subscriber at 100 Hz over {r['seconds']} s, side by side",
                ["path", "samples", "p50 us", "p99 us", "max us", "daemon cpu%"], rows)
     c = r["cdr_cost"]

@@ -79,6 +79,9 @@ def targets(res: dict) -> dict:
     if r2 and "error" not in r2:
         t["ros2_cpu_le_2x_plain"] = {"value": r2["cpu_ratio"], "met": r2["cpu_target_met"]}
         t["ros2_odom_p50_le_1_5x_native"] = {"value": r2["odom_vs_native_p50"], "met": r2["latency_target_met"]}
+        x = r2["imu_tf"]
+        t["ros2_imu_tf_cpu_le_2x_plain"] = {"value": x["cpu_ratio"], "met": x["cpu_target_met"]}
+        t["ros2_imu_tf_odom_p50_le_1_5x_native"] = {"value": x["odom_vs_native_p50"], "met": x["latency_target_met"]}
     th = res.get("throughput")
     if th and "error" not in th:
         t["zero_loss_ge_5000fps"] = {"value": th["max_zero_loss_fps"], "met": th["target_met"]}

@@ -27,5 +27,9 @@ def test_ros2_benchmark_json_line():
     # Every odom sample was matched to its frame through the native sample.
     assert r["ros2_odom"]["unmatched"] == 0 and r["ros2_odom"]["stamp_mismatch"] == 0
     assert r["ros2_odom"]["published"]["/agent/odom"] >= 30
-    for key in ("cpu_ratio", "odom_vs_native_p50", "cdr_cost"):
+    assert "cpu_ratio" in r  # None when a 0.3 s run is below /proc's 10 ms CPU resolution
+    for key in ("odom_vs_native_p50", "cdr_cost"):
         assert r[key] is not None
+    x = r["imu_tf"]  # 2026-02 frames with publish_tf: six topics
+    assert x["ros2_odom"]["unmatched"] == 0 and x["ros2_odom"]["stamp_mismatch"] == 0
+    assert set(x["ros2_odom"]["published"]) == {"/agent/odom", "/joint_states", "/agent/system", "/tf", "/agent/imu", "/agent/mag"}
