@@ -203,3 +203,20 @@ def test_malformed_cdr_raises_message_error(payload):
 def test_a_twist_is_not_a_twist_stamped():
     with pytest.raises(m.MessageError):
         m.twist_command(twist_cdr(0.1, 0, 0), stamped=True)
+
+
+def test_writer_follows_a_message_that_changes_size():
+    import numpy as np
+
+    msgs = m.McuDataMessages()
+    w = m.CdrWriter(m.JOINT_STATES.type_name)
+    j = msgs.fill_joint_states(random_data(random.Random(2), 10), RX_NS)
+    first = len(w.serialize(j))
+    j.name = j.name + ["a_fifth_joint_with_a_long_name"]
+    j.position, j.velocity = np.arange(5.0), np.arange(5.0)
+    grown = bytes(w.serialize(j))
+    assert len(grown) > first
+    assert TS.deserialize_cdr(grown, m.JOINT_STATES.type_name).name[-1] == "a_fifth_joint_with_a_long_name"
+    j.name, j.position, j.velocity = ["a"], np.zeros(1), np.zeros(1)
+    shrunk = bytes(w.serialize(j))
+    assert shrunk == bytes(TS.serialize_cdr(j, m.JOINT_STATES.type_name))

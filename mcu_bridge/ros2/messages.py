@@ -14,6 +14,7 @@ does not change (it does not: the frame ids and joint names are fixed).
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -86,11 +87,18 @@ class CdrWriter:
     def serialize(self, message) -> bytearray:
         """The CDR bytes of `message`. The buffer is overwritten by the next
         call: hand it to something that copies (a Zenoh put does)."""
+        if self._buf:
+            # The templates keep their size (fixed strings and array lengths):
+            # write into the last buffer and only size it again if that fails.
+            try:
+                if self._msgdef.serialize_cdr_le(self._body, 0, message, self._ts) + 4 == len(self._buf):
+                    return self._buf
+            except (IndexError, ValueError, struct.error):  # larger than before: past the end
+                pass
         size = 4 + self._msgdef.getsize_cdr(0, message, self._ts)
-        if size != len(self._buf):
-            self._buf = bytearray(size)
-            self._buf[:4] = CDR_LE_HEADER
-            self._body = memoryview(self._buf)[4:]
+        self._buf = bytearray(size)
+        self._buf[:4] = CDR_LE_HEADER
+        self._body = memoryview(self._buf)[4:]
         end = self._msgdef.serialize_cdr_le(self._body, 0, message, self._ts)
         assert end + 4 == size
         return self._buf
