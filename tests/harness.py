@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import json
 import socket
+import time
 import uuid
 
 import msgspec
@@ -16,6 +17,15 @@ import zenoh
 from mcu_bridge.bridge import Bridge
 from mcu_bridge.config import build_config, zenoh_config
 from mcu_bridge.zenoh_async import Subscription, get_replies
+
+
+async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
+    """Wait for `pred()` to hold (polling every 10 ms); AssertionError after `timeout`."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what} not met within {timeout} s")
+        await asyncio.sleep(0.01)
 
 
 def free_port() -> int:
@@ -78,12 +88,11 @@ class RunningBridge:
     async def __aenter__(self) -> RunningBridge:
         self.task = asyncio.create_task(self.bridge.run(self.stop))
         # Wait for the Zenoh side to be up before connecting a client to it.
-        for _ in range(200):
-            if self.bridge._session is not None and self.bridge.router is not None:
-                break
-            if self.task.done():
-                self.task.result()
-            await asyncio.sleep(0.02)
+        ready = asyncio.ensure_future(self.bridge.ready.wait())
+        await asyncio.wait({ready, self.task}, timeout=10, return_when=asyncio.FIRST_COMPLETED)
+        if self.task.done():
+            ready.cancel()
+            self.task.result()
         self.session = await open_session(self.zport)
         return self
 

@@ -27,7 +27,7 @@ def main() -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(conf)
     h = m.type_hash(m.CMD_VEL.type_name)
-    node = NodeIdentity(domain_id=domain, zid=str(session.zid()), name="teleop")
+    node = NodeIdentity(domain_id=domain, zid=str(session.info.zid()), name="teleop")
     token_key = node.entity_token(1, PUBLISHER, "/cmd_vel", m.CMD_VEL.type_name, h, AGENT_QOS)
     tokens = [session.liveliness().declare_token(node.node_token()), session.liveliness().declare_token(token_key)]
     gid = entity_gid(token_key)

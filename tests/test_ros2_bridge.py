@@ -179,7 +179,7 @@ async def test_liveliness_shows_every_entity(router, domain):
         mcu, router, domain, ros2__publish_tf=True, ros2__namespace="robot7"
     ) as rb:
         await rb.wait_connected()
-        zid = str(rb.bridge._session.zid())
+        zid = str(rb.bridge._session.info.zid())
         ros = await open_session(router.zport)
         try:
             # The IMU's publishers appear with the first 2026-02 frame.

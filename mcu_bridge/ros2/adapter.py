@@ -46,7 +46,7 @@ class Ros2Adapter:
         self._router = router
         self._loop = loop
         self._opts = opts
-        self._zid = str(session.zid())
+        self._zid = str(session.info.zid())
         self.identity = identity(opts, self._zid)
         self._msgs = m.McuDataMessages(frame_odom=opts.frame_odom, frame_base=opts.frame_base)
         self._tokens: list = []
