@@ -220,3 +220,18 @@ def test_writer_follows_a_message_that_changes_size():
     j.name, j.position, j.velocity = ["a"], np.zeros(1), np.zeros(1)
     shrunk = bytes(w.serialize(j))
     assert shrunk == bytes(TS.serialize_cdr(j, m.JOINT_STATES.type_name))
+
+
+def test_nan_from_the_firmware_stays_nan_in_cdr():
+    # JSON has no NaN (the native path writes null); CDR doubles carry it as is.
+    import msgspec
+
+    from mcu_bridge.protocol import McuDof, McuPower
+
+    d = random_data(random.Random(4), 10)
+    d = msgspec.structs.replace(d, transform=McuDof(math.nan, 1.0, math.inf), battery1=McuPower(math.nan, 2.0))
+    msgs = m.McuDataMessages()
+    o = cdr(msgs, "odom", d)
+    assert math.isnan(o.pose.pose.position.x) and o.pose.pose.position.y == 1.0
+    s = cdr(msgs, "system", d)
+    assert math.isnan(s.battery1.voltage) and s.battery1.current == 2.0
