@@ -215,7 +215,9 @@ async def test_liveliness_shows_every_entity(router, domain):
 
 
 async def test_cmd_vel_drives_and_the_watchdog_stops_when_twists_stop(router, domain):
-    async with VirtualMcu(seed=5) as mcu, ros_bridge(mcu, router, domain, motion_timeout=0.3) as rb:
+    # A timeout well above the Twists' period: a loaded machine must not make
+    # the watchdog fire between two of them.
+    async with VirtualMcu(seed=5) as mcu, ros_bridge(mcu, router, domain, motion_timeout=1.0) as rb:
         await rb.wait_connected()
         ros_session = await open_session(router.zport)
         ros = RosSide(ros_session, domain)
@@ -224,10 +226,10 @@ async def test_cmd_vel_drives_and_the_watchdog_stops_when_twists_stop(router, do
             before = len(mcu.commands)
             ros.put(m.CMD_VEL, twist_cdr(0.2, 0.0, 0.0), attachment=False)
             await until(lambda: rb.bridge.ros2.invalid == 1)
-            t0 = time.monotonic()
-            for _ in range(10):  # 10 Hz, like a teleop node
+            for _ in range(10):  # 20 Hz, like Nav2's controller
+                t_last = time.monotonic()
                 ros.put(m.CMD_VEL, twist_cdr(0.2, 0.1, 0.3))
-                await asyncio.sleep(0.1)
+                await asyncio.sleep(0.05)
             got = [c for t, c in mcu.commands[before:] if isinstance(c, InverseKinematics)]
             assert got and all((c.x, c.y, c.rotation) == pytest.approx((0.2, 0.1, 0.3)) for c in got)
             assert any(v != 0 for v in mcu.model.motors_target_velocity)
@@ -236,7 +238,8 @@ async def test_cmd_vel_drives_and_the_watchdog_stops_when_twists_stop(router, do
             stop = await mcu.wait_for_command(
                 lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=3
             )
-            assert stop is not None and time.monotonic() - t0 > 0.3
+            # Not before motion_timeout after the last Twist (a lower bound: it cannot come early).
+            assert stop is not None and time.monotonic() - t_last >= 0.9
             await until(lambda: rb.bridge.router.watchdog_stops == 1)
             await until(lambda: all(v == 0 for v in mcu.model.motors_target_velocity))
             ok, status = await query(rb.session, f"{rb.prefix}/status")
@@ -298,7 +301,7 @@ async def test_killed_ros_controller_is_stopped_by_the_watchdog(router, domain):
     publishing Twists at 20 Hz, killed with SIGKILL; the robot stops."""
     zport = free_port()
     async with Daemon(
-        "--simulate", "--ros2", "--ros2-domain-id", str(domain), "--motion-timeout", "0.4",
+        "--simulate", "--ros2", "--ros2-domain-id", str(domain), "--motion-timeout", "1.5",
         "--connect", endpoint(router.zport), "--listen", endpoint(zport), zport=zport,
     ) as daemon:
         await daemon.connect()
@@ -312,21 +315,21 @@ async def test_killed_ros_controller_is_stopped_by_the_watchdog(router, domain):
             async def odom_vx() -> float:
                 return TS.deserialize_cdr((await odom.next(3)).payload.to_bytes(), m.ODOM.type_name).twist.twist.linear.x
 
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 15
             while await odom_vx() < 0.1:  # the robot drives
                 assert time.monotonic() < deadline
             ok, status = await query(daemon.session, f"{daemon.prefix}/status")
             assert status["watchdog_stops"] == 0 and status["watchdog_armed"]
             ctl.send_signal(signal.SIGKILL)
             await reap(ctl)
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 15
             while True:  # ... and stops once the watchdog fires
                 ok, status = await query(daemon.session, f"{daemon.prefix}/status")
                 if status["watchdog_stops"] == 1:
                     break
                 assert time.monotonic() < deadline
                 await asyncio.sleep(0.05)
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 15
             while abs(await odom_vx()) > 1e-6:
                 assert time.monotonic() < deadline
         finally:

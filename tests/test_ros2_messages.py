@@ -233,5 +233,9 @@ def test_nan_from_the_firmware_stays_nan_in_cdr():
     msgs = m.McuDataMessages()
     o = cdr(msgs, "odom", d)
     assert math.isnan(o.pose.pose.position.x) and o.pose.pose.position.y == 1.0
+    q = o.pose.pose.orientation  # an infinite yaw: no rotation to give
+    assert all(math.isnan(v) for v in (q.x, q.y, q.z, q.w))
+    tf = cdr(msgs, "tf", d)
+    assert math.isnan(tf.transforms[0].transform.rotation.w)
     s = cdr(msgs, "system", d)
     assert math.isnan(s.battery1.voltage) and s.battery1.current == 2.0

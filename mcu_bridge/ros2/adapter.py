@@ -57,6 +57,7 @@ class Ros2Adapter:
         self.invalid = 0
         self.refused_read_only = 0
         self.commands_failed = 0
+        self.publish_errors = 0
         self._warned: set[str] = set()
         self._pending_motion = None
         self._motion_task: asyncio.Task | None = None
@@ -118,6 +119,13 @@ class Ros2Adapter:
     def on_data(self, d: McuData, rx_ns: int) -> None:
         if self._closed:
             return
+        try:
+            self._publish(d, rx_ns)
+        except Exception as e:  # never let the ROS side break the native path
+            self.publish_errors += 1
+            self._warn_once(f"publish:{type(e).__name__}", f"ROS 2 publishing failed: {type(e).__name__}: {e}")
+
+    def _publish(self, d: McuData, rx_ns: int) -> None:
         now = time.time_ns()
         msgs = self._msgs
         self._put(self._odom, msgs.fill_odom(d, rx_ns), now)
@@ -240,6 +248,7 @@ class Ros2Adapter:
             invalid=self.invalid,
             refused_read_only=self.refused_read_only,
             commands_failed=self.commands_failed,
+            publish_errors=self.publish_errors,
         )
 
     async def close(self) -> None:

@@ -273,7 +273,11 @@ class McuDataMessages:
 
 
 def _yaw_quaternion(q, yaw: float) -> None:
-    # tf2's setRPY(0, 0, yaw): a rotation about z only.
+    # tf2's setRPY(0, 0, yaw): a rotation about z only. A non-finite yaw
+    # from the firmware (math.sin(inf) raises) gives an all-NaN rotation.
+    if not math.isfinite(yaw):
+        q.x = q.y = q.z = q.w = math.nan
+        return
     half = yaw * 0.5
     q.x, q.y, q.z, q.w = 0.0, 0.0, math.sin(half), math.cos(half)
 

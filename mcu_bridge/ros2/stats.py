@@ -20,3 +20,6 @@ class Ros2Status(msgspec.Struct, kw_only=True):
     refused_read_only: int
     #: Commands that failed otherwise (not_connected, timeout...).
     commands_failed: int
+    #: Frames the ROS side could not publish (logged once per kind; the
+    #: native keys are published regardless).
+    publish_errors: int = 0
