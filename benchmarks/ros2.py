@@ -60,32 +60,36 @@ def _cdr_cost(n: int) -> dict:
     names = [m.ODOM.type_name, m.JOINT_STATES.type_name, m.SYSTEM.type_name]
     enc = msgspec.json.Encoder()
 
-    def best(fn) -> float:
-        out = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-        return min(out) / n * 1e6
+    # Short rounds, the three interleaved, best of each: a shared machine's
+    # noise hits all alike and the minimum is what the code itself costs.
+    rounds = 10
+    per = max(1, n // rounds)
 
     def ours():
-        for i in range(n):
+        for i in range(per):
             d = frames[i & 255]
             for w, fill in writers:
                 w.serialize(fill(d, i))
 
     def library():
-        for i in range(n):
+        for i in range(per):
             d = frames[i & 255]
             for (_, fill), name in zip(writers, names):
                 ts.serialize_cdr(fill(d, i), name)
 
     def native():
-        for i in range(n):
+        for i in range(per):
             enc.encode(frames[i & 255])
 
-    return {"frames": n, "ours_us": round(best(ours), 1), "serialize_cdr_us": round(best(library), 1),
-            "json_us": round(best(native), 1)}
+    best = {"ours": float("inf"), "library": float("inf"), "native": float("inf")}
+    for _ in range(rounds):
+        for key, fn in (("ours", ours), ("library", library), ("native", native)):
+            t0 = time.perf_counter()
+            fn()
+            best[key] = min(best[key], (time.perf_counter() - t0) / per * 1e6)
+
+    return {"frames": per * rounds, "ours_us": round(best["ours"], 1), "serialize_cdr_us": round(best["library"], 1),
+            "json_us": round(best["native"], 1)}
 
 
 def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int], int, int]:
@@ -229,7 +233,7 @@ def render(r: dict) -> str:
     t1 = table(f"ROS 2: serial -> subscriber at 100 Hz over {r['seconds']} s, side by side",
                ["path", "samples", "p50 us", "p99 us", "max us", "daemon cpu%"], rows)
     c = r["cdr_cost"]
-    t2 = table(f"ROS 2: per-frame conversion cost, {c['frames']:,} frames (best of 3)", ["what", "us per frame"], [
+    t2 = table(f"ROS 2: per-frame conversion cost, {c['frames']:,} frames (best of 10 interleaved rounds)", ["what", "us per frame"], [
         ["odom + joint_states + system, templates + reused buffers", c["ours_us"]],
         ["the same with rosbags serialize_cdr (fresh buffers)", c["serialize_cdr_us"]],
         ["native path: msgspec JSON encode of the McuData", c["json_us"]],
