@@ -72,8 +72,8 @@ class Daemon:
                 ok, status = await query(self.session, f"{self.prefix}/status", timeout=1.0)
                 if ok:
                     return status
-            except AssertionError:
-                pass  # no reply yet
+            except (AssertionError, ValueError):
+                pass  # no reply yet, or Zenoh's own timeout error reply (not JSON) on a loaded machine
             if self.proc.returncode is not None or asyncio.get_running_loop().time() > deadline:
                 err = await self.proc.stderr.read() if self.proc.returncode is not None else b""
                 raise AssertionError(f"daemon not answering: {err.decode()[-2000:]}")

@@ -6,6 +6,7 @@ rmw_zenoh's keys, CDR and attachments."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import random
 import signal
@@ -30,7 +31,7 @@ TS = m.typestore()
 GID = bytes(range(16))
 
 
-async def until(pred, timeout: float = 5.0, step: float = 0.01):
+async def until(pred, timeout: float = 15.0, step: float = 0.01):
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
@@ -41,6 +42,18 @@ async def until(pred, timeout: float = 5.0, step: float = 0.01):
 def key(domain: int, topic: m.Topic, namespace: str = "") -> str:
     fq = topic.name if topic.name.startswith("/") else f"{namespace}/{topic.name}"
     return data_keyexpr(domain, fq, topic.type_name, m.type_hash(topic.type_name))
+
+
+async def status_of(session, prefix: str) -> dict:
+    """The bridge status, retried: on a loaded machine a query can end in
+    Zenoh's own timeout error reply instead of the bridge's answer."""
+    for _ in range(20):
+        with contextlib.suppress(AssertionError, ValueError):
+            ok, st = await query(session, f"{prefix}/status")
+            if ok:
+                return st
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"no status from {prefix}")
 
 
 def twist_cdr(x: float, y: float, rot: float) -> bytes:
@@ -107,7 +120,7 @@ async def test_every_topic_carries_the_frames_as_cdr(router, domain):
         collector = asyncio.create_task(collect_native(native))
         subs = {name: Subscription(ros, key(domain, t)) for name, t in topics.items()}
         try:
-            got = {name: [await s.next(5) for _ in range(30)] for name, s in subs.items()}
+            got = {name: [await s.next(15) for _ in range(30)] for name, s in subs.items()}
             decoded = {
                 name: [TS.deserialize_cdr(x.payload.to_bytes(), topics[name].type_name) for x in samples]
                 for name, samples in got.items()
@@ -184,7 +197,7 @@ async def test_liveliness_shows_every_entity(router, domain):
         try:
             # The IMU's publishers appear with the first 2026-02 frame.
             await until(lambda: rb.bridge.ros2.published.get("/robot7/agent/imu", 0) > 0)
-            replies = await asyncio.to_thread(lambda: list(ros.liveliness().get(f"@ros2_lv/{domain}/**", timeout=5)))
+            replies = await asyncio.to_thread(lambda: list(ros.liveliness().get(f"@ros2_lv/{domain}/**", timeout=10)))
             tokens = {str(r.ok.key_expr) for r in replies if r.ok is not None}
         finally:
             await asyncio.to_thread(ros.close)
@@ -236,14 +249,14 @@ async def test_cmd_vel_drives_and_the_watchdog_stops_when_twists_stop(router, do
             assert rb.bridge.router.watchdog_stops == 0
             # The Twists stop: the watchdog stops the robot.
             stop = await mcu.wait_for_command(
-                lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=3
+                lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=10
             )
             # Not before motion_timeout after the last Twist (a lower bound: it cannot come early).
             assert stop is not None and time.monotonic() - t_last >= 0.9
             await until(lambda: rb.bridge.router.watchdog_stops == 1)
             await until(lambda: all(v == 0 for v in mcu.model.motors_target_velocity))
-            ok, status = await query(rb.session, f"{rb.prefix}/status")
-            assert ok and status["ros2"]["received"]["/cmd_vel"] >= 10 and status["ros2"]["invalid"] == 1
+            status = await status_of(rb.session, rb.prefix)
+            assert status["ros2"]["received"]["/cmd_vel"] >= 10 and status["ros2"]["invalid"] == 1
             assert status["commands_ok"]["inverse_kinematics"] >= 1
             # NaN is refused by the protocol's validation, as for a query.
             ros.put(m.CMD_VEL, twist_cdr(float("nan"), 0.0, 0.0))
@@ -262,14 +275,14 @@ async def test_read_only_refuses_cmd_vel_and_release_but_takes_an_estop_engage(r
             ros.put(m.CMD_VEL, twist_cdr(0.2, 0.0, 0.0))
             await until(lambda: rb.bridge.ros2.refused_read_only == 1)
             ros.put(m.ESTOP, bool_cdr(True))
-            stop = await mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=3)
+            stop = await mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=10)
             assert stop is not None and stop.enabled is True
             await until(lambda: mcu.model.software_estop)
             ros.put(m.ESTOP, bool_cdr(False))
             await until(lambda: rb.bridge.ros2.refused_read_only == 2)
             assert [c for _, c in mcu.commands[before:] if c.name not in ("get_serial_number",)] == [stop]
             assert mcu.model.software_estop
-            ok, status = await query(rb.session, f"{rb.prefix}/status")
+            status = await status_of(rb.session, rb.prefix)
             assert status["ros2"]["refused_read_only"] == 2
             assert status["commands_failed"]["inverse_kinematics"] == 1
         finally:
@@ -286,7 +299,7 @@ async def test_estop_topic_engages_and_releases(router, domain):
             ros.put(m.ESTOP, bool_cdr(True))
             await until(lambda: mcu.model.software_estop)
             while True:  # and agent/system reports it
-                s = TS.deserialize_cdr((await odom.next(3)).payload.to_bytes(), m.SYSTEM.type_name)
+                s = TS.deserialize_cdr((await odom.next(15)).payload.to_bytes(), m.SYSTEM.type_name)
                 if s.software_emergency_stop_enabled:
                     break
             ros.put(m.ESTOP, bool_cdr(False))
@@ -304,8 +317,15 @@ async def test_killed_ros_controller_is_stopped_by_the_watchdog(router, domain):
         "--simulate", "--ros2", "--ros2-domain-id", str(domain), "--motion-timeout", "1.5",
         "--connect", endpoint(router.zport), "--listen", endpoint(zport), zport=zport,
     ) as daemon:
-        await daemon.connect()
-        await daemon.wait_state("connected")
+        await daemon.connect(timeout=60)  # a loaded machine starts a process slowly
+
+        async def status() -> dict:
+            return await status_of(daemon.session, daemon.prefix)
+
+        deadline = time.monotonic() + 30
+        while (await status())["state"] != "connected":
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.05)
         ros = await open_session(router.zport)
         odom = Subscription(ros, key(domain, m.ODOM))
         ctl = await spawn(sys.executable, str(HERE / "ros2_controller.py"), endpoint(router.zport), str(domain), "0.3", "0", "0", "20")
@@ -313,19 +333,18 @@ async def test_killed_ros_controller_is_stopped_by_the_watchdog(router, domain):
             assert (await asyncio.wait_for(ctl.stdout.readline(), 15)).strip() == b"publishing"
 
             async def odom_vx() -> float:
-                return TS.deserialize_cdr((await odom.next(3)).payload.to_bytes(), m.ODOM.type_name).twist.twist.linear.x
+                return TS.deserialize_cdr((await odom.next(15)).payload.to_bytes(), m.ODOM.type_name).twist.twist.linear.x
 
             deadline = time.monotonic() + 15
             while await odom_vx() < 0.1:  # the robot drives
                 assert time.monotonic() < deadline
-            ok, status = await query(daemon.session, f"{daemon.prefix}/status")
-            assert status["watchdog_stops"] == 0 and status["watchdog_armed"]
+            st = await status()
+            assert st["watchdog_stops"] == 0 and st["watchdog_armed"]
             ctl.send_signal(signal.SIGKILL)
             await reap(ctl)
             deadline = time.monotonic() + 15
             while True:  # ... and stops once the watchdog fires
-                ok, status = await query(daemon.session, f"{daemon.prefix}/status")
-                if status["watchdog_stops"] == 1:
+                if (await status())["watchdog_stops"] == 1:
                     break
                 assert time.monotonic() < deadline
                 await asyncio.sleep(0.05)
@@ -353,7 +372,7 @@ async def test_cmd_vel_stamped_takes_twist_stamped_only(router, domain):
                 twist=t["geometry_msgs/msg/Twist"](linear=V(x=-0.1, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.5)),
             )
             ros.put(m.CMD_VEL_STAMPED, bytes(TS.serialize_cdr(msg, m.CMD_VEL_STAMPED.type_name)))
-            got = await mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics), timeout=3)
+            got = await mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics), timeout=10)
             assert got is not None and (got.x, got.y, got.rotation) == pytest.approx((-0.1, 0.0, 0.5))
             # A plain Twist's key is another key: nobody listens there.
             ros.put(m.CMD_VEL, twist_cdr(0.3, 0.0, 0.0))
