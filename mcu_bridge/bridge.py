@@ -160,6 +160,7 @@ class Bridge:
         self._replies_pending = 0
         self.replies_dropped = 0
         self.queries_busy = 0
+        self.ros2 = None  # the ROS 2 side (mcu_bridge/ros2/), with --ros2
 
     # --- lifecycle --------------------------------------------------------
 
@@ -244,6 +245,11 @@ class Bridge:
                 f"{p}/bridges/*", self._zenoh_callback(self._on_bridge_token), history=True
             )
         )
+        if cfg.ros2.enabled:
+            from .ros2.adapter import Ros2Adapter
+
+            self.ros2 = Ros2Adapter(s, cfg.ros2, self.router, loop=self._loop)
+            log.info("ROS 2 (rmw_zenoh): domain %d, node %s", cfg.ros2.domain_id, self.ros2.status().node)
 
         self._spawn(self._status_loop(), "status")
         log.info(
@@ -345,6 +351,8 @@ class Bridge:
             # First, before any await: from here on nothing that moves is
             # accepted or written, so the stop below is the last word.
             self.router.begin_close()
+        if self.ros2 is not None:
+            await self.ros2.close()  # no ROS command arrives any more
         if self.router is not None and self.link is not None and not self.cfg.read_only:
             await self._final_stop()
         for q in list(self._declared):
@@ -414,6 +422,7 @@ class Bridge:
                 if type(frame) is not McuData:
                     self._on_reply_frame(frame)
             return
+        ros2 = self.ros2
         for frame in frames:
             key = FRAME_KEY[type(frame)]
             payload = self._encoder.encode(frame)
@@ -432,6 +441,8 @@ class Bridge:
             else:
                 self._put(pub, payload, att)
             self.frames_published += 1
+            if ros2 is not None and key == "data":
+                ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
             if key != "data":
                 self._on_reply_frame(frame)
         if self.stalled:
@@ -654,6 +665,7 @@ class Bridge:
             open_fds=_open_fds(),
             prefix=self.prefix,
             version=__version__,
+            ros2=self.ros2.status() if self.ros2 is not None else None,
         )
 
     def _watch_zenoh_links(self) -> None:
