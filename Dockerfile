@@ -39,7 +39,8 @@ RUN groupadd --system mcu-bridge \
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY mcu_bridge ./mcu_bridge
-RUN pip install --no-cache-dir . \
+# With the ros2 extra, so `run --ros2` works in the image (pure Python + numpy).
+RUN pip install --no-cache-dir '.[ros2]' \
  && cd / && rm -rf /src
 
 # Default configuration (every option at its default). Mount your own over it:

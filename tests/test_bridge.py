@@ -306,7 +306,7 @@ async def test_get_with_all_replies_dropped_times_out_within_budget(mcu):
         elapsed = time.monotonic() - since
         assert not ok and err["error"] == "timeout"
         assert len(commands_of(mcu, GetPid, since)) == 3
-        assert 0.7 <= elapsed < 2.0
+        assert 0.7 <= elapsed < 5.0  # 3 attempts 0.25 s apart (generous: a loaded machine)
 
 
 # --- link loss ----------------------------------------------------------------

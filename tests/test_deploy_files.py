@@ -367,7 +367,7 @@ def test_dockerfile_base_and_install():
     copies = _docker("COPY")
     assert "pyproject.toml README.md ./" in copies
     assert "mcu_bridge ./mcu_bridge" in copies
-    assert any("pip install --no-cache-dir ." in run for run in _docker("RUN"))
+    assert any("pip install --no-cache-dir '.[ros2]'" in run for run in _docker("RUN"))
 
 
 def test_dockerfile_runs_as_non_root_in_dialout():
