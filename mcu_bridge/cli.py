@@ -247,6 +247,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_client_arguments(p)
     p.set_defaults(func=cmd_status)
 
+    from . import certs, zenoh_router  # issue 16: `certs` and `router`
+
+    p = sub.add_parser("certs", help="a fleet's CA and identities for mutual TLS (see README, Security)")
+    certs.add_arguments(p)
+    p.set_defaults(func=certs.run)
+    p = sub.add_parser("router", help="run a Zenoh router (with --secure DIR: mTLS and access control)")
+    zenoh_router.add_arguments(p)
+    p.set_defaults(func=zenoh_router.run)
+
     p = sub.add_parser("schema", help="write JSON Schemas of every payload and command")
     p.add_argument("--out", default="schemas", help="directory (default: schemas)")
     p.set_defaults(func=cmd_schema)

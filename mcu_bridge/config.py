@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 import msgspec
 
+from .certs import unreadable_tls_file
 from .protocol import REVISION_2025_11, REVISION_2026_02
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -261,6 +262,8 @@ def _check_ranges(cfg: BridgeConfig) -> None:
     need(_valid_prefix(cfg.prefix), f"prefix {cfg.prefix!r} is not a valid Zenoh key (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
     if cfg.zenoh.config_file and not Path(cfg.zenoh.config_file).is_file():
         raise ConfigError(f"zenoh config file not found: {cfg.zenoh.config_file}")
+    if problem := unreadable_tls_file(cfg.zenoh.config_file, cfg.zenoh.listen, cfg.zenoh.connect):
+        raise ConfigError(problem)
 
 
 def _valid_prefix(prefix: str) -> bool:
