@@ -1,0 +1,472 @@
+"""Issue 16, as real processes with real TLS on loopback: a fleet made with
+`mcu-bridge certs`, `mcu-bridge router --secure`, a bridge on the simulator
+with its robot identity, and the CLI with each identity's config.
+
+Each refusal is checked beside the same thing allowed, so a test cannot
+pass because nothing works at all.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import re
+import signal
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from cryptography import x509
+from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+from harness import free_port, unique_prefix
+from mcu_bridge import certs
+
+ROOT = Path(__file__).resolve().parent.parent
+MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
+
+
+# --- processes ---------------------------------------------------------------------
+
+
+def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([*MCU_BRIDGE, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+class Proc:
+    """A long-running child; output goes to files (a full pipe would stall it)."""
+
+    def __init__(self, name: str, args: list[str], logdir: Path) -> None:
+        self.out = logdir / f"{name}.out"
+        self.err = logdir / f"{name}.err"
+        with open(self.out, "wb") as o, open(self.err, "wb") as e:
+            self.proc = subprocess.Popen([*MCU_BRIDGE, *args], stdout=o, stderr=e, cwd=ROOT)
+
+    def text(self) -> str:
+        return self.out.read_text() + self.err.read_text()
+
+    def wait_for_output(self, pattern: str, timeout: float = 20.0) -> str:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            text = self.text()
+            if re.search(pattern, text):
+                return text
+            assert self.proc.poll() is None, f"exited {self.proc.returncode}: {text[-2000:]}"
+            time.sleep(0.05)
+        raise AssertionError(f"no {pattern!r} within {timeout} s: {self.text()[-2000:]}")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 10.0) -> int:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, sig)
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            return self.proc.wait()
+
+
+def open_as(config_file: Path) -> zenoh.Session:
+    return zenoh.open(zenoh.Config.from_file(str(config_file)))
+
+
+def replies(session: zenoh.Session, selector: str, payload: bytes | None = None, timeout: float = 3.0) -> list:
+    # Every matching queryable is asked and every reply kept (by default Zenoh
+    # keeps one reply per key), so an impostor's answer would show.
+    kw = {"timeout": timeout, "target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
+    if payload is not None:
+        kw["payload"] = payload
+    return list(session.get(selector, **kw))  # ends when Zenoh finalizes the query
+
+
+def ok_bodies(rs: list) -> list[dict]:
+    return [json.loads(r.ok.payload.to_bytes()) for r in rs if r.ok is not None]
+
+
+def write_config(path: Path, endpoint: str, tls: dict | None) -> Path:
+    conf = {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    if tls is not None:
+        conf["transport"] = {"link": {"tls": tls}}
+    path.write_text(json.dumps(conf))
+    return path
+
+
+class Queryable:
+    """A queryable declared under some identity; counts the queries it gets."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.count = 0
+        self._lock = threading.Lock()
+
+        def on_query(q: zenoh.Query) -> None:
+            with self._lock:
+                self.count += 1
+            q.reply(q.key_expr, json.dumps({"impostor": True}))
+
+        self.q = session.declare_queryable(key, on_query)
+
+
+# --- the fleet --------------------------------------------------------------------
+
+
+class Fleet:
+    def __init__(self, base: Path) -> None:
+        self.dir = base / "fleet"
+        self.logs = base
+        self.port = free_port()
+        self.endpoint = f"tls/127.0.0.1:{self.port}"
+        self.p1 = unique_prefix("sec1")
+        self.p2 = unique_prefix("sec2")
+        self.procs: list[Proc] = []
+        self.sessions: list[zenoh.Session] = []
+
+    def conf(self, name: str) -> Path:
+        return self.dir / f"{name}.json5"
+
+    def session(self, name: str | Path) -> zenoh.Session:
+        s = open_as(name if isinstance(name, Path) else self.conf(name))
+        self.sessions.append(s)
+        return s
+
+    def spawn(self, name: str, *args: str) -> Proc:
+        p = Proc(name, list(args), self.logs)
+        self.procs.append(p)
+        return p
+
+    def bridge_status(self, prefix: str | None = None) -> dict:
+        bodies = ok_bodies(replies(self.alice, f"{prefix or self.p1}/status"))
+        assert len(bodies) == 1, bodies
+        return bodies[0]
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    f = Fleet(tmp_path_factory.mktemp("security"))
+    d = str(f.dir)
+    steps = [
+        ("init", d),
+        ("issue", d, "router", "--role", "router"),
+        ("issue", d, "robot1", "--role", "robot", "--prefix", f.p1, "--connect", f.endpoint),
+        ("issue", d, "robot2", "--role", "robot", "--prefix", f.p2, "--connect", f.endpoint),
+        ("issue", d, "alice", "--role", "controller", "--connect", f.endpoint),
+        ("issue", d, "mon", "--role", "monitor", "--connect", f.endpoint),
+    ]
+    for step in steps:
+        r = cli("certs", *step)
+        assert r.returncode == 0, (step, r.stderr)
+    try:
+        f.router = f.spawn("router", "router", "--secure", d, "--listen", f.endpoint)
+        f.router.wait_for_output(r"listening on tls/127\.0\.0\.1")
+        f.bridge = f.spawn("bridge", "run", "--simulate", "--prefix", f.p1, "--zenoh-config", str(f.conf("robot1")))
+        f.alice = f.session("alice")
+        deadline = time.monotonic() + 30
+        while True:  # the bridge is up once its status, through the router, says connected
+            bodies = ok_bodies(replies(f.alice, f"{f.p1}/status", timeout=1.0))
+            if bodies and bodies[0]["state"] == "connected" and bodies[0]["last_frame_age_s"] is not None:
+                break
+            assert f.bridge.proc.poll() is None, f.bridge.text()
+            assert time.monotonic() < deadline, f.bridge.text()
+            time.sleep(0.1)
+        yield f
+    finally:
+        for s in f.sessions:
+            s.close()
+        for p in reversed(f.procs):
+            p.stop()
+
+
+# --- certs init / issue ------------------------------------------------------------
+
+
+def test_certs_files_modes_extensions_and_registry(fleet):
+    d = fleet.dir
+    for key in ("ca-key.pem", "router-key.pem", "robot1-key.pem", "alice-key.pem", "mon-key.pem"):
+        assert stat.S_IMODE((d / key).stat().st_mode) == 0o600, key
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    for name, eku, san in (
+        ("robot1", {ExtendedKeyUsageOID.CLIENT_AUTH}, None),
+        ("alice", {ExtendedKeyUsageOID.CLIENT_AUTH}, None),
+        ("router", {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}, {"localhost", "127.0.0.1"}),
+    ):
+        cert = x509.load_pem_x509_certificate((d / f"{name}.pem").read_bytes())
+        assert cert.version == x509.Version.v3
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        assert cert.issuer == ca.subject
+        assert not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        assert cert.extensions.get_extension_for_class(x509.KeyUsage).value.digital_signature
+        assert set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == eku
+        if san is not None:
+            names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+            assert {str(n.value) for n in names} == san
+    registry = {i.name: (i.role, i.prefixes) for i in certs.load_registry(d)}
+    assert registry == {
+        "router": ("router", []),
+        "robot1": ("robot", [fleet.p1]),
+        "robot2": ("robot", [fleet.p2]),
+        "alice": ("controller", ["**"]),
+        "mon": ("monitor", ["**"]),
+    }
+    conf = zenoh.Config.from_file(str(d / "alice.json5"))  # a complete config, as Zenoh reads it
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == [fleet.endpoint]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("transport/link/tls/connect_certificate")) == str((d / "alice.pem").resolve())
+
+
+def test_certs_refuse_to_overwrite(fleet, tmp_path):
+    before = (fleet.dir / "ca-key.pem").read_bytes()
+    r = cli("certs", "init", str(fleet.dir))
+    assert r.returncode == 1 and "refusing to overwrite" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert (fleet.dir / "ca-key.pem").read_bytes() == before
+    r = cli("certs", "issue", str(fleet.dir), "alice", "--role", "controller")
+    assert r.returncode == 1 and "already issued" in r.stderr
+    r = cli("certs", "issue", str(fleet.dir), "robot3", "--role", "robot", "--prefix", fleet.p1)
+    assert r.returncode == 1 and "already served by robot robot1" in r.stderr
+    r = cli("certs", "issue", str(fleet.dir), "router2", "--role", "router")
+    assert r.returncode == 1 and "one per directory" in r.stderr
+
+
+# --- what each role can do ----------------------------------------------------------
+
+
+def test_controller_call_drives_the_simulator(fleet):
+    seen = []
+    sub = fleet.alice.declare_subscriber(f"{fleet.p1}/data", lambda s: seen.append(json.loads(s.payload.to_bytes())))
+    try:
+        r = cli("call", "motor", "motor=1", "velocity=1.5", "--prefix", fleet.p1, "--zenoh-config", str(fleet.conf("alice")))
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert json.loads(r.stdout) == {"ok": True}
+        deadline = time.monotonic() + 5
+        # The MCU got it: its own telemetry shows the new target (until the watchdog stops it).
+        while not any(d["motors_target_velocity"][1] == 1.5 for d in list(seen)):
+            assert time.monotonic() < deadline, seen[-1:]
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+    assert fleet.bridge_status()["commands_ok"].get("motor", 0) >= 1
+
+
+def test_monitor_status_watch_and_gets_work(fleet):
+    mon = str(fleet.conf("mon"))
+    r = cli("status", "--prefix", fleet.p1, "--zenoh-config", mon)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.loads(r.stdout)["state"] == "connected"
+    r = cli("watch", "data", "--count", "2", "--json", "--prefix", fleet.p1, "--zenoh-config", mon)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 2 and all("battery1" in x["value"] for x in lines), lines
+    r = cli("call", "get_serial_number", "--prefix", fleet.p1, "--zenoh-config", mon)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert len(json.loads(r.stdout)["serial_number"]) == 24
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["motor", "motor=1", "velocity=1.0"],
+        ["inverse_kinematics", "x=0.2", "y=0", "rotation=0"],
+        ["software_emergency_stop", "enabled=true"],
+        ["set_pid", "motor=0", "level=0", "p=2", "i=0", "d=0"],
+    ],
+)
+def test_monitor_cannot_move_or_configure(fleet, command):
+    before = fleet.bridge_status()
+    r = cli("call", *command, "--prefix", fleet.p1, "--zenoh-config", str(fleet.conf("mon")), "--timeout", "2")
+    assert r.returncode != 0, r.stdout
+    assert json.loads(r.stdout)["error"] == "no_reply"
+    # The same command with the controller's identity reaches the bridge:
+    # the counters below would have moved for the monitor's, had it got through.
+    after = fleet.bridge_status()
+    name = command[0]
+    for field in ("commands_ok", "commands_failed"):
+        assert after[field].get(name, 0) == before[field].get(name, 0), (field, before[field], after[field])
+    assert after["invalid_requests"] == before["invalid_requests"]
+
+
+def test_monitor_wildcard_query_gets_no_command_replies(fleet):
+    mon = fleet.session("mon")
+    assert replies(mon, f"{fleet.p1}/cmd/*") == []
+    assert replies(mon, f"{fleet.p1}/cmd/**") == []
+    assert len(ok_bodies(replies(mon, f"{fleet.p1}/cmd/get_pid"))) == 1  # allowed: a get
+
+
+def test_monitor_cannot_serve_the_robots_prefix(fleet):
+    """An impostor on the robot's prefix with the monitor's certificate gets
+    no queries; the same queryable with the robot's certificate does."""
+    impostor = Queryable(fleet.session("mon"), f"{fleet.p1}/cmd/**")
+    rightful = Queryable(fleet.session("robot1"), f"{fleet.p1}/cmd/**")
+    try:
+        got = replies(fleet.alice, f"{fleet.p1}/cmd/get_serial_number")
+        bodies = ok_bodies(got)
+        assert rightful.count == 1  # the control: such a queryable is reached
+        assert impostor.count == 0
+        assert {"impostor": True} in bodies and any("serial_number" in b for b in bodies)
+        assert len(bodies) == 2  # the bridge and the rightful one, nothing from the monitor
+    finally:
+        impostor.q.undeclare()
+        rightful.q.undeclare()
+
+
+def test_second_robot_cannot_serve_the_first_robots_prefix(fleet):
+    real_device = fleet.bridge_status()["device"]
+    # A whole bridge with robot2's identity on robot1's prefix.
+    impostor = fleet.spawn("impostor", "run", "--simulate", "--prefix", fleet.p1, "--zenoh-config", str(fleet.conf("robot2")))
+    own = Queryable(fleet.session("robot2"), f"{fleet.p2}/cmd/**")  # robot2 on its own prefix
+    statuses = []
+    sub = fleet.alice.declare_subscriber(f"{fleet.p1}/status", lambda s: statuses.append(json.loads(s.payload.to_bytes())))
+    try:
+        impostor.wait_for_output("serial link up")
+        # The bridge publishes its status every second: wait for three from
+        # the real one after the impostor is up; none may be the impostor's.
+        start = len(statuses)
+        deadline = time.monotonic() + 10
+        while len(statuses) - start < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert {s["device"] for s in statuses} == {real_device}
+        assert [b["device"] for b in ok_bodies(replies(fleet.alice, f"{fleet.p1}/status"))] == [real_device]
+        assert impostor.proc.poll() is None, impostor.text()  # it ran all along, unheard
+        assert len(ok_bodies(replies(fleet.alice, f"{fleet.p2}/cmd/get_pid"))) == 1 and own.count == 1
+    finally:
+        sub.undeclare()
+        own.q.undeclare()
+        impostor.stop()
+
+
+# --- who cannot connect -----------------------------------------------------------
+
+
+def _other_ca_identity(tmp_path: Path) -> Path:
+    other = tmp_path / "other"
+    certs.init(other)
+    certs.issue(other, "alice", "controller")  # same name, other CA
+    return other
+
+
+def test_clients_without_a_valid_certificate_cannot_connect(fleet, tmp_path):
+    d = fleet.dir.resolve()
+    other = _other_ca_identity(tmp_path).resolve()
+    past = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=10)
+    certs.issue(fleet.dir, "expired", "controller", connect=fleet.endpoint, days=1, not_before=past)
+    ca = str(d / "ca.pem")
+    mtls = {"root_ca_certificate": ca, "enable_mtls": True, "verify_name_on_connect": True}
+    cases = {
+        "no certificate": write_config(tmp_path / "none.json5", fleet.endpoint, {"root_ca_certificate": ca}),
+        "other CA": write_config(tmp_path / "other.json5", fleet.endpoint, mtls | {
+            "connect_certificate": str(other / "alice.pem"), "connect_private_key": str(other / "alice-key.pem"),
+        }),
+        "expired": fleet.conf("expired"),
+        "plain tcp": write_config(tmp_path / "tcp.json5", f"tcp/127.0.0.1:{fleet.port}", None),
+    }
+    for what, conf in cases.items():
+        r = cli("status", "--prefix", fleet.p1, "--zenoh-config", str(conf), "--timeout", "2")
+        assert r.returncode != 0, (what, r.stdout)
+        assert "connected" not in r.stdout, what
+        with pytest.raises(zenoh.ZError):
+            open_as(conf).close()
+    # The control: the controller's own config, through the same code path, works.
+    r = cli("status", "--prefix", fleet.p1, "--zenoh-config", str(fleet.conf("alice")), "--timeout", "2")
+    assert r.returncode == 0 and json.loads(r.stdout)["state"] == "connected"
+
+
+# --- revocation, the policy, the bridge's refusal ---------------------------------------
+
+
+def test_print_policy_and_revoked_identity_is_denied(fleet, tmp_path):
+    """A name removed from the registry is denied at the next router start,
+    although its certificate still verifies."""
+    import shutil
+
+    d = tmp_path / "fleet"
+    shutil.copytree(fleet.dir, d)
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    p9 = unique_prefix("sec9")
+    for name, role in (("bob", "controller"), ("carol", "controller"), ("robot9", "robot")):
+        extra = ["--prefix", p9] if role == "robot" else []
+        assert cli("certs", "issue", str(d), name, "--role", role, "--connect", ep, *extra).returncode == 0
+    r = cli("certs", "revoke", str(d), "carol")
+    assert r.returncode == 0, r.stderr
+    r = cli("router", "--secure", str(d), "--print-policy")
+    assert r.returncode == 0, r.stderr
+    policy = json.loads(r.stdout)
+    assert policy["default_permission"] == "deny"
+    subjects = {s["id"]: s["cert_common_names"] for s in policy["subjects"]}
+    assert subjects["bob"] == ["bob"] and "carol" not in subjects and "router" not in subjects
+
+    router = Proc("router-revoke", ["router", "--secure", str(d), "--listen", ep], tmp_path)
+    sessions = []
+    try:
+        router.wait_for_output("listening on")
+        robot = open_as(d / "robot9.json5")
+        sessions.append(robot)
+        served = Queryable(robot, f"{p9}/status")
+        bob, carol = open_as(d / "bob.json5"), open_as(d / "carol.json5")  # both still connect
+        sessions += [bob, carol]
+        assert replies(carol, f"{p9}/status") == []
+        assert len(ok_bodies(replies(bob, f"{p9}/status"))) == 1
+        assert served.count == 1
+    finally:
+        for s in sessions:
+            s.close()
+        assert router.stop(signal.SIGINT) == 0
+        assert "Traceback" not in router.text()
+
+
+def test_bridge_refuses_an_unreadable_tls_key_in_one_line(fleet, tmp_path):
+    conf = json.loads(json.dumps({
+        "mode": "client",
+        "connect": {"endpoints": [fleet.endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": {
+            "root_ca_certificate": str(fleet.dir.resolve() / "ca.pem"),
+            "connect_certificate": str(fleet.dir.resolve() / "robot1.pem"),
+            "connect_private_key": str(tmp_path / "gone-key.pem"),
+            "enable_mtls": True,
+        }}},
+    }))
+    path = tmp_path / "robot.json5"
+    path.write_text(json.dumps(conf))
+    r = cli("run", "--simulate", "--prefix", unique_prefix("sec"), "--zenoh-config", str(path), timeout=30)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert str(tmp_path / "gone-key.pem") in lines[0] and ".rs" not in lines[0]
+
+
+# --- the plain router (issue 14) ---------------------------------------------------------
+
+
+def test_plain_router_serves_a_fleet_and_stops_cleanly_on_ctrl_c(tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    router = Proc("router-plain", ["router", "--listen", ep], tmp_path)
+    try:
+        router.wait_for_output(f"listening on {ep}")
+        prefix = unique_prefix("plain")
+        conf = write_config(tmp_path / "c.json5", ep, None)
+        a, b = open_as(conf), open_as(conf)  # two clients meet through the router
+        try:
+            q = Queryable(a, f"{prefix}/status")
+            assert ok_bodies(replies(b, f"{prefix}/status")) == [{"impostor": True}] and q.count == 1
+        finally:
+            a.close()
+            b.close()
+        busy = cli("router", "--listen", ep, timeout=30)
+        assert busy.returncode == 1
+        assert busy.stderr.count("\n") == 1 and "already in use" in busy.stderr and ".rs" not in busy.stderr
+    finally:
+        code = router.stop(signal.SIGINT)
+    assert code == 0
+    assert "Traceback" not in router.text()
