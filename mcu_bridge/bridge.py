@@ -349,9 +349,9 @@ class Bridge:
             payload = OK_JSON if result is None else self._encoder.encode(result)
             self._reply(query, payload)
 
-    def _reply(self, query: zenoh.Query, payload: bytes) -> None:
+    def _reply(self, query: zenoh.Query, payload: bytes, key: str | None = None) -> None:
         try:
-            query.reply(query.key_expr, payload, encoding=JSON)
+            query.reply(key or query.key_expr, payload, encoding=JSON)
         except Exception as e:  # the querier may be gone; nothing to keep
             log.debug("reply failed: %s", e)
         finally:
@@ -366,7 +366,9 @@ class Bridge:
             _finish(query)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        self._reply(query, self._encoder.encode(self.status()))
+        # On its own key, not a fleet query's `*/status`: the reply says which
+        # robot it is, and an access-control policy can allow it by prefix.
+        self._reply(query, self._encoder.encode(self.status()), key=f"{self.prefix}/status")
 
     # --- status -----------------------------------------------------------
 

@@ -53,9 +53,13 @@ def rules_for(ident: Identity) -> list[dict]:
         return [
             # Serve its own prefix: publish, answer, declare queryables and tokens there.
             _rule(f"{n}/serve", "ingress", ["put", "delete", "reply", "declare_queryable", "liveliness_token"], own),
-            # Receive the queries for its prefix (and the subscriber declarations
-            # Zenoh sends a publisher so it knows someone listens).
-            _rule(f"{n}/receive", "egress", ["query", "declare_subscriber", "declare_liveliness_subscriber"], own),
+            # Receive queries and subscriber declarations (which tell a publisher
+            # someone listens) on any key: a fleet-wide `*/status` query or
+            # `*/data` subscription is not *included* in robot7/**, yet must
+            # reach it. The router forwards a query only to the queryables
+            # that match, and those were checked at ingress to be the robot's
+            # own, as are its replies.
+            _rule(f"{n}/receive", "egress", ["query", "declare_subscriber", "declare_liveliness_subscriber"], [ANY_PREFIX]),
         ]
     if ident.role == "controller":
         return [
@@ -139,6 +143,26 @@ def plain_error(e: BaseException) -> str:
     return text or type(e).__name__
 
 
+def zenohd_config_text(directory, listen: list[str], settings: dict) -> str:
+    """The same router as a standalone config file, for zenohd in production."""
+    conf = {"mode": "router", "listen": {"endpoints": listen}, "scouting": {"multicast": {"enabled": False}}}
+    conf["transport"] = {"link": {"tls": settings["transport/link/tls"]}}
+    conf["access_control"] = settings["access_control"]
+    head = (
+        f"/// Zenoh router with mutual TLS and access control for the fleet registry in {Path(directory).resolve()},\n"
+        "/// written by `mcu-bridge router --secure DIR --print-config`: regenerate it after\n"
+        "/// every `mcu-bridge certs issue/revoke`, then restart the router.\n"
+        "/// Run with `zenohd -c FILE` or `mcu-bridge router --zenoh-config FILE`.\n"
+    )
+    return head + to_json(conf) + "\n"
+
+
+def to_json(value) -> str:
+    """Indented JSON with lists of plain values on one line: a policy fits a screen."""
+    text = json.dumps(value, indent=2)
+    return re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",\n")) + "]", text)
+
+
 def _say(msg: str) -> None:
     print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
 
@@ -160,19 +184,31 @@ def run(args) -> int:
             _say(str(e))
             return 1 if not str(e).startswith("--secure") else 2
         if args.print_policy:
-            print(json.dumps(settings["access_control"], indent=2))
+            print(to_json(settings["access_control"]))
             return 0
-    elif args.print_policy:
-        _say("--print-policy needs --secure DIR (without it there is no policy: everyone may do everything)")
+        if args.print_config:
+            print(zenohd_config_text(secure, listen, settings), end="")
+            return 0
+    elif args.print_policy or args.print_config:
+        _say("--print-policy and --print-config need --secure DIR (without it there is no policy: everyone may do everything)")
         return 2
 
     import zenoh
 
-    conf = zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    except Exception as e:
+        _say(f"{args.zenoh_config}: {plain_error(e)}")
+        return 2
     try:
         conf.insert_json5("mode", '"router"')
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-        conf.insert_json5("connect/endpoints", json.dumps(args.connect or []))
+        if args.listen or not args.zenoh_config:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        else:
+            found = json.loads(conf.get_json("listen/endpoints"))
+            listen = found.get("router", []) if isinstance(found, dict) else list(found)
+        if args.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(args.connect))
         conf.insert_json5("scouting/multicast/enabled", "false")
         for key, value in settings.items():
             conf.insert_json5(key, json.dumps(value))
@@ -187,7 +223,7 @@ def run(args) -> int:
         _say(f"cannot start on {' '.join(listen)}: {plain_error(e)}")
         return 1
     try:
-        what = "plain TCP, no access control" if not secure else (
+        what = (f"config {args.zenoh_config}" if args.zenoh_config else "no access control") if not secure else (
             f"mTLS, access control for {len([i for i in identities if i.role != 'router'])} identities from {secure}"
         )
         print(f"{PROG}: listening on {' '.join(listen)} ({what}); Ctrl-C stops", flush=True)
@@ -209,3 +245,5 @@ def add_arguments(p) -> None:
         help="require client certificates from the CA in DIR (mcu-bridge certs) and apply the access-control policy of its registry",
     )
     p.add_argument("--print-policy", action="store_true", help="print the access-control policy (JSON) of --secure DIR and exit")
+    p.add_argument("--print-config", action="store_true", help="print the whole router config of --secure DIR (JSON5, for zenohd) and exit")
+    p.add_argument("--zenoh-config", metavar="FILE", help="start from this Zenoh JSON5 config (mode is always router; --listen replaces its endpoints)")

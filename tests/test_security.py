@@ -101,6 +101,19 @@ def write_config(path: Path, endpoint: str, tls: dict | None) -> Path:
     return path
 
 
+def until(check, timeout: float = 10.0, what: str = "condition"):
+    """Repeat `check` (which may block, e.g. on a query) until it is truthy:
+    declarations travel to the router on their own, so a query sent right
+    after one may not reach it yet."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = check()
+        if result:
+            return result
+        assert time.monotonic() < deadline, f"no {what} within {timeout} s"
+        time.sleep(0.05)
+
+
 class Queryable:
     """A queryable declared under some identity; counts the queries it gets."""
 
@@ -304,15 +317,17 @@ def test_monitor_wildcard_query_gets_no_command_replies(fleet):
 def test_monitor_cannot_serve_the_robots_prefix(fleet):
     """An impostor on the robot's prefix with the monitor's certificate gets
     no queries; the same queryable with the robot's certificate does."""
-    impostor = Queryable(fleet.session("mon"), f"{fleet.p1}/cmd/**")
+    mon = fleet.session("mon")
+    impostor = Queryable(mon, f"{fleet.p1}/cmd/**")
     rightful = Queryable(fleet.session("robot1"), f"{fleet.p1}/cmd/**")
     try:
-        got = replies(fleet.alice, f"{fleet.p1}/cmd/get_serial_number")
-        bodies = ok_bodies(got)
-        assert rightful.count == 1  # the control: such a queryable is reached
-        assert impostor.count == 0
+        # The control: such a queryable is reached, once its declaration is in.
+        until(lambda: replies(fleet.alice, f"{fleet.p1}/cmd/get_pid") and rightful.count, what="rightful queryable")
+        replies(mon, f"{fleet.p1}/status")  # a round trip on the monitor's link, after its declaration
+        bodies = ok_bodies(replies(fleet.alice, f"{fleet.p1}/cmd/get_serial_number"))
         assert {"impostor": True} in bodies and any("serial_number" in b for b in bodies)
         assert len(bodies) == 2  # the bridge and the rightful one, nothing from the monitor
+        assert impostor.count == 0
     finally:
         impostor.q.undeclare()
         rightful.q.undeclare()
@@ -337,7 +352,8 @@ def test_second_robot_cannot_serve_the_first_robots_prefix(fleet):
         assert {s["device"] for s in statuses} == {real_device}
         assert [b["device"] for b in ok_bodies(replies(fleet.alice, f"{fleet.p1}/status"))] == [real_device]
         assert impostor.proc.poll() is None, impostor.text()  # it ran all along, unheard
-        assert len(ok_bodies(replies(fleet.alice, f"{fleet.p2}/cmd/get_pid"))) == 1 and own.count == 1
+        until(lambda: ok_bodies(replies(fleet.alice, f"{fleet.p2}/cmd/get_pid")), what="robot2 on its own prefix")
+        assert own.count >= 1
     finally:
         sub.undeclare()
         own.q.undeclare()
@@ -414,9 +430,10 @@ def test_print_policy_and_revoked_identity_is_denied(fleet, tmp_path):
         served = Queryable(robot, f"{p9}/status")
         bob, carol = open_as(d / "bob.json5"), open_as(d / "carol.json5")  # both still connect
         sessions += [bob, carol]
+        until(lambda: ok_bodies(replies(bob, f"{p9}/status")), what="bob's reply")
+        count = served.count
         assert replies(carol, f"{p9}/status") == []
-        assert len(ok_bodies(replies(bob, f"{p9}/status"))) == 1
-        assert served.count == 1
+        assert served.count == count
     finally:
         for s in sessions:
             s.close()
@@ -459,7 +476,8 @@ def test_plain_router_serves_a_fleet_and_stops_cleanly_on_ctrl_c(tmp_path):
         a, b = open_as(conf), open_as(conf)  # two clients meet through the router
         try:
             q = Queryable(a, f"{prefix}/status")
-            assert ok_bodies(replies(b, f"{prefix}/status")) == [{"impostor": True}] and q.count == 1
+            until(lambda: ok_bodies(replies(b, f"{prefix}/status")) == [{"impostor": True}], what="reply through the router")
+            assert q.count >= 1
         finally:
             a.close()
             b.close()
@@ -470,3 +488,17 @@ def test_plain_router_serves_a_fleet_and_stops_cleanly_on_ctrl_c(tmp_path):
         code = router.stop(signal.SIGINT)
     assert code == 0
     assert "Traceback" not in router.text()
+
+
+def test_monitor_sees_the_fleet_through_wildcards(fleet):
+    """`status --prefix '*'`-style queries and `watch --prefix '*'`-style
+    subscriptions reach the robots through the policy."""
+    mon = fleet.session("mon")
+    fleet_wide = fleet.p1.rsplit("/", 1)[0] + "/*"
+    assert [b["prefix"] for b in ok_bodies(replies(mon, f"{fleet_wide}/status"))] == [fleet.p1]
+    seen = threading.Event()
+    sub = mon.declare_subscriber(f"{fleet_wide}/data", lambda s: seen.set())
+    try:
+        assert seen.wait(10)
+    finally:
+        sub.undeclare()
