@@ -35,18 +35,18 @@ MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
 # --- processes ---------------------------------------------------------------------
 
 
-def cli(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([*MCU_BRIDGE, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+def cli(*args: str, timeout: float = 60.0, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([*MCU_BRIDGE, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 class Proc:
     """A long-running child; output goes to files (a full pipe would stall it)."""
 
-    def __init__(self, name: str, args: list[str], logdir: Path) -> None:
+    def __init__(self, name: str, args: list[str], logdir: Path, cwd: Path = ROOT) -> None:
         self.out = logdir / f"{name}.out"
         self.err = logdir / f"{name}.err"
         with open(self.out, "wb") as o, open(self.err, "wb") as e:
-            self.proc = subprocess.Popen([*MCU_BRIDGE, *args], stdout=o, stderr=e, cwd=ROOT)
+            self.proc = subprocess.Popen([*MCU_BRIDGE, *args], stdout=o, stderr=e, cwd=cwd)
 
     def text(self) -> str:
         return self.out.read_text() + self.err.read_text()
@@ -502,3 +502,157 @@ def test_monitor_sees_the_fleet_through_wildcards(fleet):
         assert seen.wait(10)
     finally:
         sub.undeclare()
+
+
+# --- config/zenoh-router-secure.json5 -------------------------------------------------
+
+SECURE_EXAMPLE = ROOT / "config" / "zenoh-router-secure.json5"
+EXAMPLE_DIR = "/etc/zenoh/fleet"
+
+
+def _example_fleet(d: Path, endpoint: str) -> None:
+    # The fleet the example is written for (README, Security).
+    assert cli("certs", "init", str(d)).returncode == 0
+    for name, role in (("router", "router"), ("robot1", "robot"), ("operator", "controller"), ("dashboard", "monitor")):
+        r = cli("certs", "issue", str(d), name, "--role", role, "--connect", endpoint)
+        assert r.returncode == 0, r.stderr
+
+
+def test_secure_example_is_what_print_config_writes_and_it_runs(tmp_path):
+    d = (tmp_path / "fleet").resolve()
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    _example_fleet(d, ep)
+    r = cli("router", "--secure", str(d), "--print-config")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.replace(str(d), EXAMPLE_DIR) == SECURE_EXAMPLE.read_text(), (
+        "config/zenoh-router-secure.json5 is stale: regenerate it with "
+        "`mcu-bridge router --secure DIR --print-config` for the fleet in _example_fleet"
+    )
+    # Run the committed file itself, pointed at this fleet's files.
+    conf = tmp_path / "router.json5"
+    conf.write_text(SECURE_EXAMPLE.read_text().replace(EXAMPLE_DIR, str(d)))
+    router = Proc("router-example", ["router", "--zenoh-config", str(conf), "--listen", ep], tmp_path)
+    sessions = []
+    try:
+        router.wait_for_output("listening on")
+        robot, operator, dashboard = (open_as(d / f"{n}.json5") for n in ("robot1", "operator", "dashboard"))
+        sessions += [robot, operator, dashboard]
+        cmd = Queryable(robot, "robot1/cmd/**")
+        status = Queryable(robot, "robot1/status")
+        until(lambda: ok_bodies(replies(operator, "robot1/cmd/motor")), what="the operator's command")
+        until(lambda: ok_bodies(replies(dashboard, "robot1/status")), what="the dashboard's status")
+        before = cmd.count
+        assert replies(dashboard, "robot1/cmd/motor") == []
+        assert ok_bodies(replies(dashboard, "robot1/cmd/get_pid")) == [{"impostor": True}]
+        assert cmd.count == before + 1 and status.count >= 1
+    finally:
+        for s in sessions:
+            s.close()
+        router.stop(signal.SIGINT)
+    assert "Traceback" not in router.text()
+
+
+def test_controller_and_monitor_cannot_publish_or_serve(fleet):
+    got = []
+    # A session of its own: a put would reach a subscriber of the same session locally.
+    watcher = fleet.session("alice")
+    sub = watcher.declare_subscriber(f"{fleet.p1}/fake", lambda s: got.append(s.payload.to_bytes()))
+    mon = fleet.session("mon")
+    alice_q = Queryable(fleet.alice, f"{fleet.p1}/cmd/**")
+    rightful = Queryable(fleet.session("robot1"), f"{fleet.p1}/cmd/**")
+    robot = fleet.session("robot1")
+    try:
+        # The control: the robot's own publication on its prefix arrives.
+        until(lambda: (robot.put(f"{fleet.p1}/fake", b"robot"), b"robot" in got)[1], what="the robot's put")
+        mon.put(f"{fleet.p1}/fake", b"monitor")
+        fleet.alice.put(f"{fleet.p1}/fake", b"controller")
+        # The monitor's get (alice's own would be answered by her local queryable).
+        until(lambda: replies(mon, f"{fleet.p1}/cmd/get_pid") and rightful.count, what="rightful queryable")
+        robot.put(f"{fleet.p1}/fake", b"robot-again")  # sent after the others on their own links...
+        until(lambda: b"robot-again" in got, what="the robot's second put")
+        replies(mon, f"{fleet.p1}/status")  # ...and a round trip on the monitor's link too
+        assert b"monitor" not in got and b"controller" not in got
+        assert alice_q.count == 0
+    finally:
+        sub.undeclare()
+        alice_q.q.undeclare()
+        rightful.q.undeclare()
+
+
+def test_expiring_certificate_is_cut_off_when_it_expires(fleet, tmp_path):
+    import shutil
+
+    d = tmp_path / "fleet"
+    shutil.copytree(fleet.dir, d)
+    ep = f"tls/127.0.0.1:{free_port()}"
+    p9 = unique_prefix("sec9")
+    certs.issue(d, "robot9", "robot", prefixes=[p9], connect=ep)
+    lifetime = 10.0
+    start = dt.datetime.now(dt.timezone.utc) - dt.timedelta(days=1) + dt.timedelta(seconds=lifetime)
+    certs.issue(d, "shortlived", "monitor", connect=ep, days=1, not_before=start)
+    expires = time.monotonic() + lifetime
+    router = Proc("router-expiry", ["router", "--secure", str(d), "--listen", ep], tmp_path)
+    sessions = []
+    try:
+        router.wait_for_output("listening on")
+        robot, mon = open_as(d / "robot9.json5"), open_as(d / "shortlived.json5")
+        sessions += [robot, mon]
+        served = Queryable(robot, f"{p9}/status")
+        until(lambda: ok_bodies(replies(mon, f"{p9}/status", timeout=1.0)), what="a reply before expiry")
+        assert time.monotonic() < expires
+        # Then, once the certificate expires, the router closes its link.
+        until(lambda: time.monotonic() > expires and not replies(mon, f"{p9}/status", timeout=1.0),
+              timeout=lifetime + 20, what="the link closed after expiry")
+        assert served.count >= 1
+    finally:
+        for s in sessions:
+            s.close()
+        router.stop(signal.SIGINT)
+
+
+# --- the README's recipe, as written ------------------------------------------------------
+
+
+def _readme_recipe() -> list[str]:
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("### A secure fleet"):]
+    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
+    return [re.sub(r"\s+#.*$", "", ln).strip() for ln in block.splitlines() if ln.startswith("mcu-bridge ")]
+
+
+def test_readme_security_recipe_runs_as_written(tmp_path):
+    import shlex
+
+    port = free_port()
+    lines = _readme_recipe()
+    assert [ln.split()[1] for ln in lines][:2] == ["certs", "certs"] and any("--secure" in ln for ln in lines)
+    procs: list[Proc] = []
+    try:
+        for n, line in enumerate(lines):
+            # Only the address changes: router.local is this machine's loopback here.
+            argv = shlex.split(line.replace("router.local", "127.0.0.1").replace(":7448", f":{port}"))[1:]
+            if argv[:2] == ["router", "--secure"] and "--print-policy" not in argv:
+                p = Proc(f"recipe-{n}", [*argv, "--listen", f"tls/127.0.0.1:{port}"], tmp_path, cwd=tmp_path)
+                procs.append(p)
+                p.wait_for_output("listening on")
+            elif argv[0] == "run":
+                p = Proc(f"recipe-{n}", [*argv, "--simulate"], tmp_path, cwd=tmp_path)
+                procs.append(p)
+                p.wait_for_output("serial link up")
+                # Up once the recipe's own status line (the monitor's) gets an answer.
+                status = next(shlex.split(ln)[1:] for ln in lines if ln.startswith("mcu-bridge status"))
+                until(lambda: cli(*status, "--timeout", "1", cwd=tmp_path).returncode == 0, timeout=30, what="the bridge")
+            else:
+                r = cli(*argv, cwd=tmp_path)
+                assert r.returncode == 0, (line, r.stdout, r.stderr)
+                assert r.stdout.strip(), line
+                if argv[0] == "call":
+                    assert json.loads(r.stdout) == {"ok": True}
+                if argv[0] == "watch":
+                    assert len(r.stdout.splitlines()) == 2
+    finally:
+        for p in reversed(procs):
+            p.stop(signal.SIGINT)
+    for p in procs:
+        assert "Traceback" not in p.text(), p.text()
