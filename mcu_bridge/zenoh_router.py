@@ -163,6 +163,18 @@ def to_json(value) -> str:
     return re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",\n")) + "]", text)
 
 
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why Zenoh would refuse this endpoint, said plainly; None if it looks right."""
+    proto, sep, rest = endpoint.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host, colon, port = address.rpartition(":")
+    if not sep or proto not in ("tcp", "tls", "udp", "quic", "ws") or not colon or not host:
+        return f"endpoint {endpoint!r} must look like tcp/HOST:PORT or tls/HOST:PORT"
+    if not port.isdigit() or int(port) > 65535:
+        return f"endpoint {endpoint!r}: port {port!r} is not a number from 0 to 65535"
+    return None
+
+
 def _say(msg: str) -> None:
     print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
 
@@ -175,6 +187,10 @@ def run(args) -> int:
 
     secure = args.secure
     listen = args.listen or [DEFAULT_SECURE_LISTEN if secure else DEFAULT_PLAIN_LISTEN]
+    for e in [*listen, *(args.connect or [])]:
+        if problem := endpoint_problem(e):
+            _say(problem)
+            return 2
     settings: dict = {}
     identities: list[Identity] = []
     if secure:

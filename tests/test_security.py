@@ -481,6 +481,8 @@ def test_plain_router_serves_a_fleet_and_stops_cleanly_on_ctrl_c(tmp_path):
         finally:
             a.close()
             b.close()
+        bad = cli("router", "--listen", "tcp/127.0.0.1:notaport")
+        assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "notaport" in bad.stderr
         busy = cli("router", "--listen", ep, timeout=30)
         assert busy.returncode == 1
         assert busy.stderr.count("\n") == 1 and "already in use" in busy.stderr and ".rs" not in busy.stderr
