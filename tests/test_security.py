@@ -658,3 +658,15 @@ def test_readme_security_recipe_runs_as_written(tmp_path):
             p.stop(signal.SIGINT)
     for p in procs:
         assert "Traceback" not in p.text(), p.text()
+
+
+def test_a_second_bridge_with_the_same_identity_is_refused(fleet):
+    """The bridge's own check for another bridge on its prefix works through
+    the policy: robot1's certificate used twice does not give two robots."""
+    r = subprocess.run(
+        [*MCU_BRIDGE, "run", "--simulate", "--prefix", fleet.p1, "--zenoh-config", str(fleet.conf("robot1"))],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "another bridge already serves prefix" in r.stderr
+    assert fleet.bridge_status()["state"] == "connected"  # the first one is untouched
