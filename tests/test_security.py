@@ -409,8 +409,13 @@ def test_print_policy_and_revoked_identity_is_denied(fleet, tmp_path):
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
     p9 = unique_prefix("sec9")
-    for name, role in (("bob", "controller"), ("carol", "controller"), ("robot9", "robot")):
-        extra = ["--prefix", p9] if role == "robot" else []
+    p8 = unique_prefix("sec8")
+    for name, role, extra in (
+        ("bob", "controller", []),
+        ("carol", "controller", []),
+        ("dave", "controller", ["--prefix", p8]),  # may command robot8 only
+        ("robot9", "robot", ["--prefix", p9]),
+    ):
         assert cli("certs", "issue", str(d), name, "--role", role, "--connect", ep, *extra).returncode == 0
     r = cli("certs", "revoke", str(d), "carol")
     assert r.returncode == 0, r.stderr
@@ -420,6 +425,8 @@ def test_print_policy_and_revoked_identity_is_denied(fleet, tmp_path):
     assert policy["default_permission"] == "deny"
     subjects = {s["id"]: s["cert_common_names"] for s in policy["subjects"]}
     assert subjects["bob"] == ["bob"] and "carol" not in subjects and "router" not in subjects
+    rules = {r["id"]: r for r in policy["rules"]}
+    assert rules["dave/command"]["key_exprs"] == [f"{p8}/cmd/**"] and rules["bob/command"]["key_exprs"] == ["**/cmd/**"]
 
     router = Proc("router-revoke", ["router", "--secure", str(d), "--listen", ep], tmp_path)
     sessions = []
@@ -428,12 +435,19 @@ def test_print_policy_and_revoked_identity_is_denied(fleet, tmp_path):
         robot = open_as(d / "robot9.json5")
         sessions.append(robot)
         served = Queryable(robot, f"{p9}/status")
-        bob, carol = open_as(d / "bob.json5"), open_as(d / "carol.json5")  # both still connect
-        sessions += [bob, carol]
+        commands = Queryable(robot, f"{p9}/cmd/**")
+        bob, carol, dave = (open_as(d / f"{n}.json5") for n in ("bob", "carol", "dave"))  # all still connect
+        sessions += [bob, carol, dave]
         until(lambda: ok_bodies(replies(bob, f"{p9}/status")), what="bob's reply")
-        count = served.count
+        until(lambda: ok_bodies(replies(bob, f"{p9}/cmd/get_pid")), what="bob's command")
+        count, cmds = served.count, commands.count
         assert replies(carol, f"{p9}/status") == []
+        assert replies(carol, f"{p9}/cmd/get_pid") == []
         assert served.count == count
+        # A controller issued for robot8 only reads robot9's status but cannot command it.
+        assert len(ok_bodies(replies(dave, f"{p9}/status"))) == 1
+        assert replies(dave, f"{p9}/cmd/get_pid") == []
+        assert commands.count == cmds
     finally:
         for s in sessions:
             s.close()
