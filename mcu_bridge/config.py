@@ -325,6 +325,8 @@ def zenoh_config(
         conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     except Exception as e:  # zenoh raises its own ZError with a readable message
         raise ConfigError(f"zenoh config file {config_file}: {e}") from None
+    if problem := unreadable_tls_file(config_file, listen or [], connect or []):  # clients too
+        raise ConfigError(problem)
 
     def wanted(name: str) -> bool:
         return not config_file or explicit is None or f"zenoh.{name}" in explicit

@@ -474,6 +474,9 @@ def test_bridge_refuses_an_unreadable_tls_key_in_one_line(fleet, tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
     assert str(tmp_path / "gone-key.pem") in lines[0] and ".rs" not in lines[0]
+    # The client commands say the same, instead of "cannot reach the bridge".
+    r = cli("status", "--prefix", unique_prefix("sec"), "--zenoh-config", str(path), "--timeout", "1")
+    assert r.returncode == 2 and r.stderr.strip() == lines[0], r.stderr
 
 
 # --- the plain router (issue 14) ---------------------------------------------------------
