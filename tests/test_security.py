@@ -687,3 +687,33 @@ def test_a_second_bridge_with_the_same_identity_is_refused(fleet):
     assert r.returncode == 2, r.stderr[-2000:]
     assert "another bridge already serves prefix" in r.stderr
     assert fleet.bridge_status()["state"] == "connected"  # the first one is untouched
+
+
+# --- small pieces, no network -------------------------------------------------------------
+
+
+def test_tls_files_are_checked_only_when_a_tls_endpoint_uses_them(tmp_path):
+    missing = str(tmp_path / "missing.pem")
+    tls = {"root_ca_certificate": missing, "connect_certificate": missing, "connect_private_key": missing}
+    plain = write_config(tmp_path / "plain.json5", "tcp/127.0.0.1:7447", tls)
+    assert certs.unreadable_tls_file(str(plain)) is None  # nothing would read them
+    assert missing in certs.unreadable_tls_file(str(plain), connect=["tls/127.0.0.1:7448"])  # a flag's endpoint counts
+    secure = write_config(tmp_path / "secure.json5", "tls/127.0.0.1:7448", tls)
+    line = certs.unreadable_tls_file(str(secure))
+    assert line.startswith("TLS root ca certificate ") and missing in line and "\n" not in line
+    # Listening files are not needed by a node that only connects.
+    conf = json.loads(secure.read_text())
+    conf["transport"]["link"]["tls"] = {"listen_certificate": missing}
+    secure.write_text(json.dumps(conf))
+    assert certs.unreadable_tls_file(str(secure)) is None
+
+
+@pytest.mark.parametrize(
+    "endpoint, ok",
+    [("tcp/127.0.0.1:7447", True), ("tls/[::]:7448", True), ("tls/router.local:7448", True),
+     ("tcp/127.0.0.1:notaport", False), ("127.0.0.1:7447", False), ("tcp/127.0.0.1", False), ("tcp/h:70000", False)],
+)
+def test_router_endpoint_check(endpoint, ok):
+    from mcu_bridge.zenoh_router import endpoint_problem
+
+    assert (endpoint_problem(endpoint) is None) == ok
