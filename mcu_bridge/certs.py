@@ -245,10 +245,8 @@ def issue(
         if len(prefixes) > 1:
             raise CertError("a robot serves one prefix: give --prefix once")
         prefixes = prefixes or [name]
-        if prefixes[0] != ANY_PREFIX and "*" in prefixes[0]:
+        if "*" in prefixes[0]:
             raise CertError(f"a robot serves one concrete prefix, not {prefixes[0]!r}")
-        if prefixes[0] == ANY_PREFIX:
-            raise CertError("a robot serves one concrete prefix, not '**'")
     elif role == "router":
         if prefixes:
             raise CertError("--prefix does not apply to the router")

@@ -21,7 +21,7 @@ import sys
 import threading
 from pathlib import Path
 
-from .certs import ANY_PREFIX, CA_CERT, CertError, Identity, load_registry, unreadable_tls_file
+from .certs import ANY_PREFIX, CA_CERT, CertError, Identity, load_registry
 
 DEFAULT_PLAIN_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/0.0.0.0:7448"
@@ -110,14 +110,11 @@ def router_identity(identities: list[Identity], directory: Path) -> Identity:
     raise CertError(f"{directory}: no router identity (run `mcu-bridge certs issue {directory} router --role router`)")
 
 
-def secure_config(directory: str | Path, listen: list[str]) -> tuple[dict, list[Identity]]:
+def secure_config(directory: str | Path) -> tuple[dict, list[Identity]]:
     """The router's TLS settings and access control, as JSON values by Zenoh config key."""
     d = Path(directory)
     identities = load_registry(d)
     me = router_identity(identities, d)
-    plain = [e for e in listen if not e.startswith("tls/")]
-    if plain:
-        raise CertError(f"--secure listens on tls/ endpoints only, not {plain[0]}")
     a = d.resolve()
     tls = {
         "root_ca_certificate": str(a / CA_CERT),
@@ -198,11 +195,15 @@ def run(args) -> int:
     settings: dict = {}
     identities: list[Identity] = []
     if secure:
+        plain = [e for e in listen if not e.startswith("tls/")]
+        if plain:
+            _say(f"--secure listens on tls/ endpoints only, not {plain[0]}")
+            return 2
         try:
-            settings, identities = secure_config(secure, listen)
+            settings, identities = secure_config(secure)
         except CertError as e:
             _say(str(e))
-            return 1 if not str(e).startswith("--secure") else 2
+            return 1
         if args.print_policy:
             print(to_json(settings["access_control"]))
             return 0
