@@ -53,9 +53,10 @@ def rules_for(ident: Identity) -> list[dict]:
         return [
             # Serve its own prefix: publish, answer, declare queryables and tokens there.
             _rule(f"{n}/serve", "ingress", ["put", "delete", "reply", "declare_queryable", "liveliness_token"], own),
-            # Look at its own prefix: at start the bridge asks whether <p>/alive
-            # is already live and watches <p>/status for a second bridge there.
-            _rule(f"{n}/look", "ingress", ["declare_subscriber", "liveliness_query"], own),
+            # Look at its own prefix: the bridge asks whether <p>/alive is
+            # already live and watches the <p>/bridges/* tokens for a second
+            # bridge there.
+            _rule(f"{n}/look", "ingress", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], own),
             _rule(f"{n}/hear", "egress", ["put", "delete", "reply", "liveliness_token"], own),
             # Receive queries and subscriber declarations (which tell a publisher
             # someone listens) on any key: a fleet-wide `*/status` query or
