@@ -88,9 +88,9 @@ async def _until(pred, step: float = 0.02) -> None:
         await asyncio.sleep(step)
 
 
-def _send_reply(query: zenoh.Query, payload: bytes) -> None:
+def _send_reply(query: zenoh.Query, payload: bytes, key: str | None = None) -> None:
     try:
-        query.reply(query.key_expr, payload, encoding=JSON)
+        query.reply(key or query.key_expr, payload, encoding=JSON)
     except Exception as e:  # the querier may be gone; nothing to keep
         log.debug("reply failed: %s", e)
     finally:
@@ -584,7 +584,10 @@ class Bridge:
         self._replies_pending -= 1
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        self._reply(query, self._encoder.encode(self.status()))
+        # On its own key, not a fleet query's `*/status`: the reply says which
+        # robot it is, and an access-control policy can allow it by prefix.
+        key = f"{self.prefix}/status"
+        self._submit_reply(lambda q, body: _send_reply(q, body, key), query, self._encoder.encode(self.status()))
 
     def _on_bridge_token(self, sample: zenoh.Sample) -> None:
         zid = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 import msgspec
 
+from .certs import unreadable_tls_file
 from .protocol import REVISION_2025_11, REVISION_2026_02
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -332,6 +333,8 @@ def _check_ranges(cfg: BridgeConfig) -> None:
     need(_valid_prefix(cfg.prefix), f"prefix {cfg.prefix!r} is not a valid Zenoh key (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
     if cfg.zenoh.config_file and not Path(cfg.zenoh.config_file).is_file():
         raise ConfigError(f"zenoh config file not found: {cfg.zenoh.config_file}")
+    if problem := unreadable_tls_file(cfg.zenoh.config_file, cfg.zenoh.listen, cfg.zenoh.connect):
+        raise ConfigError(problem)
     _check_ros2(cfg.ros2, need)
 
 
@@ -377,6 +380,8 @@ def zenoh_config(
         conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     except Exception as e:  # zenoh raises its own ZError with a readable message
         raise ConfigError(f"zenoh config file {config_file}: {e}") from None
+    if problem := unreadable_tls_file(config_file, listen or [], connect or []):  # clients too
+        raise ConfigError(problem)
 
     def wanted(name: str) -> bool:
         return not config_file or explicit is None or f"zenoh.{name}" in explicit
