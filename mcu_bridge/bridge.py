@@ -83,6 +83,24 @@ def _finish(query) -> None:
         drop()
 
 
+def _describe(conf) -> str:
+    """'client, connect tcp/...' from an effective zenoh.Config."""
+    import json
+
+    def get(key):
+        try:
+            return json.loads(conf.get_json(key))
+        except Exception:
+            return None
+
+    mode = get("mode") or "peer"
+    key = "connect/endpoints" if mode == "client" else "listen/endpoints"
+    eps = get(key)
+    if isinstance(eps, dict):  # per-mode endpoints
+        eps = eps.get(mode, [])
+    return f"{mode}, {key.split('/')[0]} {', '.join(eps or []) or 'nothing'}"
+
+
 async def _until(pred, step: float = 0.02) -> None:
     while not pred():
         await asyncio.sleep(step)
@@ -160,6 +178,7 @@ class Bridge:
         self._replies_pending = 0
         self.replies_dropped = 0
         self.queries_busy = 0
+        self._zenoh_summary = ""
         self.ros2 = None  # the ROS 2 side (mcu_bridge/ros2/), with --ros2
 
     # --- lifecycle --------------------------------------------------------
@@ -253,13 +272,12 @@ class Bridge:
 
         self._spawn(self._status_loop(), "status")
         log.info(
-            "mcu-bridge %s: prefix %r, port %s, zenoh %s, %s%s%s",
+            "mcu-bridge %s: prefix %r, port %s, zenoh %s%s%s",
             __version__,
             p,
             self.port,
-            cfg.zenoh.mode,
-            ("connect " + ", ".join(cfg.zenoh.connect)) if cfg.zenoh.mode == "client" else ("listen " + ", ".join(cfg.zenoh.listen)),
-            f" (and {cfg.zenoh.config_file})" if cfg.zenoh.config_file else "",
+            self._zenoh_summary,
+            f" (from {cfg.zenoh.config_file})" if cfg.zenoh.config_file else "",
             ", read-only" if cfg.read_only else "",
         )
         self.ready.set()
@@ -269,6 +287,7 @@ class Bridge:
         """zenoh.open, retried while a client-mode bridge finds no router (a
         robot that boots before its router must come up when it does)."""
         conf = bridge_zenoh_config(self.cfg)
+        self._zenoh_summary = _describe(conf)  # what Zenoh will use, a config file included
         said = False
         while True:
             try:
