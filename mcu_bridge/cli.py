@@ -52,91 +52,130 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"mcu-bridge: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
     except Exception as e:  # zenoh.open refusing an endpoint, for one
-        print(f"mcu-bridge: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
+        from .zenoh_errors import plain_error
+
+        code, line = plain_error(e)
+        print(f"mcu-bridge: {line}", file=sys.stderr)
+        return code
     return 0
 
 
 # --- clients ------------------------------------------------------------------
+# The client commands take the bridge's config sources (client_config.py)
+# and report Zenoh's failures as one plain line (zenoh_errors.py).
 
 
-def _add_client_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--prefix", default="mcu", help="key prefix of the robot (default: mcu)")
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint of the bridge or a router (repeatable; default {DEFAULT_ENDPOINT})",
-    )
-    p.add_argument("--mode", choices=("client", "peer"), default=None, help="Zenoh mode (default: client)")
-    p.add_argument("--zenoh-config", metavar="FILE", help="full Zenoh JSON5 config (TLS, ...)")
-    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default: 5)")
+def _add_client_arguments(p: argparse.ArgumentParser, **kw) -> None:
+    from .client_config import add_client_arguments
+
+    add_client_arguments(p, **kw)
 
 
-def _client(args):
+def _settings(args, **kw):
+    from .client_config import client_settings
+
+    return client_settings(args, **kw)
+
+
+def _client(args, settings=None):
     from .client import McuClient
 
+    s = settings or _settings(args)
     return McuClient(
-        args.prefix,
-        connect=args.connect,  # None: the default endpoint, or the --zenoh-config file's
-        mode=args.mode,
-        config_file=args.zenoh_config,
-        timeout=args.timeout,
+        s.prefix,
+        connect=s.connect,  # None: the default endpoint, or the --zenoh-config file's
+        mode=s.mode,
+        config_file=s.config_file,
+        timeout=s.timeout,
         validate=False,  # the bridge is the judge; its error reply is printed as is
     )
 
 
-class _NonFinite(Exception):
-    pass
+def _parse_fields(items: list[str]) -> dict:
+    from .call import parse_arguments
+
+    return parse_arguments(items)
 
 
-def _no_constant(name: str):
-    # Python's json takes NaN/Infinity, which JSON proper has not; sent on,
-    # they would become null and the bridge's message would be misleading.
-    raise _NonFinite(name)
+def _print_json(body) -> None:
+    """Pretty on a terminal, one compact line when piped."""
+    import msgspec
+
+    doc = json.loads(body) if isinstance(body, (bytes, str)) else msgspec.to_builtins(body)
+    if sys.stdout.isatty():
+        print(json.dumps(doc, indent=2))
+    else:
+        print(json.dumps(doc, separators=(", ", ": ")))
+    sys.stdout.flush()
 
 
-def _parse_fields(pairs: list[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"expected FIELD=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(raw, parse_constant=_no_constant)
-        except json.JSONDecodeError:
-            out[key] = raw  # not JSON: a plain string, and the bridge will say what it expected
-        except _NonFinite:
-            raise ValueError(f"{key}={raw}: NaN and infinity are not allowed (the MCU needs finite numbers)") from None
-    return out
+def _fail(err) -> int:
+    """An McuError: the error document on stdout (scripts parse it), and for
+    a bridge that cannot be reached also one plain line on stderr."""
+    print(json.dumps({"error": err.code, "message": err.message}))
+    if err.code in ("unreachable", "no_reply"):
+        print(f"mcu-bridge: {err.message}", file=sys.stderr)
+    return 1
 
 
 def cmd_call(args: argparse.Namespace) -> int:
-    import msgspec
-
+    from .call import ArgumentError, Schedule, is_motion, parse_arguments, repeat
     from .client import McuError
+    from .protocol import COMMANDS
 
+    if args.command not in COMMANDS:
+        print(f"mcu-bridge call: unknown command {args.command!r} (known: {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
     try:
-        fields = _parse_fields(args.fields)
-    except ValueError as e:
+        fields = parse_arguments(args.fields)
+    except ArgumentError as e:
         print(f"mcu-bridge call: {e}", file=sys.stderr)
         return 2
+    if (args.duration is not None or args.count is not None) and args.rate is None:
+        print("mcu-bridge call: --duration and --count need --rate HZ", file=sys.stderr)
+        return 2
+    settings = _settings(args)
+    if args.rate is not None and is_motion(args.command) and args.rate < 2:
+        print(
+            f"mcu-bridge call: warning: at {args.rate:g} Hz the bridge's motion watchdog (0.5 s by default) stops the robot between repeats",
+            file=sys.stderr,
+        )
 
     async def main() -> int:
-        try:
-            async with _client(args) as client:
-                result = await client.call(args.command, fields)
-        except McuError as e:
-            print(json.dumps({"error": e.code, "message": e.message}))
-            return 1
-        print(msgspec.json.encode(result).decode() if result is not None else '{"ok": true}')
-        return 0
+        async with _client(args, settings) as client:
+            if args.rate is None:
+                try:
+                    result = await client.call(args.command, fields)
+                except McuError as e:
+                    return _fail(e)
+                _print_json(result if result is not None else b'{"ok": true}')
+                return 0
+            stop = asyncio.Event()
+            _install_stop(stop)
+            errors = []
+
+            def on_reply(result, err) -> None:
+                if err is not None:
+                    errors.append(err)
+                    return
+                _print_json(result if result is not None else b'{"ok": true}')
+
+            schedule = Schedule(args.rate, duration=args.duration, count=args.count)
+            sent, ok = await repeat(client, args.command, fields, schedule, stop, on_reply)
+            note = ", then a stop" if is_motion(args.command) else ""
+            print(f"mcu-bridge call: sent {args.command} {sent} times at {args.rate:g} Hz{note}", file=sys.stderr)
+            return _fail(errors[0]) if errors else 0
 
     return _run_client(main)
 
 
 def _run_client(main) -> int:
+    from .client import McuError
+    from .zenoh_errors import plain_error
+
     try:
         return asyncio.run(main())
     except KeyboardInterrupt:
@@ -144,24 +183,59 @@ def _run_client(main) -> int:
     except ConfigError as e:
         print(f"mcu-bridge: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # e.g. zenoh.open failing: nothing listens at the endpoint
-        print(f"mcu-bridge: cannot reach the bridge: {type(e).__name__}: {e}", file=sys.stderr)
+    except McuError as e:  # unreachable while opening the session
+        print(f"mcu-bridge: {e.message}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        raise  # main() ends quietly
+    except Exception as e:  # a Zenoh failure: one plain line, no Rust paths
+        code, line = plain_error(e)
+        print(f"mcu-bridge: {line}", file=sys.stderr)
+        return code
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    import msgspec
-
     from .client import McuError
 
     async def main() -> int:
-        try:
-            async with _client(args) as client:
+        async with _client(args) as client:
+            if "*" in client.prefix:
+                from .fleet import statuses
+
+                docs = await statuses(client.session, client.prefix, client.timeout)
+                if not docs:
+                    print(f"mcu-bridge: no bridge answered {client.prefix}/status", file=sys.stderr)
+                    return 1
+                for prefix in sorted(docs):
+                    _print_json(json.dumps(docs[prefix]))
+                return 0
+            try:
                 status = await client.status()
-        except McuError as e:
-            print(json.dumps({"error": e.code, "message": e.message}))
+            except McuError as e:
+                return _fail(e)
+            _print_json(status)
+            return 0
+
+    return _run_client(main)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from .fleet import discover, format_rows
+
+    settings = _settings(args, default_prefix="**")
+
+    async def main() -> int:
+        async with _client(args, settings) as client:
+            rows = await discover(client.session, client.prefix, min(client.timeout, 2.0))
+        if not rows:
+            print(f"mcu-bridge list: no live bridge under {settings.prefix!r}", file=sys.stderr)
             return 1
-        print(msgspec.json.encode(status).decode())
+        if args.json:
+            for row in rows:
+                print(json.dumps(row))
+        else:
+            for line in format_rows(rows, header=sys.stdout.isatty()):
+                print(line)
         return 0
 
     return _run_client(main)
@@ -170,14 +244,43 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     from .watch import watch
 
+    if args.live and args.key not in ("data", "status"):
+        print(f"mcu-bridge watch: --live shows data or status, not {args.key!r} (JSON lines: --json)", file=sys.stderr)
+        return 2
+    timeout = args.timeout
+    if timeout is None and args.count:
+        timeout = 5.0  # waiting for samples that never come is a failure, not a hang
+
     async def main() -> int:
         async with _client(args) as client:
             stop = asyncio.Event()
             _install_stop(stop)
-            live = args.live if args.live is not None else (sys.stdout.isatty() and args.key == "data")
-            return await watch(client, args.key, count=args.count, live=live, stop=stop)
+            live = args.live if args.live is not None else (sys.stdout.isatty() and args.key in ("data", "status"))
+            return await watch(client, args.key, count=args.count, live=live, stop=stop, timeout=timeout)
 
     return _run_client(main)
+
+
+def cmd_teleop(args: argparse.Namespace) -> int:
+    from .teleop import run_teleop
+
+    if not (sys.stdin.isatty() and sys.stdout.isatty()):
+        print("mcu-bridge teleop: needs a terminal (stdin and stdout)", file=sys.stderr)
+        return 2
+    return _run_client(lambda: run_teleop(_client(args), args))
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from .recording import record
+
+    settings = _settings(args)
+    return _run_client(lambda: record(_client(args, settings), args))
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .recording import replay
+
+    return _run_client(lambda: replay(args))
 
 
 # --- schema -------------------------------------------------------------------
@@ -193,10 +296,17 @@ def schemas() -> dict[str, dict]:
 
 def cmd_schema(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        print(f"mcu-bridge schema: --out {out} is a file; give a directory", file=sys.stderr)
+        return 2
     docs = schemas()
-    for name, schema in docs.items():
-        (out / f"{name}.json").write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for name, schema in docs.items():
+            (out / f"{name}.json").write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n")
+    except OSError as e:
+        print(f"mcu-bridge schema: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
+        return 1
     print(f"wrote {len(docs)} schemas to {out}/")
     return 0
 
@@ -228,24 +338,83 @@ def build_parser() -> argparse.ArgumentParser:
     standalone.add_arguments(p)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("call", help="send one command and print the reply")
-    p.add_argument("command", metavar="COMMAND", help="command name, e.g. inverse_kinematics")
-    p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="arguments; values are parsed as JSON")
+    from .client_config import positive_seconds
+
+    p = sub.add_parser(
+        "call",
+        help="send one command (or repeat it with --rate) and print the reply",
+        description="Send a command to the bridge and print its reply (JSON). Exit 0 on success, "
+        "1 on an error reply or when no bridge answers, 2 for bad arguments.",
+        epilog=_call_reference(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("command", metavar="COMMAND", help="command name, e.g. inverse_kinematics (listed below)")
+    p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="arguments, values parsed as JSON; or one JSON object")
+    p.add_argument("--rate", type=positive_seconds, metavar="HZ", help="repeat at this rate until Ctrl-C, --duration or --count (a motion command ends with a stop)")
+    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="with --rate: repeat for this long")
+    p.add_argument("--count", type=_positive_int, metavar="N", help="with --rate: send this many times")
     _add_client_arguments(p)
     p.set_defaults(func=cmd_call)
 
-    p = sub.add_parser("watch", help="print what the bridge publishes")
-    p.add_argument("key", nargs="?", default="**", help="key below the prefix (default: everything)")
-    p.add_argument("--count", type=int, default=0, help="exit after this many samples (default: never)")
+    p = sub.add_parser(
+        "watch",
+        help="print what the bridge publishes",
+        description="Print samples as JSON lines {key, value, seq, rx_ns} (liveliness keys: {key, event}), "
+        "or a live view of the robot on a terminal.",
+        epilog=_keys_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("key", nargs="?", default="**", help="key below the prefix (default: everything; listed below)")
+    p.add_argument("--count", type=_positive_int, default=0, help="exit after this many samples (default: never)")
     live = p.add_mutually_exclusive_group()
-    live.add_argument("--live", dest="live", action="store_const", const=True, default=None, help="live view of the robot")
+    live.add_argument("--live", dest="live", action="store_const", const=True, default=None, help="live view (data or status)")
     live.add_argument("--json", dest="live", action="store_const", const=False, help="JSON lines even on a terminal")
-    _add_client_arguments(p)
+    _add_client_arguments(p, timeout=False)
+    p.add_argument(
+        "--timeout",
+        type=positive_seconds,
+        default=None,
+        metavar="SECONDS",
+        help="exit 1 after this long without a sample (default: 5 with --count, else wait)",
+    )
     p.set_defaults(func=cmd_watch)
 
-    p = sub.add_parser("status", help="print the bridge status")
+    p = sub.add_parser("status", help="print the bridge status (--prefix '*': every robot)")
     _add_client_arguments(p)
     p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("list", help="one line per live bridge: state, firmware, serial, rate, batteries, e-stops")
+    _add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)")
+    p.add_argument("--json", action="store_true", help="one JSON object per bridge and line")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser(
+        "teleop",
+        help="drive the robot from the keyboard",
+        description="Arrows or W/S (x) A/D (y), Q/E rotation, +/- speed, space stop, Esc or Ctrl-C stop and exit. "
+        "inverse_kinematics is repeated at 10 Hz while a key is held.",
+    )
+    p.add_argument("--linear", type=positive_seconds, default=0.2, metavar="M_PER_S", help="starting linear speed (default: 0.2 m/s)")
+    p.add_argument("--angular", type=positive_seconds, default=0.5, metavar="RAD_PER_S", help="starting rotation speed (default: 0.5 rad/s)")
+    _add_client_arguments(p)
+    p.set_defaults(func=cmd_teleop, timeout=1.0)
+
+    p = sub.add_parser("record", help="record every key of a robot (or a fleet) into an MCAP file")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="stop after this long (default: Ctrl-C)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    _add_client_arguments(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--prefix", metavar="KEY", help="publish under this prefix instead of the recorded one(s)")
+    p.add_argument("--speed", type=positive_seconds, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer, like the bridge)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"listen endpoint, repeatable (default: {DEFAULT_ENDPOINT} in peer mode)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (a router), repeatable")
+    p.add_argument("--zenoh-config", metavar="FILE", help="full Zenoh JSON5 config")
+    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("schema", help="write JSON Schemas of every payload and command")
     p.add_argument("--out", default="schemas", help="directory (default: schemas)")
@@ -253,10 +422,46 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more, got {text!r}")
+    return value
+
+
+def _call_reference() -> str:
+    from .call import command_reference
+
+    return command_reference()
+
+
+def _keys_help() -> str:
+    from .watch import keys_help
+
+    return keys_help()
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C before the command's own handlers are in place
+        return 130
+    except ConfigError as e:
+        print(f"mcu-bridge: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        # `mcu-bridge watch | head`: the reader is gone, which is not an error.
+        # Point stdout at /dev/null so the interpreter's last flush is quiet too.
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

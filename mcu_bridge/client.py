@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -20,13 +21,15 @@ from .protocol import COMMANDS, McuData, McuMagCalibrationData, McuPid, McuSeria
 from .requests import ErrorReply
 from .status import BridgeStatus
 from .zenoh_async import Subscription, get_replies
+from .zenoh_errors import plain_error
 
 _REPLY_TYPES = {c.name: c.reply for c in COMMANDS.values() if c.reply is not None}
 
 
 class McuError(Exception):
     """An error reply from the bridge (`code` is one of the contract's codes),
-    or `no_reply` when no bridge answered."""
+    `no_reply` when no bridge answered, or `unreachable` when Zenoh could
+    not reach the endpoint at all."""
 
     def __init__(self, code: str, message: str) -> None:
         super().__init__(f"{code}: {message}")
@@ -69,7 +72,10 @@ class McuClient:
     async def open(self) -> McuClient:
         if self._session is None:
             conf = zenoh_config(**self._conf_args)
-            self._session = await asyncio.to_thread(zenoh.open, conf)
+            try:
+                self._session = await asyncio.to_thread(zenoh.open, conf)
+            except zenoh.ZError as e:  # nothing listens at the endpoint, for one
+                raise McuError("unreachable", plain_error(e, connect=self._conf_args["connect"])[1]) from None
         return self
 
     async def close(self) -> None:
@@ -109,7 +115,11 @@ class McuClient:
         return msgspec.json.decode(body, type=reply_type)
 
     async def _query(self, selector: str, payload: bytes | None) -> bytes:
-        replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout)
+        started = time.monotonic()
+        try:
+            replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout)
+        except zenoh.ZError as e:
+            raise McuError("unreachable", plain_error(e)[1]) from None
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
@@ -120,7 +130,10 @@ class McuClient:
             except msgspec.DecodeError:
                 raise McuError("internal", body.decode("utf-8", "replace")) from None
             raise McuError(err.error, err.message)
-        raise McuError("no_reply", f"no bridge answered {selector} within {self.timeout} s")
+        if time.monotonic() - started < self.timeout * 0.9:
+            # Zenoh ended the query early: no queryable matches it at all.
+            raise McuError("no_reply", f"no bridge serves {selector} (none with prefix {self.prefix!r} is reachable)")
+        raise McuError("no_reply", f"no bridge answered {selector} within {self.timeout:g} s")
 
     async def software_emergency_stop(self, enabled: bool) -> None:
         await self.call("software_emergency_stop", enabled=enabled)

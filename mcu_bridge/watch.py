@@ -1,9 +1,17 @@
-"""`mcu-bridge watch`: JSON lines, or a live view of the robot on a terminal."""
+"""`mcu-bridge watch`: JSON lines, or a live view of the robot on a terminal.
+
+JSON lines carry the key, the value, and the attachment's `seq` and `rx_ns`;
+liveliness keys (`alive`, `connected`) print their put and delete events.
+The live view says when the bridge is gone or has no MCU, and fits the
+terminal. Screens are built by pure functions (`render`, `render_status`,
+`live_screen`, `fit`); the loops around them only collect samples.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import shutil
 import sys
 import time
 
@@ -11,6 +19,55 @@ import msgspec
 
 from .protocol import McuData
 from .zenoh_async import Subscription
+
+#: Keys below the prefix, for `watch --help`.
+KEYS = {
+    "data": "McuData telemetry, 100 Hz",
+    "serial_number": "McuSerialNumber, after each get_serial_number",
+    "pid": "McuPid, after each get_pid",
+    "mag_calibration": "McuMagCalibrationData, after each get_mag_calibration",
+    "status": "the bridge status, on change and at least every second",
+    "alive": "liveliness: put while the bridge runs, delete when it stops",
+    "connected": "liveliness: put while the serial link is up",
+    "**": "everything (the default)",
+}
+#: Without a status for this long (the bridge sends one every second), it is gone.
+GONE_AFTER = 1.8
+
+
+def keys_help() -> str:
+    return "keys (below the prefix):\n" + "\n".join(f"  {k:<16} {v}" for k, v in KEYS.items())
+
+
+def attachment_fields(sample) -> dict:
+    """`seq` and `rx_ns` of a bridge sample's attachment ({} when absent)."""
+    att = getattr(sample, "attachment", None)
+    if att is None:
+        return {}
+    try:
+        doc = json.loads(att.to_bytes())
+    except (ValueError, UnicodeDecodeError):
+        return {}
+    return {k: doc[k] for k in ("seq", "rx_ns") if isinstance(doc, dict) and k in doc}
+
+
+def sample_line(sample, *, liveliness: bool = False) -> dict:
+    import zenoh
+
+    key = str(sample.key_expr)
+    if liveliness or sample.kind == zenoh.SampleKind.DELETE:
+        return {"key": key, "event": "put" if sample.kind == zenoh.SampleKind.PUT else "delete"}
+    line = {"key": key, "value": _value(sample.payload.to_bytes())}
+    line.update(attachment_fields(sample))
+    return line
+
+
+def fit(screen: str, columns: int, rows: int) -> str:
+    """The screen cut to the terminal: no line wraps, nothing scrolls away."""
+    lines = screen.split("\n")
+    if rows > 0 and len(lines) > rows:
+        lines = lines[: max(rows - 1, 1)] + ["..."[: max(columns, 0)]]
+    return "\n".join(line[:columns] for line in lines)
 
 
 def _value(payload: bytes):
@@ -64,45 +121,130 @@ def render(data: McuData, status: dict | None, rate: float) -> str:
     return "\n".join(lines)
 
 
-async def watch(client, key: str, *, count: int = 0, live: bool = False, stop: asyncio.Event | None = None) -> int:
-    """Print samples under `<prefix>/<key>` until `count` samples, or `stop`."""
+def render_status(status: dict) -> str:
+    """The status document as aligned `name  value` lines."""
+    width = max((len(k) for k in status), default=0)
+    lines = []
+    for k, v in status.items():
+        text = json.dumps(v) if isinstance(v, (dict, list)) else ("null" if v is None else str(v))
+        lines.append(f"{k:<{width}}  {text}")
+    return "\n".join(lines)
+
+
+def live_screen(
+    prefix: str,
+    key: str,
+    data: McuData | None,
+    status: dict | None,
+    rate: float,
+    *,
+    gone: str | None = None,
+    data_age: float | None = None,
+) -> str:
+    """The whole live view for `key` ("data" or "status")."""
+    if gone:
+        return f"mcu-bridge watch {prefix}\n\nbridge gone: {gone}\nwaiting for it to come back (Ctrl-C ends)"
+    if key == "status":
+        if status is None:
+            return f"mcu-bridge watch {prefix}/status\n\nwaiting for the bridge's status..."
+        return f"mcu-bridge watch {prefix}/status\n\n" + render_status(status)
+    if data is None or (data_age is not None and data_age > 1.0):
+        lines = [f"mcu-bridge watch {prefix}", ""]
+        lines.append("waiting for data..." if data is None else f"no data for {data_age:.1f} s")
+        if status is not None:
+            lines.append(
+                f"bridge {status.get('state')}, port {status.get('device') or status.get('port')}"
+                + (", stalled (the port is open but the MCU sends nothing)" if status.get("stalled") else "")
+            )
+            if status.get("last_error"):
+                lines.append(f"last error: {status['last_error']}")
+        else:
+            lines.append("no status from a bridge yet (is it running with this prefix?)")
+        return "\n".join(lines)
+    return render(data, status, rate)
+
+
+async def watch(
+    client,
+    key: str,
+    *,
+    count: int = 0,
+    live: bool = False,
+    stop: asyncio.Event | None = None,
+    timeout: float | None = None,
+) -> int:
+    """Print samples under `<prefix>/<key>` until `count` samples, `stop`, or
+    `timeout` seconds without a sample (exit code 1)."""
     stop = stop or asyncio.Event()
     if live:
-        return await _live(client, stop)
+        return await _live(client, key, stop, count)
     seen = 0
     out = sys.stdout
-    with Subscription(client.session, f"{client.prefix}/{key}") as sub:
-        while not stop.is_set():
-            try:
-                sample = await sub.next(0.2)
-            except asyncio.TimeoutError:
-                continue
-            line = {"key": str(sample.key_expr), "value": _value(sample.payload.to_bytes())}
-            out.write(json.dumps(line) + "\n")
-            out.flush()
-            seen += 1
-            if count and seen >= count:
-                break
+    selector = f"{client.prefix}/{key}"
+    with Subscription(client.session, selector) as sub, Subscription(client.session, selector, liveliness=True) as live_sub:
+        queue: asyncio.Queue = asyncio.Queue()
+
+        async def pump(s, liveliness: bool):
+            async for sample in s:
+                queue.put_nowait((sample, liveliness))
+
+        pumps = [asyncio.create_task(pump(sub, False)), asyncio.create_task(pump(live_sub, True))]
+        try:
+            last = time.monotonic()
+            while not stop.is_set():
+                try:
+                    sample, liveliness = await asyncio.wait_for(queue.get(), 0.2)
+                except asyncio.TimeoutError:
+                    if timeout is not None and time.monotonic() - last >= timeout:
+                        print(
+                            f"mcu-bridge watch: nothing under {selector} for {timeout:g} s (is a bridge running with prefix {client.prefix!r}?)",
+                            file=sys.stderr,
+                        )
+                        return 1
+                    continue
+                last = time.monotonic()
+                out.write(json.dumps(sample_line(sample, liveliness=liveliness)) + "\n")
+                out.flush()
+                seen += 1
+                if count and seen >= count:
+                    break
+        finally:
+            for t in pumps:
+                t.cancel()
     return 0
 
 
-async def _live(client, stop: asyncio.Event) -> int:
+async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
+    import zenoh
+
     decoder = msgspec.json.Decoder(McuData)
     latest: McuData | None = None
+    latest_at: float | None = None
     status: dict | None = None
+    status_at: float | None = None
+    alive: bool | None = None
+    seen = 0
     frames = 0
     t0 = time.monotonic()
     rate = 0.0
-    with Subscription(client.session, f"{client.prefix}/data", maxlen=10) as data_sub, Subscription(
-        client.session, f"{client.prefix}/status", maxlen=2
-    ) as status_sub:
+    p = client.prefix
+    with Subscription(client.session, f"{p}/data", maxlen=10) as data_sub, Subscription(
+        client.session, f"{p}/status", maxlen=2
+    ) as status_sub, Subscription(client.session, f"{p}/alive", liveliness=True) as alive_sub:
 
         async def read_status():
-            nonlocal status
+            nonlocal status, status_at, seen
             async for s in status_sub:
-                status = _value(s.payload.to_bytes())
+                status, status_at = _value(s.payload.to_bytes()), time.monotonic()
+                if key == "status":
+                    seen += 1
 
-        status_task = asyncio.create_task(read_status())
+        async def read_alive():
+            nonlocal alive
+            async for s in alive_sub:
+                alive = s.kind == zenoh.SampleKind.PUT
+
+        tasks = [asyncio.create_task(read_status()), asyncio.create_task(read_alive())]
         try:
             while not stop.is_set():
                 deadline = time.monotonic() + 0.1
@@ -111,14 +253,27 @@ async def _live(client, stop: asyncio.Event) -> int:
                         sample = await data_sub.next(left)
                     except asyncio.TimeoutError:
                         break
-                    latest = decoder.decode(sample.payload.to_bytes())
+                    latest, latest_at = decoder.decode(sample.payload.to_bytes()), time.monotonic()
                     frames += 1
+                    if key == "data":
+                        seen += 1
                 now = time.monotonic()
                 if now - t0 >= 1.0:
                     rate, frames, t0 = frames / (now - t0), 0, now
-                screen = render(latest, status, rate) if latest else "waiting for data..."
-                sys.stdout.write("\x1b[H\x1b[2J" + screen + "\n")
+                gone = None
+                if alive is False:
+                    gone = "its alive token was withdrawn (the bridge stopped)"
+                elif status_at is not None and now - status_at > GONE_AFTER:
+                    gone = f"no status for {now - status_at:.1f} s"
+                screen = live_screen(
+                    p, key, latest, status, rate, gone=gone, data_age=None if latest_at is None else now - latest_at
+                )
+                size = shutil.get_terminal_size()
+                sys.stdout.write("\x1b[H\x1b[2J" + fit(screen, size.columns, size.lines - 1) + "\n")
                 sys.stdout.flush()
+                if count and seen >= count:
+                    break
         finally:
-            status_task.cancel()
+            for t in tasks:
+                t.cancel()
     return 0

@@ -1,0 +1,157 @@
+"""`mcu-bridge list` and `status --prefix '*'`: every live bridge under a
+key pattern, from the `<p>/alive` liveliness tokens, each one's status, and
+one telemetry frame for the battery and emergency stops.
+
+`fleet_row` and `format_rows` are pure; `discover` is the Zenoh shell.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import zenoh
+
+#: Seconds to wait for one McuData frame of each connected bridge.
+DATA_WAIT = 0.5
+
+
+def _stops(data: dict | None) -> list[str] | None:
+    if data is None:
+        return None
+    names = (
+        ("software", "software_emergency_stop_enabled"),
+        ("hardware", "hardware_emergency_stop_enabled"),
+        ("battery_low", "battery_low_emergency_stop_enabled"),
+    )
+    return [short for short, field in names if data.get(field)]
+
+
+def fleet_row(prefix: str, status: dict | None, data: dict | None) -> dict:
+    """One bridge as a flat JSON object (`list --json` prints these)."""
+    status = status or {}
+
+    def volts(name: str):
+        b = (data or {}).get(name)
+        return b.get("voltage") if isinstance(b, dict) else None
+
+    return {
+        "prefix": prefix,
+        "state": status.get("state", "unknown"),
+        "firmware_revision": status.get("firmware_revision"),
+        "serial_number": status.get("serial_number"),
+        "data_rate_hz": status.get("data_rate_hz"),
+        "battery1_v": volts("battery1"),
+        "battery2_v": volts("battery2"),
+        "emergency_stops": _stops(data),
+        "last_error": status.get("last_error"),
+    }
+
+
+def _cell(value, fmt: str = "{}") -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+def format_rows(rows: list[dict], *, header: bool = True) -> list[str]:
+    """Aligned text lines, one per bridge."""
+    table = []
+    if header:
+        table.append(["PREFIX", "STATE", "FIRMWARE", "SERIAL", "RATE", "BATT1", "BATT2", "E-STOP"])
+    for r in rows:
+        stops = r["emergency_stops"]
+        table.append(
+            [
+                r["prefix"],
+                r["state"],
+                _cell(r["firmware_revision"]),
+                _cell(r["serial_number"]),
+                _cell(r["data_rate_hz"], "{:.1f}Hz"),
+                _cell(r["battery1_v"], "{:.2f}V"),
+                _cell(r["battery2_v"], "{:.2f}V"),
+                "-" if stops is None else (",".join(stops) if stops else "none"),
+            ]
+        )
+    if not table:
+        return []
+    widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
+    return ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+
+
+async def _get_all(session: zenoh.Session, selector: str, timeout: float, *, liveliness: bool = False) -> list:
+    """Every reply (no consolidation: replies of several bridges to one
+    wildcard query may share a key expression)."""
+    loop = asyncio.get_running_loop()
+    replies: list = []
+    done = loop.create_future()
+
+    def on_reply(reply) -> None:
+        try:
+            loop.call_soon_threadsafe(replies.append, reply)
+        except RuntimeError:
+            pass
+
+    def on_done() -> None:
+        def finish() -> None:
+            if not done.done():
+                done.set_result(None)
+
+        try:
+            loop.call_soon_threadsafe(finish)
+        except RuntimeError:
+            pass
+
+    handler = zenoh.handlers.Callback(on_reply, on_done)
+    if liveliness:
+        session.liveliness().get(selector, handler, timeout=timeout)
+    else:
+        session.get(selector, handler, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
+    await asyncio.wait_for(done, timeout + 2.0)
+    return replies
+
+
+def prefix_of(key: str, suffix: str) -> str:
+    return key[: -len(suffix) - 1] if key.endswith("/" + suffix) else key
+
+
+async def statuses(session: zenoh.Session, pattern: str, timeout: float) -> dict[str, dict]:
+    """prefix -> status document, for every bridge answering `<pattern>/status`."""
+    out: dict[str, dict] = {}
+    for reply in await _get_all(session, f"{pattern}/status", timeout):
+        if reply.ok is None:
+            continue  # e.g. a bridge's cmd/** catch-all refusing a wildcard
+        try:
+            doc = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+        if isinstance(doc, dict) and "state" in doc:
+            out[doc.get("prefix") or prefix_of(str(reply.ok.key_expr), "status")] = doc
+    return out
+
+
+async def discover(session: zenoh.Session, pattern: str, timeout: float) -> list[dict]:
+    """A fleet_row for every bridge with a live `<pattern>/alive` token, sorted by prefix."""
+    from .zenoh_async import Subscription
+
+    data: dict[str, dict] = {}
+    with Subscription(session, f"{pattern}/data", maxlen=100) as sub:
+        tokens, docs = await asyncio.gather(
+            _get_all(session, f"{pattern}/alive", timeout, liveliness=True), statuses(session, pattern, timeout)
+        )
+        alive = {prefix_of(str(r.ok.key_expr), "alive") for r in tokens if r.ok is not None}
+        # Bridges that answer but whose token we missed still count as live.
+        alive |= set(docs)
+        want = {p for p in alive if docs.get(p, {}).get("state") == "connected"}
+        deadline = asyncio.get_running_loop().time() + DATA_WAIT
+        while want - set(data):
+            left = deadline - asyncio.get_running_loop().time()
+            if left <= 0:
+                break
+            try:
+                sample = await sub.next(left)
+            except asyncio.TimeoutError:
+                break
+            try:
+                data[prefix_of(str(sample.key_expr), "data")] = json.loads(sample.payload.to_bytes())
+            except ValueError:
+                pass
+    return [fleet_row(p, docs.get(p), data.get(p)) for p in sorted(alive)]
