@@ -39,6 +39,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"mcu-bridge: {e}", file=sys.stderr)
         return 2
+    problem = _run_preflight(cfg)
+    if problem:
+        print(f"mcu-bridge: {problem}", file=sys.stderr)
+        return 2
     _setup_logging(cfg.log_level)
     from .bridge import Bridge
 
@@ -61,6 +65,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"mcu-bridge: {line}", file=sys.stderr)
         return code
     return 0
+
+
+def _run_preflight(cfg) -> str | None:
+    """Usage errors `run` can see before it starts: a malformed endpoint, a
+    --port that exists but is no serial device (a missing one is waited for)."""
+    from .ports import not_a_serial_device
+    from .zenoh_errors import EndpointError, check_endpoint
+
+    try:
+        for ep in [*cfg.zenoh.connect, *cfg.zenoh.listen]:
+            check_endpoint(ep)
+    except EndpointError as e:
+        return str(e)
+    if cfg.simulate or cfg.port == "auto":
+        return None
+    return not_a_serial_device(cfg.port)
 
 
 # --- clients ------------------------------------------------------------------

@@ -241,7 +241,11 @@ def _readable(msg: str) -> str:
     # msgspec says "... - at `$.zenoh.mode`"; users know the option by its name.
     if " - at `$." in msg:
         text, _, where = msg.partition(" - at `$.")
-        return f"{where.rstrip('`')}: {text}"
+        where = where.rstrip("`")
+        opt = OPTIONS_BY_NAME.get(where)
+        if opt is not None and opt.choices:
+            text += f" (choices: {', '.join(opt.choices)})"
+        return f"{where}: {text}"
     return msg
 
 

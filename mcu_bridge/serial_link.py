@@ -22,6 +22,7 @@ from collections.abc import Callable
 import serial
 import serial_asyncio
 
+from . import ports
 from .protocol import FrameDecoder
 
 log = logging.getLogger(__name__)
@@ -210,7 +211,7 @@ class SerialLink:
         if self.port == "auto":
             device = await asyncio.to_thread(find_mcu_port)
             if device is None:
-                raise OSError("no LGDXRobot2 MCU found (USB id 0483:5740 or 1209:7689)")
+                raise OSError(ports.no_mcu_message())
         else:
             device = self.port
         # The open itself can block on a misbehaving USB device: keep it off the loop.
@@ -236,7 +237,7 @@ class SerialLink:
                 try:
                     device, transport, protocol = await self._open()
                 except (OSError, serial.SerialException, ValueError) as e:
-                    msg = str(e)
+                    msg = await asyncio.to_thread(ports.describe_open_error, self.port, e)
                     if msg != self.last_error:
                         log.warning("cannot open %s: %s (retrying)", self.port, msg)
                     self.last_error = msg

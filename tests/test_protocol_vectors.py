@@ -39,7 +39,7 @@ def test_vendored_vectors_match_shared():
     """tests/data holds a copy so a clone tests on its own; where the shared
     documents are laid beside the checkout (as in CI), the copy must match."""
     if not SHARED_VECTORS.exists():
-        pytest.skip("shared/ is not beside this checkout")
+        pytest.skip("no upstream reference copy of the protocol vectors to compare with; the vendored copy in tests/data is what the other tests check")
     assert VECTORS_PATH.read_bytes() == SHARED_VECTORS.read_bytes()
 
 
@@ -48,7 +48,7 @@ def test_vendored_docs_match_shared():
     for name in ("PROTOCOL.md", "CONTRACT.md"):
         shared = SHARED_VECTORS.parent / name
         if not shared.exists():
-            pytest.skip("shared/ is not beside this checkout")
+            pytest.skip(f"no upstream reference copy of {name} to compare docs/{name} with")
         assert (root / "docs" / name).read_bytes() == shared.read_bytes(), name
 
 

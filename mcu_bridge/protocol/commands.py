@@ -220,7 +220,19 @@ _FLOAT32 = struct.Struct("<f")
 
 
 def _type_name(value: Any) -> str:
-    return "null" if value is None else type(value).__name__
+    """The JSON type of a value, and the value itself, so the message shows what was given."""
+    if value is None:
+        return "null"
+    kind = {str: "string", bool: "boolean", int: "integer", float: "number", list: "list", tuple: "list", dict: "object"}.get(
+        type(value), type(value).__name__
+    )
+    try:
+        text = msgspec.json.encode(value).decode()
+    except (TypeError, ValueError, msgspec.EncodeError):
+        text = repr(value)
+    if len(text) > 40:
+        text = text[:37] + "..."
+    return f"{kind} {text}"
 
 
 def _check_float(cmd: str, field: str, value: Any, info: mi.FloatType) -> float:
