@@ -165,6 +165,12 @@ def cmd_call(args: argparse.Namespace) -> int:
         )
 
     async def main() -> int:
+        try:
+            return await drive()
+        except McuError as e:  # unreachable: the session did not open
+            return _fail(e)
+
+    async def drive() -> int:
         async with _client(args, settings) as client:
             if args.rate is None:
                 try:
