@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import shutil
 import sys
 import time
@@ -60,6 +61,14 @@ def sample_line(sample, *, liveliness: bool = False) -> dict:
     line = {"key": key, "value": _value(sample.payload.to_bytes())}
     line.update(attachment_fields(sample))
     return line
+
+
+def terminal_size() -> os.terminal_size:
+    """The real size of the terminal on stdout (a stale $COLUMNS must not win)."""
+    try:
+        return os.get_terminal_size(sys.stdout.fileno())
+    except (OSError, ValueError):
+        return shutil.get_terminal_size()
 
 
 def fit(screen: str, columns: int, rows: int) -> str:
@@ -268,7 +277,7 @@ async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
                 screen = live_screen(
                     p, key, latest, status, rate, gone=gone, data_age=None if latest_at is None else now - latest_at
                 )
-                size = shutil.get_terminal_size()
+                size = terminal_size()
                 sys.stdout.write("\x1b[H\x1b[2J" + fit(screen, size.columns, size.lines - 1) + "\n")
                 sys.stdout.flush()
                 if count and seen >= count:
