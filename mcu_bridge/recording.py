@@ -43,8 +43,10 @@ class LivelinessEvent(msgspec.Struct):
 def _schemas() -> dict[str, dict]:
     from .cli import schemas
 
+    from .protocol import all_schemas
+
     docs = schemas()
-    docs["liveliness"] = msgspec.json.schema(LivelinessEvent)
+    docs["liveliness"] = all_schemas({"liveliness": LivelinessEvent})["liveliness"]
     return docs
 
 
@@ -247,17 +249,20 @@ def retarget(key: str, prefix_meta: str | None, new_prefix: str | None) -> str:
     return f"{new_prefix}/{suffix}"
 
 
-def _first_log_time(path: Path) -> int | None:
+def _scan(path: Path) -> tuple[int | None, dict[str, bytes]]:
+    """The first log time, and the first status of each status topic (served
+    to status queries until the replay reaches one)."""
     from mcap.reader import make_reader
 
+    first: int | None = None
+    statuses: dict[str, bytes] = {}
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        stats = reader.get_summary().statistics if reader.get_summary() else None
-        if stats is not None and stats.message_count:
-            return stats.message_start_time
-        for _, _, message in reader.iter_messages(log_time_order=True):
-            return message.log_time
-    return None
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            if first is None:
+                first = message.log_time
+            if (channel.metadata or {}).get("key") == "status" and channel.topic not in statuses:
+                statuses[channel.topic] = message.data
+    return first, statuses
 
 
 async def replay(args) -> int:
@@ -276,7 +281,7 @@ async def replay(args) -> int:
         print(f"mcu-bridge replay: no such file: {path}", file=sys.stderr)
         return 2
     try:
-        first = await asyncio.to_thread(_first_log_time, path)
+        first, first_status = await asyncio.to_thread(_scan, path)
     except Exception as e:  # not an MCAP file, or a truncated one
         print(f"mcu-bridge replay: {path} is not a readable MCAP file: {e}", file=sys.stderr)
         return 2
@@ -338,6 +343,18 @@ async def replay(args) -> int:
             getattr(q, "drop", lambda: None)()
 
     served: set[str] = set()
+
+    def serve(prefix: str) -> None:
+        if prefix not in served:
+            served.add(prefix)
+            declared.append(session.declare_queryable(f"{prefix}/status", serve_status(prefix)))
+            declared.append(session.declare_queryable(f"{prefix}/cmd/**", refuse))
+
+    for topic, body in first_status.items():
+        key = retarget(topic, split_key(topic)[0], args.prefix)
+        prefix = split_key(key)[0]
+        latest_status[prefix] = _retarget_status(body, prefix) if args.prefix else body
+        serve(prefix)
     reader = asyncio.create_task(asyncio.to_thread(read_all))
     pacer = Pacer(first, time.monotonic(), args.speed)
     count = 0
@@ -350,10 +367,7 @@ async def replay(args) -> int:
             meta = channel.metadata or {}
             key = retarget(channel.topic, meta.get("prefix"), args.prefix)
             prefix, suffix = split_key(key)
-            if prefix not in served:
-                served.add(prefix)
-                declared.append(session.declare_queryable(f"{prefix}/status", serve_status(prefix)))
-                declared.append(session.declare_queryable(f"{prefix}/cmd/**", refuse))
+            serve(prefix)
             wait = pacer.deadline(message.log_time) - time.monotonic()
             if wait > 0:
                 with contextlib.suppress(asyncio.TimeoutError):

@@ -1,0 +1,160 @@
+"""`record` and `replay` as real processes: an MCAP file written from a
+live bridge and read back with the `mcap` library (every sample, every
+schema, log time = rx_ns, the sequence numbers, liveliness), then
+republished with its original timing (within 5 %) under another prefix."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import sys
+import time
+
+import msgspec
+import pytest
+from harness import endpoint, free_port, open_session, query, unique_prefix
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from procs import Daemon, reap, run_cli, spawn
+
+from mcu_bridge.cli import schemas
+from mcu_bridge.protocol import McuData, McuPid, McuSerialNumber
+from mcu_bridge.status import BridgeStatus
+from mcu_bridge.zenoh_async import Subscription
+
+pytestmark = pytest.mark.timeout(120)
+CLI = (sys.executable, "-m", "mcu_bridge")
+TYPES = {"data": McuData, "pid": McuPid, "serial_number": McuSerialNumber, "status": BridgeStatus}
+
+
+async def _record(tmp_path, seconds: float = 2.0):
+    """Record a bridge for `seconds`; returns (path, prefix, {seq: rx_ns} seen by a subscriber meanwhile)."""
+    path = tmp_path / "run.mcap"
+    async with Daemon("--simulate") as d:
+        await d.connect()
+        await d.wait_state("connected")
+        c = ["--connect", endpoint(d.zport), "--prefix", d.prefix]
+        seen: dict[int, int] = {}
+        with Subscription(d.session, f"{d.prefix}/data") as sub:
+            rec = await spawn(*CLI, "record", str(path), "--duration", str(seconds), *c)
+            try:
+                assert b"recording" in await asyncio.wait_for(rec.stderr.readline(), 15)
+                for name in ("get_pid", "get_serial_number"):
+                    code, _, err = await run_cli("call", name, *c)
+                    assert code == 0, err
+                while rec.returncode is None:
+                    try:
+                        s = await sub.next(0.2)
+                    except asyncio.TimeoutError:
+                        continue
+                    att = json.loads(s.attachment.to_bytes())
+                    seen[att["seq"]] = att["rx_ns"]
+            finally:
+                assert await reap(rec, 20) == 0
+        err = (await rec.stderr.read()).decode()
+        assert "messages on" in err
+    return path, d.prefix, seen
+
+
+def _read(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        messages = [(ch, m) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    return summary, messages
+
+
+async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timing(tmp_path):
+    path, prefix, seen = await _record(tmp_path)
+    summary, messages = _read(path)
+    topics = {ch.topic: ch for ch in summary.channels.values()}
+    assert set(topics) == {f"{prefix}/{k}" for k in ("data", "pid", "serial_number", "status", "alive", "connected")}
+    docs = schemas()
+    for topic, ch in topics.items():
+        key = ch.metadata["key"]
+        assert ch.message_encoding == "json" and ch.metadata["prefix"] == prefix
+        schema = summary.schemas[ch.schema_id]
+        assert schema.encoding == "jsonschema"
+        name = {"data": "message.data", "pid": "message.pid", "serial_number": "message.serial_number", "status": "status"}.get(key)
+        if name is not None:
+            assert json.loads(schema.data) == docs[name]
+        else:
+            assert json.loads(schema.data)["title"] == "LivelinessEvent"
+
+    by_key: dict[str, list] = {}
+    for ch, m in messages:
+        by_key.setdefault(ch.metadata["key"], []).append(m)
+        key = ch.metadata["key"]
+        if key in TYPES:
+            msgspec.json.decode(m.data, type=TYPES[key])  # every payload is the schema's type
+    assert [json.loads(m.data) for m in by_key["alive"]] == [{"event": "put"}]
+    assert [json.loads(m.data) for m in by_key["connected"]] == [{"event": "put"}]
+    assert len(by_key["status"]) >= 2
+    data = sorted(by_key["data"], key=lambda m: m.sequence)
+    seqs = [m.sequence for m in data]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no sample lost
+    assert len(seqs) > 150  # about 2 s at 100 Hz
+    # Log time is the attachment's rx_ns, sample for sample.
+    log_time = {m.sequence: m.log_time for m in data}
+    common = set(log_time) & set(seen)
+    assert len(common) > 100 and all(log_time[s] == seen[s] for s in common)
+    assert summary.statistics.message_count == len(messages)
+    # A reader that does not seek (as tools that pipe files do) sees the same records.
+    with open(path, "rb") as f:
+        streamed = [r for r in StreamReader(f, validate_crcs=True).records if type(r).__name__ == "Message"]
+    assert len(streamed) == len(messages)
+
+    code, _, err = await run_cli("record", str(path), "--duration", "1")
+    assert code == 2 and "exists" in err
+
+    # --- replay, under another prefix -------------------------------------------
+    for speed in (1.0, 2.0):
+        new = unique_prefix("replay")
+        port = free_port()
+        rp = await spawn(*CLI, "replay", str(path), "--prefix", new, "--listen", endpoint(port), "--speed", str(speed))
+        try:
+            session = None
+            while session is None:
+                try:
+                    session = await open_session(port)
+                except Exception:
+                    assert rp.returncode is None, (await rp.stderr.read()).decode()
+                    await asyncio.sleep(0.05)
+            got: list[tuple[int, int]] = []  # (seq, receive time)
+            tokens = []
+            with Subscription(session, f"{new}/data") as sub:
+                for _ in range(50):  # the replay's queryables reach a new session after a moment
+                    try:
+                        ok, status = await query(session, f"{new}/status", timeout=1)
+                        break
+                    except AssertionError:
+                        await asyncio.sleep(0.05)
+                refused, reply = await query(session, f"{new}/cmd/get_pid")
+                assert not refused and reply["error"] == "not_connected" and "replay" in reply["message"]
+                tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"{new}/**", timeout=2) if r.ok]
+                while True:
+                    try:
+                        s = await sub.next(1.5)
+                    except asyncio.TimeoutError:
+                        break
+                    got.append((json.loads(s.attachment.to_bytes())["seq"], time.monotonic_ns()))
+            await asyncio.to_thread(session.close)
+        finally:
+            assert await reap(rp, 20) == 0
+        assert ok and status["prefix"] == new and status["state"] == "connected"
+        assert f"{new}/alive" in tokens and f"{new}/connected" in tokens
+        assert len(got) > 100 and all(s in log_time for s, _ in got)
+        assert [s for s, _ in got] == sorted(s for s, _ in got)
+        (s0, t0), (s1, t1) = got[0], got[-1]
+        recorded = (log_time[s1] - log_time[s0]) / speed
+        replayed = t1 - t0
+        assert abs(replayed - recorded) <= 0.05 * recorded, (speed, replayed / 1e9, recorded / 1e9)
+
+
+async def test_replay_refuses_what_is_not_a_recording(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    code, _, err = await run_cli("replay", str(bad), "--listen", endpoint(free_port()))
+    assert code == 2 and "not a readable MCAP file" in err and "Traceback" not in err
+    code, _, err = await run_cli("replay", str(tmp_path / "missing.mcap"))
+    assert code == 2 and "no such file" in err
