@@ -111,6 +111,9 @@ def _client(args, settings=None):
         config_file=s.config_file,
         timeout=s.timeout,
         validate=False,  # the bridge is the judge; its error reply is printed as is
+        # One `call` is one command: what it asked for stands (until the
+        # bridge's watchdog), it is not undone on exit.
+        stop_on_exit=False,
     )
 
 

@@ -185,7 +185,7 @@ async def run_teleop(client, args) -> int:
     import msgspec
 
     from .client import McuError
-    from .protocol import McuData
+    from .protocol import McuData, decode_frame_json
     from .zenoh_async import Subscription
 
     state = Teleop(linear=args.linear, angular=args.angular)
@@ -228,7 +228,6 @@ async def run_teleop(client, args) -> int:
     latest = None
     status = None
     message = ""
-    data_decoder = msgspec.json.Decoder(McuData)
     with raw_terminal(fd, out):
         async with client:
             with Subscription(client.session, f"{client.prefix}/data", maxlen=5) as data_sub, Subscription(
@@ -239,7 +238,7 @@ async def run_teleop(client, args) -> int:
                     nonlocal latest
                     async for s in data_sub:
                         with contextlib.suppress(msgspec.DecodeError):
-                            latest = data_decoder.decode(s.payload.to_bytes())
+                            latest = decode_frame_json(s.payload.to_bytes(), McuData)
 
                 async def read_status():
                     nonlocal status

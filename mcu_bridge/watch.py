@@ -16,9 +16,7 @@ import shutil
 import sys
 import time
 
-import msgspec
-
-from .protocol import McuData
+from .protocol import McuData, decode_frame_json
 from .zenoh_async import Subscription
 
 #: Keys below the prefix, for `watch --help`.
@@ -226,7 +224,6 @@ async def watch(
 async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
     import zenoh
 
-    decoder = msgspec.json.Decoder(McuData)
     latest: McuData | None = None
     latest_at: float | None = None
     status: dict | None = None
@@ -262,7 +259,7 @@ async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
                         sample = await data_sub.next(left)
                     except asyncio.TimeoutError:
                         break
-                    latest, latest_at = decoder.decode(sample.payload.to_bytes()), time.monotonic()
+                    latest, latest_at = decode_frame_json(sample.payload.to_bytes(), McuData), time.monotonic()
                     frames += 1
                     if key == "data":
                         seen += 1
