@@ -246,9 +246,22 @@ async def test_run_config_and_schema_errors(tmp_path):
     assert code == 1 and "cannot write" in err and clean(err)
 
 
+def _loaded(pid: int, name: str) -> bool:
+    try:
+        with open(f"/proc/{pid}/maps") as f:
+            return name in f.read()
+    except OSError:
+        return False
+
+
 async def test_ctrl_c_in_the_first_moments_of_run_is_quiet():
-    for delay in (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.35):
+    """Ctrl-C while `run` imports its modules, or starts the bridge. (The
+    first few milliseconds are the Python interpreter's own start-up, before
+    any of the program runs; the signal is sent once the program's imports
+    are under way: its first native module, msgspec's, is mapped.)"""
+    for marker, delay in [("msgspec", 0.0), ("msgspec", 0.03), ("msgspec", 0.08), ("zenoh", 0.0), ("zenoh", 0.05), ("zenoh", 0.15), ("zenoh", 0.3)]:
         proc = await spawn(*CLI, "run", "--simulate", "--listen", endpoint(free_port()), "--prefix", unique_prefix())
+        await until(lambda: _loaded(proc.pid, marker) or proc.returncode is not None, timeout=15)
         await asyncio.sleep(delay)
         proc.send_signal(signal.SIGINT)
         code = await reap(proc, 15)
