@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from harness import RunningBridge, endpoint
+from harness import RunningBridge, endpoint, free_port, unique_prefix
 from procs import reap, run_cli, spawn
 
 from mcu_bridge.sim import VirtualMcu
@@ -54,10 +54,11 @@ def test_ci_runs_the_readme_test_command():
 def test_readme_has_the_examples_this_test_runs():
     names = {tuple(a[:2]) for a in cli_examples()}
     assert ("call", "inverse_kinematics") in names and ("watch", "data") in names
+    assert {"list", "record", "replay"} <= {a[0] for a in cli_examples()}
     assert len(blocks("python")) >= 2
 
 
-async def test_readme_cli_examples_run_against_a_bridge():
+async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
     async with VirtualMcu(seed=11) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         conn = ["--connect", endpoint(rb.zport), "--prefix", rb.prefix]
@@ -65,6 +66,19 @@ async def test_readme_cli_examples_run_against_a_bridge():
         for argv in cli_examples():
             if argv[0] == "run":
                 continue  # the daemon itself: test_daemon_process covers `run --simulate`
+            if argv[0] == "teleop":
+                continue  # needs a terminal: test_tools_terminal drives it in tmux
+            if argv[0] in ("record", "replay"):
+                # Files in a scratch folder; the replay on a port of its own, under a prefix of its own.
+                extra = conn if argv[0] == "record" else ["--listen", endpoint(free_port()), "--prefix", unique_prefix()]
+                proc = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "mcu_bridge", *argv, *extra, cwd=tmp_path,
+                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+                )  # fmt: skip
+                out, err = await asyncio.wait_for(proc.communicate(), 60)
+                assert proc.returncode == 0, (argv, err.decode())
+                ran += 1
+                continue
             if argv[0] == "watch" and "--count" not in argv:
                 # The open-ended watch: start it, see it print, stop it like Ctrl-C.
                 proc = await spawn(sys.executable, "-m", "mcu_bridge", *argv, *conn)

@@ -191,3 +191,10 @@ async def test_teleop_needs_a_terminal():
     )
     out, err = await asyncio.wait_for(proc.communicate(), 30)
     assert proc.returncode == 2 and b"needs a terminal" in err
+
+
+def test_ci_installs_tmux_when_missing():
+    from pathlib import Path
+
+    ci = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text()
+    assert "command -v tmux" in ci and "apt-get install -y tmux" in ci
