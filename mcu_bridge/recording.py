@@ -162,8 +162,8 @@ class McapSink:
         self._writer.finish()
 
 
-def _writer_thread(path: Path, items: queue.SimpleQueue, result: dict, metadata: dict) -> None:
-    with open(path, "wb") as f:
+def _writer_thread(stream, items: queue.SimpleQueue, result: dict, metadata: dict) -> None:
+    with stream as f:
         sink = McapSink(f)
         while True:
             item = items.get()
@@ -177,25 +177,30 @@ def _writer_thread(path: Path, items: queue.SimpleQueue, result: dict, metadata:
 
 async def record(client, args) -> int:
     """Record `<prefix>/**` (samples and liveliness) until --duration or a signal."""
+    import signal
+
     path = Path(args.file)
     if path.exists() and not args.force:
         print(f"mcu-bridge record: {path} exists (--force overwrites it)", file=sys.stderr)
         return 2
-    try:
-        path.touch()
-    except OSError as e:
-        print(f"mcu-bridge record: cannot write {path}: {e.strerror or e}", file=sys.stderr)
-        return 1
+    if not path.parent.is_dir():
+        print(f"mcu-bridge record: cannot write {path}: no such directory {path.parent}", file=sys.stderr)
+        return 2
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
-    for sig in (__import__("signal").SIGINT, __import__("signal").SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     items: queue.SimpleQueue = queue.SimpleQueue()
     result: dict = {}
     async with client:
+        try:
+            stream = open(path, "wb")
+        except OSError as e:
+            print(f"mcu-bridge record: cannot write {path}: {e.strerror or e}", file=sys.stderr)
+            return 1
         selector = f"{client.prefix}/**"
         metadata = {"prefix": client.prefix, "version": __version__, "started_ns": str(time.time_ns())}
-        writer = threading.Thread(target=_writer_thread, args=(path, items, result, metadata), name="mcap-writer")
+        writer = threading.Thread(target=_writer_thread, args=(stream, items, result, metadata), name="mcap-writer")
         writer.start()
 
         # On Zenoh threads: build the Item and queue it, nothing more.

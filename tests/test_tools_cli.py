@@ -314,3 +314,19 @@ async def test_a_port_held_by_another_process_names_it(tmp_path):
         finally:
             locker.stdin.close()
             await reap(locker)
+
+
+async def test_mcu_client_raises_mcu_error_not_zerror():
+    from mcu_bridge.client import McuClient, McuError
+
+    port = free_port()
+    with pytest.raises(McuError) as e:
+        async with McuClient(unique_prefix(), connect=[endpoint(port)]):
+            pass
+    assert e.value.code == "unreachable" and f"tcp/127.0.0.1:{port}" in e.value.message and ".rs" not in e.value.message
+    async with VirtualMcu(seed=71) as mcu, RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()
+        async with McuClient(unique_prefix(), connect=[endpoint(rb.zport)], timeout=3) as robot:
+            with pytest.raises(McuError) as e:
+                await robot.get_pid()
+        assert e.value.code == "no_reply" and "no bridge serves" in e.value.message
