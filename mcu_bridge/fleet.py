@@ -74,7 +74,7 @@ def format_rows(rows: list[dict], *, header: bool = True) -> list[str]:
     if not table:
         return []
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
-    return ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+    return ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in table]
 
 
 async def _get_all(session: zenoh.Session, selector: str, timeout: float, *, liveliness: bool = False) -> list:

@@ -27,7 +27,7 @@ CLI = (sys.executable, "-m", "mcu_bridge")
 TYPES = {"data": McuData, "pid": McuPid, "serial_number": McuSerialNumber, "status": BridgeStatus}
 
 
-async def _record(tmp_path, seconds: float = 2.0):
+async def _record(tmp_path, seconds: float = 3.0):
     """Record a bridge for `seconds`; returns (path, prefix, {seq: rx_ns} seen by a subscriber meanwhile)."""
     path = tmp_path / "run.mcap"
     async with Daemon("--simulate") as d:
@@ -70,7 +70,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
     topics = {ch.topic: ch for ch in summary.channels.values()}
     assert set(topics) == {f"{prefix}/{k}" for k in ("data", "pid", "serial_number", "status", "alive", "connected")}
     docs = schemas()
-    for topic, ch in topics.items():
+    for ch in topics.values():
         key = ch.metadata["key"]
         assert ch.message_encoding == "json" and ch.metadata["prefix"] == prefix
         schema = summary.schemas[ch.schema_id]
@@ -93,7 +93,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
     data = sorted(by_key["data"], key=lambda m: m.sequence)
     seqs = [m.sequence for m in data]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no sample lost
-    assert len(seqs) > 150  # about 2 s at 100 Hz
+    assert len(seqs) > 250  # about 3 s at 100 Hz
     # Log time is the attachment's rx_ns, sample for sample.
     log_time = {m.sequence: m.log_time for m in data}
     common = set(log_time) & set(seen)

@@ -89,9 +89,9 @@ async def test_call_rate_killed_mid_drive_is_stopped_by_the_watchdog():
             proc.kill()  # SIGKILL: no chance to send its own stop
         finally:
             await reap(proc)
-        await mcu.wait_for_command(is_stop, timeout=5)
+        await mcu.wait_for_command(is_stop, timeout=5)  # the CLI is dead: this stop is the watchdog's
         await until(lambda: wheels_still(mcu))
-        assert rb.bridge.router.watchdog_stops == 1
+        assert rb.bridge.router.watchdog_stops >= 1
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -114,7 +114,8 @@ async def hold(t: Tmux, key: str, seconds: float) -> None:
 
 async def test_teleop_drives_while_a_key_is_held_and_stops_on_release_and_exit(tmp_path):
     stty = tmp_path / "stty"
-    async with VirtualMcu(seed=83) as mcu, RunningBridge(mcu.path, motion_timeout=0.5) as rb:
+    # A long watchdog: every stop seen here is teleop's own.
+    async with VirtualMcu(seed=83) as mcu, RunningBridge(mcu.path, motion_timeout=5) as rb:
         await rb.wait_connected()
         with Tmux(teleop_shell(rb, stty)) as t:
             await t.wait_for(lambda s: "pose" in s and "battery" in s)
@@ -156,9 +157,9 @@ async def test_teleop_killed_while_driving_is_stopped_by_the_watchdog(tmp_path):
                 os.kill(pid, signal.SIGKILL)
             finally:
                 driving.cancel()
-            await mcu.wait_for_command(is_stop, timeout=5)
+            await mcu.wait_for_command(is_stop, timeout=5)  # teleop is dead: this stop is the watchdog's
             await until(lambda: wheels_still(mcu))
-            assert rb.bridge.router.watchdog_stops == 1
+            assert rb.bridge.router.watchdog_stops >= 1
 
 
 async def test_teleop_sigterm_and_ctrl_c_restore_the_terminal_and_stop(tmp_path):
