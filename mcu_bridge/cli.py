@@ -95,6 +95,9 @@ def _add_client_arguments(p: argparse.ArgumentParser, **kw) -> None:
 
 
 def _settings(args, **kw):
+    s = getattr(args, "client_settings", None)
+    if s is not None:  # resolved by main()
+        return s
     from .client_config import client_settings
 
     return client_settings(args, **kw)
@@ -251,7 +254,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_list(args: argparse.Namespace) -> int:
     from .fleet import discover, format_rows
 
-    settings = _settings(args, default_prefix="**")
+    settings = _settings(args)
 
     async def main() -> int:
         async with _client(args, settings) as client:
@@ -413,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("list", help="one line per live bridge: state, firmware, serial, rate, batteries, e-stops")
-    _add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)")
+    _add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)", default_prefix="**")
     p.add_argument("--json", action="store_true", help="one JSON object per bridge and line")
     p.set_defaults(func=cmd_list)
 
@@ -477,6 +480,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        from .client_config import resolve_client_arguments
+
+        # Client commands get their prefix and endpoints from the same
+        # sources as `run` (flags, MCU_BRIDGE_*, --config FILE) before they start.
+        resolve_client_arguments(args)
         return args.func(args)
     except KeyboardInterrupt:  # Ctrl-C before the command's own handlers are in place
         return 130

@@ -40,8 +40,15 @@ def positive_seconds(text: str) -> float:
     return value
 
 
-def add_client_arguments(p: argparse.ArgumentParser, *, prefix_help: str | None = None, timeout: bool = True) -> None:
-    p.add_argument("--config", metavar="FILE", help="the bridge's TOML config file: its prefix and endpoints (default: $MCU_BRIDGE_CONFIG)")
+def add_client_arguments(
+    p: argparse.ArgumentParser, *, prefix_help: str | None = None, timeout: bool = True, default_prefix: str | None = None
+) -> None:
+    """The client flags. `main()` resolves them with the other sources
+    (`resolve_client_arguments`) before the command runs, so a command can
+    read `args.prefix`, `args.connect`, ... as final values."""
+    p.set_defaults(_client_sources=True, _default_prefix=default_prefix)
+    if "--config" not in p._option_string_actions:  # a command may have its own --config
+        p.add_argument("--config", metavar="FILE", help="the bridge's TOML config file: its prefix and endpoints (default: $MCU_BRIDGE_CONFIG)")
     p.add_argument(
         "--prefix",
         default=None,
@@ -103,3 +110,13 @@ def client_settings(args: argparse.Namespace, env: dict[str, str] | None = None,
         config_file=cfg.zenoh.config_file,
         timeout=getattr(args, "timeout", None) or 5.0,
     )
+
+
+def resolve_client_arguments(args: argparse.Namespace) -> argparse.Namespace:
+    """Write the resolved settings back into `args` (and keep them as
+    `args.client_settings`). Raises ConfigError."""
+    if getattr(args, "client_settings", None) is None and getattr(args, "_client_sources", False):
+        s = client_settings(args, default_prefix=getattr(args, "_default_prefix", None))
+        args.client_settings = s
+        args.prefix, args.connect, args.zenoh_config = s.prefix, s.connect, s.config_file
+    return args
