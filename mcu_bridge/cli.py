@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .config import DEFAULT_ENDPOINT, ConfigError, add_run_arguments, load_config
+from .config import ConfigError, add_run_arguments, load_config
 
 log = logging.getLogger("mcu_bridge")
 
@@ -251,28 +251,6 @@ def cmd_status(args: argparse.Namespace) -> int:
     return _run_client(main)
 
 
-def cmd_list(args: argparse.Namespace) -> int:
-    from .fleet import discover, format_rows
-
-    settings = _settings(args)
-
-    async def main() -> int:
-        async with _client(args, settings) as client:
-            rows = await discover(client.session, client.prefix, min(client.timeout, 2.0))
-        if not rows:
-            print(f"mcu-bridge list: no live bridge under {settings.prefix!r}", file=sys.stderr)
-            return 1
-        if args.json:
-            for row in rows:
-                print(json.dumps(row))
-        else:
-            for line in format_rows(rows, header=sys.stdout.isatty()):
-                print(line)
-        return 0
-
-    return _run_client(main)
-
-
 def cmd_watch(args: argparse.Namespace) -> int:
     from .watch import watch
 
@@ -291,28 +269,6 @@ def cmd_watch(args: argparse.Namespace) -> int:
             return await watch(client, args.key, count=args.count, live=live, stop=stop, timeout=timeout)
 
     return _run_client(main)
-
-
-def cmd_teleop(args: argparse.Namespace) -> int:
-    from .teleop import run_teleop
-
-    if not (sys.stdin.isatty() and sys.stdout.isatty()):
-        print("mcu-bridge teleop: needs a terminal (stdin and stdout)", file=sys.stderr)
-        return 2
-    return _run_client(lambda: run_teleop(_client(args), args))
-
-
-def cmd_record(args: argparse.Namespace) -> int:
-    from .recording import record
-
-    settings = _settings(args)
-    return _run_client(lambda: record(_client(args, settings), args))
-
-
-def cmd_replay(args: argparse.Namespace) -> int:
-    from .recording import replay
-
-    return _run_client(lambda: replay(args))
 
 
 # --- schema -------------------------------------------------------------------
@@ -411,42 +367,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_watch)
 
+    from . import tools_cli
+
+    tools_cli.add_parsers(sub)  # list, teleop, record, replay (issue 14)
+
     p = sub.add_parser("status", help="print the bridge status (--prefix '*': every robot)")
     _add_client_arguments(p)
     p.set_defaults(func=cmd_status)
-
-    p = sub.add_parser("list", help="one line per live bridge: state, firmware, serial, rate, batteries, e-stops")
-    _add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)", default_prefix="**")
-    p.add_argument("--json", action="store_true", help="one JSON object per bridge and line")
-    p.set_defaults(func=cmd_list)
-
-    p = sub.add_parser(
-        "teleop",
-        help="drive the robot from the keyboard",
-        description="Arrows or W/S (x) A/D (y), Q/E rotation, +/- speed, space stop, Esc or Ctrl-C stop and exit. "
-        "inverse_kinematics is repeated at 10 Hz while a key is held.",
-    )
-    p.add_argument("--linear", type=positive_seconds, default=0.2, metavar="M_PER_S", help="starting linear speed (default: 0.2 m/s)")
-    p.add_argument("--angular", type=positive_seconds, default=0.5, metavar="RAD_PER_S", help="starting rotation speed (default: 0.5 rad/s)")
-    _add_client_arguments(p)
-    p.set_defaults(func=cmd_teleop, timeout=1.0)
-
-    p = sub.add_parser("record", help="record every key of a robot (or a fleet) into an MCAP file")
-    p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="stop after this long (default: Ctrl-C)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing file")
-    _add_client_arguments(p)
-    p.set_defaults(func=cmd_record)
-
-    p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
-    p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--prefix", metavar="KEY", help="publish under this prefix instead of the recorded one(s)")
-    p.add_argument("--speed", type=positive_seconds, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
-    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer, like the bridge)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"listen endpoint, repeatable (default: {DEFAULT_ENDPOINT} in peer mode)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (a router), repeatable")
-    p.add_argument("--zenoh-config", metavar="FILE", help="full Zenoh JSON5 config")
-    p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser("schema", help="write JSON Schemas of every payload and command")
     p.add_argument("--out", default="schemas", help="directory (default: schemas)")

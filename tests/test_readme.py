@@ -64,8 +64,6 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
         conn = ["--connect", endpoint(rb.zport), "--prefix", rb.prefix]
         ran = 0
         for argv in cli_examples():
-            if argv[0] == "run":
-                continue  # the daemon itself: test_daemon_process covers `run --simulate`
             if argv[0] == "teleop":
                 continue  # needs a terminal: test_tools_terminal drives it in tmux
             if argv[0] in ("record", "replay"):
@@ -79,6 +77,8 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
                 assert proc.returncode == 0, (argv, err.decode())
                 ran += 1
                 continue
+            if argv[0] == "run":
+                continue  # the daemon itself: test_daemon_process covers `run --simulate`
             if argv[0] == "watch" and "--count" not in argv:
                 # The open-ended watch: start it, see it print, stop it like Ctrl-C.
                 proc = await spawn(sys.executable, "-m", "mcu_bridge", *argv, *conn)
