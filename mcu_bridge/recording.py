@@ -361,7 +361,7 @@ async def replay(args) -> int:
         latest_status[prefix] = _retarget_status(body, prefix) if args.prefix else body
         serve(prefix)
     reader = asyncio.create_task(asyncio.to_thread(read_all))
-    pacer = Pacer(first, time.monotonic(), args.speed)
+    pacer: Pacer | None = None  # started by the first message, not by the reader's start-up
     count = 0
     try:
         while not stop.is_set():
@@ -373,6 +373,8 @@ async def replay(args) -> int:
             key = retarget(channel.topic, meta.get("prefix"), args.prefix)
             prefix, suffix = split_key(key)
             serve(prefix)
+            if pacer is None:
+                pacer = Pacer(first, time.monotonic(), args.speed)
             wait = pacer.deadline(message.log_time) - time.monotonic()
             if wait > 0:
                 with contextlib.suppress(asyncio.TimeoutError):

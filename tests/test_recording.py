@@ -148,6 +148,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
         (s0, t0), (s1, t1) = got[0], got[-1]
         recorded = (log_time[s1] - log_time[s0]) / speed
         replayed = t1 - t0
+        print(f"replay --speed {speed:g}: {replayed / 1e9:.4f} s for {recorded / 1e9:.4f} s recorded ({(replayed / recorded - 1) * 100:+.2f} %)")
         assert abs(replayed - recorded) <= 0.05 * recorded, (speed, replayed / 1e9, recorded / 1e9)
 
 
