@@ -20,11 +20,11 @@ import tty
 
 import msgspec
 import pytest
-from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix
+from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix, until
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.client import McuClient
-from mcu_bridge.protocol import CommandDecoder, InverseKinematics, Motor, encode_frame
+from mcu_bridge.protocol import CommandDecoder, GetPid, InverseKinematics, Motor, SetPid, encode_frame
 from mcu_bridge.requests import RequestError
 from mcu_bridge.router import CommandRouter
 from mcu_bridge.serial_link import SerialLink
@@ -48,13 +48,6 @@ def moving(c) -> bool:
 
 def is_stop(c) -> bool:
     return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
-
-
-async def until(pred, timeout: float = 5.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"{what} not met within {timeout} s"
-        await asyncio.sleep(0.01)
 
 
 async def read_stderr_until(proc, needle: str, timeout: float) -> str:
@@ -114,8 +107,8 @@ async def test_sigterm_under_a_motion_flood_writes_nothing_that_moves_after_the_
                     await asyncio.to_thread(s.close)
                 assert code == 0, (await d.proc.stderr.read()).decode()[-2000:]
                 await asyncio.sleep(0.05)  # the last bytes in the pty reach the MCU
-                after = [c for _, c in mcu.commands[start:] if isinstance(c, (InverseKinematics, Motor))]
-                assert after and is_stop(after[-1]), f"round {round_}: last motion command {after[-1:]}"
+                after = [c for _, c in mcu.commands[start:]]
+                assert after and is_stop(after[-1]), f"round {round_}: last command {after[-1:]}"
                 assert counts["ok"] > 0
 
 
@@ -430,7 +423,7 @@ async def test_the_router_refuses_to_encode_an_invalid_command_built_by_hand():
     assert len(written) == 1
 
 
-async def test_closing_state_refuses_motion_and_configuration_but_not_gets():
+async def test_closing_state_refuses_every_command_and_the_stop_is_the_last_write():
     written = []
 
     async def send(data, **kw):
@@ -442,7 +435,7 @@ async def test_closing_state_refuses_motion_and_configuration_but_not_gets():
     assert await router.stop_robot() is True
     assert not router.watchdog_armed
     assert written[-1] == InverseKinematics(x=0, y=0, rotation=0).encode()
-    for cmd in (InverseKinematics(x=0.1, y=0, rotation=0), Motor(motor=0, velocity=1.0)):
+    for cmd in (InverseKinematics(x=0.1, y=0, rotation=0), Motor(motor=0, velocity=1.0), SetPid(motor=0, level=0, p=1, i=0, d=0), GetPid()):
         with pytest.raises(RequestError) as e:
             await router.execute(cmd)
         assert e.value.code == "shutting_down"
@@ -541,3 +534,83 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
             await robot.get_pid()
         await asyncio.sleep(0.2)
         assert not any(is_stop(c) for _, c in mcu.commands[n:]), "a client that never moved it sends no stop"
+
+
+# --- bounded work, and a daemon that dies whole -----------------------------------------
+
+
+async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
+    from mcu_bridge.bridge import MAX_QUERIES_IN_FLIGHT
+
+    master, slave, path = _raw_pty()
+    try:
+        os.set_blocking(slave, False)
+        with contextlib.suppress(BlockingIOError):
+            while True:  # a port that takes no more bytes
+                os.write(slave, b"\0" * 4096)
+        async with RunningBridge(path, write_timeout=30.0, motion_timeout=0) as rb:
+            await until(lambda: rb.bridge.link.connected, 5)
+            n = MAX_QUERIES_IN_FLIGHT + 60
+            payload = msgspec.json.encode({"motor": 0, "velocity": 1.0})
+            calls = [
+                asyncio.create_task(get_replies(rb.session, f"{rb.prefix}/cmd/motor", payload=payload, timeout=20))
+                for _ in range(n)
+            ]
+            await until(lambda: rb.bridge.queries_busy >= 60 - 5, 10, "busy replies")
+            # The port drains: everything in flight is answered.
+            while True:
+                try:
+                    if not os.read(master, 65536):
+                        break
+                except BlockingIOError:
+                    if all(c.done() for c in calls):
+                        break
+                await asyncio.sleep(0.01)
+            codes = []
+            for c in calls:
+                (r,) = await c
+                codes.append("ok" if r.ok is not None else json.loads(r.err.payload.to_bytes())["error"])
+            assert codes.count("busy") == rb.bridge.queries_busy >= 55
+            assert codes.count("ok") + codes.count("busy") == n
+            assert len(rb.bridge._queries) == 0
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
+    async with VirtualMcu(seed=13) as mcu:
+        rb = RunningBridge(mcu.path, motion_timeout=0)
+        async with rb:
+            await rb.wait_connected()
+            await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
+            n = len(mcu.commands)
+
+            def broken() -> None:
+                raise RuntimeError("a bug in the status loop")
+
+            rb.bridge._watch_zenoh_links = broken
+            await asyncio.wait({rb.task}, timeout=10)  # run() ends by itself
+        with pytest.raises(RuntimeError, match="a bug in the status loop"):
+            rb.task.result()
+        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "stop before exit")
+        assert rb.bridge._alive_token is None
+
+
+async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatch):
+    from mcu_bridge import serial_link
+
+    async with VirtualMcu(seed=14) as mcu:
+        rb = RunningBridge(mcu.path, motion_timeout=0)
+        async with rb:
+            await rb.wait_connected()
+
+            def write(self, data):
+                raise RuntimeError("a bug in the transport")
+
+            monkeypatch.setattr(serial_link._SerialTransport, "write", write)
+            ok, err = await rb.call("motor", {"motor": 1, "velocity": 1.0})
+            assert not ok
+            await asyncio.wait({rb.task}, timeout=10)
+        with pytest.raises(RuntimeError, match="a bug in the transport"):
+            rb.task.result()
