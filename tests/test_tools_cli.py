@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from harness import RunningBridge, endpoint, free_port, query, unique_prefix
+from harness import RunningBridge, endpoint, free_port, query, unique_prefix, until
 from procs import Daemon, reap, run_cli, spawn
 
 from mcu_bridge.protocol import InverseKinematics
@@ -33,12 +33,6 @@ def conn(rb) -> list[str]:
 def clean(err: str) -> bool:
     return "Traceback" not in err and ".rs:" not in err and "/root/.cargo" not in err
 
-
-async def until(cond, timeout: float = 5.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout
-    while not cond():
-        assert asyncio.get_running_loop().time() < deadline, "condition not reached"
-        await asyncio.sleep(0.02)
 
 
 def wheels_still(mcu) -> bool:

@@ -12,7 +12,7 @@ import signal
 import sys
 
 import pytest
-from harness import RunningBridge, endpoint
+from harness import RunningBridge, endpoint, until
 from procs import Daemon
 from tmux import Tmux
 
@@ -31,12 +31,6 @@ def is_stop(c) -> bool:
 def wheels_still(mcu) -> bool:
     return all(v == 0 for v in mcu.model.motors_target_velocity)
 
-
-async def until(cond, timeout: float = 10.0) -> None:
-    deadline = asyncio.get_running_loop().time() + timeout
-    while not cond():
-        assert asyncio.get_running_loop().time() < deadline, "condition not reached"
-        await asyncio.sleep(0.02)
 
 
 # --- live view ----------------------------------------------------------------------
