@@ -9,6 +9,7 @@ import asyncio
 import json
 import sys
 import time
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -54,6 +55,23 @@ async def _record(tmp_path, seconds: float = 3.0):
         err = (await rec.stderr.read()).decode()
         assert "messages on" in err
     return path, d.prefix, seen
+
+
+JS = Path(__file__).resolve().parent / "js"
+
+
+async def _read_with_mcap_core(path) -> dict:
+    """tests/js/read_mcap.mjs on `path` (node, with @mcap/core from npm,
+    installed into tests/js on first use; .ci/run installs node)."""
+    if not (JS / "node_modules" / "@mcap" / "core").is_dir():
+        npm = await asyncio.create_subprocess_exec("npm", "ci", "--no-audit", "--no-fund", cwd=JS)
+        assert await asyncio.wait_for(npm.wait(), 300) == 0, "npm ci in tests/js failed"
+    node = await asyncio.create_subprocess_exec(
+        "node", str(JS / "read_mcap.mjs"), str(path), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
+    )
+    out, err = await asyncio.wait_for(node.communicate(), 60)
+    assert node.returncode == 0, err.decode()
+    return json.loads(out)
 
 
 def _read(path):
@@ -103,6 +121,18 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
     with open(path, "rb") as f:
         streamed = [r for r in StreamReader(f, validate_crcs=True).records if type(r).__name__ == "Message"]
     assert len(streamed) == len(messages)
+
+    # The TypeScript library Foxglove reads MCAP with sees the same file.
+    js = await _read_with_mcap_core(path)
+    assert js["library"].startswith("mcu-bridge ") and js["ordered"]
+    assert set(js["channels"]) == set(topics)
+    for topic, ch in topics.items():
+        got = js["channels"][topic]
+        assert got["messageEncoding"] == "json" and got["schemaEncoding"] == "jsonschema"
+        assert got["schemaName"] == summary.schemas[ch.schema_id].name
+        assert got["schema"] == json.loads(summary.schemas[ch.schema_id].data)
+        assert got["metadata"] == dict(ch.metadata)
+        assert sorted(got["sequences"]) == sorted(m.sequence for c, m in messages if c.topic == topic)
 
     code, _, err = await run_cli("record", str(path), "--duration", "1")
     assert code == 2 and "exists" in err

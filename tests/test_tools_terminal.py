@@ -193,3 +193,4 @@ def test_ci_installs_tmux_when_missing():
 
     ci = (Path(__file__).resolve().parent.parent / ".ci" / "run").read_text()
     assert "command -v tmux" in ci and "apt-get install -y tmux" in ci
+    assert "apt-get install -y nodejs npm" in ci and "npm ci" in ci  # test_recording reads MCAP in node too
