@@ -326,7 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
     standalone.add_arguments(p)
     p.set_defaults(func=cmd_simulate)
 
-    from .client_config import positive_seconds
+    from .client_config import positive_number, positive_seconds
 
     p = sub.add_parser(
         "call",
@@ -338,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("command", metavar="COMMAND", help="command name, e.g. inverse_kinematics (listed below)")
     p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="arguments, values parsed as JSON; or one JSON object")
-    p.add_argument("--rate", type=positive_seconds, metavar="HZ", help="repeat at this rate until Ctrl-C, --duration or --count (a motion command ends with a stop)")
+    p.add_argument("--rate", type=positive_number, metavar="HZ", help="repeat at this rate until Ctrl-C, --duration or --count (a motion command ends with a stop)")
     p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="with --rate: repeat for this long")
     p.add_argument("--count", type=_positive_int, metavar="N", help="with --rate: send this many times")
     _add_client_arguments(p)

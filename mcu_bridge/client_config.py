@@ -40,6 +40,17 @@ def positive_seconds(text: str) -> float:
     return value
 
 
+def positive_number(text: str) -> float:
+    """argparse type: a finite number > 0 (a rate, a speed), the value named on error."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return value
+
+
 def add_client_arguments(
     p: argparse.ArgumentParser, *, prefix_help: str | None = None, timeout: bool = True, default_prefix: str | None = None
 ) -> None:

@@ -188,7 +188,7 @@ async def run_teleop(client, args) -> int:
     from .protocol import McuData, decode_frame_json
     from .zenoh_async import Subscription
 
-    state = Teleop(linear=args.linear, angular=args.angular)
+    state = Teleop(linear=min(args.linear, MAX_LINEAR), angular=min(args.angular, MAX_ANGULAR))
     decoder = KeyDecoder()
     loop = asyncio.get_running_loop()
     fd = sys.stdin.fileno()

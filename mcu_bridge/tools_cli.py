@@ -59,7 +59,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub) -> None:
-    from .client_config import add_client_arguments, positive_seconds
+    from .client_config import add_client_arguments, positive_number, positive_seconds
 
     p = sub.add_parser("list", help="one line per live bridge: state, firmware, serial, rate, batteries, e-stops")
     add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)", default_prefix="**")
@@ -72,8 +72,8 @@ def add_parsers(sub) -> None:
         description="Arrows or W/S (x) A/D (y), Q/E rotation, +/- speed, space stop, Esc or Ctrl-C stop and exit. "
         "inverse_kinematics is repeated at 10 Hz while a key is held.",
     )
-    p.add_argument("--linear", type=positive_seconds, default=0.2, metavar="M_PER_S", help="starting linear speed (default: 0.2 m/s)")
-    p.add_argument("--angular", type=positive_seconds, default=0.5, metavar="RAD_PER_S", help="starting rotation speed (default: 0.5 rad/s)")
+    p.add_argument("--linear", type=positive_number, default=0.2, metavar="M_PER_S", help="starting linear speed (default: 0.2 m/s; at most 2)")
+    p.add_argument("--angular", type=positive_number, default=0.5, metavar="RAD_PER_S", help="starting rotation speed (default: 0.5 rad/s; at most 6)")
     add_client_arguments(p)
     p.set_defaults(func=cmd_teleop, timeout=1.0)
 
@@ -87,7 +87,7 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
     p.add_argument("file", metavar="FILE.mcap")
     p.add_argument("--prefix", metavar="KEY", help="publish under this prefix instead of the recorded one(s)")
-    p.add_argument("--speed", type=positive_seconds, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
+    p.add_argument("--speed", type=positive_number, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
     p.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer, like the bridge)")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"listen endpoint, repeatable (default: {DEFAULT_ENDPOINT} in peer mode)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (a router), repeatable")
