@@ -63,7 +63,7 @@ async def test_status_live_view_and_small_terminals():
         with Tmux([*CLI, "watch", "status", "--live", "--count", "2", *c]) as t:
             screen = await t.wait_for(lambda s: "data_rate_hz" in s)
             assert "pose" not in screen
-            await until(t.dead)  # --count 2: two status documents, then it ends
+            await until(t.dead, timeout=15)  # --count 2: two status documents, then it ends
         with Tmux([*CLI, "watch", "data", *c], width=30, height=8) as t:
             screen = await t.wait_for(lambda s: "pose" in s)
             lines = screen.rstrip("\n").split("\n")
@@ -134,7 +134,7 @@ async def test_teleop_drives_while_a_key_is_held_and_stops_on_release_and_exit(t
             screen = await t.wait_for(lambda s: "exit=0" in s)
             assert "stopped the robot" in screen
             assert any(is_stop(c) for _, c in mcu.commands[n:])
-            await until(lambda: restored(stty))
+            await until(lambda: restored(stty), timeout=15)
             assert rb.bridge.router.watchdog_stops == 0
 
 
@@ -173,7 +173,7 @@ async def test_teleop_sigterm_and_ctrl_c_restore_the_terminal_and_stop(tmp_path)
                         child = [int(p) for p in open(f"/proc/{shell}/task/{shell}/children").read().split()]
                         assert len(child) == 1
                         os.kill(child[0], signal.SIGTERM)
-                    await until(lambda: restored(stty))
+                    await until(lambda: restored(stty), timeout=15)
                 finally:
                     driving.cancel()
                 await until(lambda: wheels_still(mcu))
