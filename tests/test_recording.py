@@ -13,7 +13,8 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from harness import endpoint, free_port, open_session, query, unique_prefix
+import zenoh
+from harness import endpoint, free_port, open_session, query, unique_prefix, until
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from procs import Daemon, reap, run_cli, spawn
@@ -150,29 +151,37 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
                 except Exception:
                     assert rp.returncode is None, (await rp.stderr.read()).decode()
                     await asyncio.sleep(0.05)
+            # Receive times are taken in Zenoh's callback, not when the test gets round to it.
             got: list[tuple[int, int]] = []  # (seq, receive time)
-            tokens = []
-            with Subscription(session, f"{new}/data") as sub:
-                for _ in range(50):  # the replay's queryables reach a new session after a moment
-                    try:
-                        ok, status = await query(session, f"{new}/status", timeout=1)
-                        break
-                    except AssertionError:
-                        await asyncio.sleep(0.05)
-                refused, reply = await query(session, f"{new}/cmd/get_pid")
-                assert not refused and reply["error"] == "not_connected" and "replay" in reply["message"]
-                tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"{new}/**", timeout=2) if r.ok]
-                while True:
-                    try:
-                        s = await sub.next(1.5)
-                    except asyncio.TimeoutError:
-                        break
-                    got.append((json.loads(s.attachment.to_bytes())["seq"], time.monotonic_ns()))
+            tokens: set[str] = set()
+
+            def on_data(sample) -> None:
+                got.append((json.loads(sample.attachment.to_bytes())["seq"], time.monotonic_ns()))
+
+            def on_token(sample) -> None:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    tokens.add(str(sample.key_expr))
+
+            subs = [
+                session.declare_subscriber(f"{new}/data", on_data),
+                session.liveliness().declare_subscriber(f"{new}/**", on_token, history=True),
+            ]
+            for _ in range(50):  # the replay's queryables reach a new session after a moment
+                try:
+                    ok, status = await query(session, f"{new}/status", timeout=1)
+                    break
+                except AssertionError:
+                    await asyncio.sleep(0.05)
+            refused, reply = await query(session, f"{new}/cmd/get_pid")
+            assert not refused and reply["error"] == "not_connected" and "replay" in reply["message"]
+            await until(lambda: rp.returncode is not None, timeout=30, what="the replay's end")
+            for sub in subs:
+                sub.undeclare()
             await asyncio.to_thread(session.close)
         finally:
             assert await reap(rp, 20) == 0
         assert ok and status["prefix"] == new and status["state"] == "connected"
-        assert f"{new}/alive" in tokens and f"{new}/connected" in tokens
+        assert {f"{new}/alive", f"{new}/connected"} <= tokens
         assert len(got) > 100 and all(s in log_time for s, _ in got)
         assert [s for s, _ in got] == sorted(s for s, _ in got)
         (s0, t0), (s1, t1) = got[0], got[-1]
