@@ -3,10 +3,11 @@ behind a router process, one of them without an MCU."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import pytest
-from harness import endpoint, unique_prefix
+from harness import endpoint, query, unique_prefix
 from procs import Daemon, Router, run_cli
 
 pytestmark = pytest.mark.timeout(120)
@@ -22,6 +23,15 @@ async def test_list_and_status_show_every_robot(tmp_path):
             for d in (r1, r2):
                 await d.connect(router.zport)
                 await d.wait_state("connected")
+                # The firmware revision is known from the first McuData frame
+                # (a 2026-02 MCU sends none for a while after boot).
+                deadline = asyncio.get_running_loop().time() + 20
+                while True:
+                    _, status = await query(d.session, f"{d.prefix}/status")
+                    if status.get("firmware_revision") and status.get("data_rate_hz", 0) > 0:
+                        break
+                    assert asyncio.get_running_loop().time() < deadline, status
+                    await asyncio.sleep(0.1)
             await r3.connect(router.zport)
             c = ["--connect", endpoint(router.zport)]
 
