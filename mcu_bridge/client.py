@@ -145,9 +145,16 @@ class McuClient:
     async def _query(self, selector: str, payload: bytes | None) -> bytes:
         started = time.monotonic()
         try:
-            replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout)
+            replies = await get_replies(self.session, selector, payload=payload, timeout=self.timeout, every_reply=True)
         except zenoh.ZError as e:
             raise McuError("unreachable", plain_error(e)[1]) from None
+        if len(replies) > 1 and "*" not in selector:
+            # Two bridges serve this prefix: the command reached both robots.
+            raise McuError(
+                "conflict",
+                f"{len(replies)} bridges answered {selector}: more than one robot uses prefix {self.prefix!r} "
+                "(see `conflict` in their status)",
+            )
         for reply in replies:
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()

@@ -64,7 +64,11 @@ _SCHEMA_OF = {
 
 def split_key(key: str) -> tuple[str, str]:
     """(prefix, key below it) of a bridge key: the suffix is the known key
-    the bridge publishes (`a/b/data` -> `a/b`, `data`)."""
+    the bridge publishes (`a/b/data` -> `a/b`, `data`), or its
+    `bridges/<zenoh id>` token."""
+    chunks = key.split("/")
+    if len(chunks) >= 3 and chunks[-2] == "bridges":
+        return "/".join(chunks[:-2]), "/".join(chunks[-2:])
     for suffix in _SCHEMA_OF:
         if key == suffix:
             return "", suffix
@@ -382,6 +386,8 @@ async def replay(args) -> int:
                 if stop.is_set():
                     break
             if meta.get("kind") == "liveliness":
+                if suffix.startswith("bridges/"):
+                    continue  # names a Zenoh session of the recorded bridge, which a replay is not
                 event = json.loads(message.data).get("event")
                 if event == "put" and key not in tokens:
                     tokens[key] = session.liveliness().declare_token(key)

@@ -7,6 +7,8 @@ from typing import Literal
 
 import msgspec
 
+from .ros2.stats import Ros2Status
+
 
 class BridgeStatus(msgspec.Struct, kw_only=True):
     state: Literal["connected", "disconnected"]
@@ -48,11 +50,15 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     motion_refused: int = 0
     #: Queries answered `busy` because too many were in flight.
     queries_busy: int = 0
+    #: Queries left unanswered because replies were stuck behind congested queriers.
+    replies_dropped: int = 0
     #: asyncio tasks and open file descriptors of the daemon: flat over time, or a leak.
     tasks: int
     open_fds: int
     prefix: str
     version: str
+    #: The ROS 2 side's counters; null unless the bridge runs with --ros2.
+    ros2: Ros2Status | None = None
 
 
 class RateMeter:

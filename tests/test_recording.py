@@ -87,7 +87,11 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
     path, prefix, seen = await _record(tmp_path)
     summary, messages = _read(path)
     topics = {ch.topic: ch for ch in summary.channels.values()}
-    assert set(topics) == {f"{prefix}/{k}" for k in ("data", "pid", "serial_number", "status", "alive", "connected")}
+    own = {t for t in topics if t.startswith(f"{prefix}/bridges/")}  # the bridge's <p>/bridges/<zid> token
+    assert len(own) == 1 and topics[own.pop()].metadata["kind"] == "liveliness"
+    assert {t for t in topics if "/bridges/" not in t} == {
+        f"{prefix}/{k}" for k in ("data", "pid", "serial_number", "status", "alive", "connected")
+    }
     docs = schemas()
     for ch in topics.values():
         key = ch.metadata["key"]
@@ -108,6 +112,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
             msgspec.json.decode(m.data, type=TYPES[key])  # every payload is the schema's type
     assert [json.loads(m.data) for m in by_key["alive"]] == [{"event": "put"}]
     assert [json.loads(m.data) for m in by_key["connected"]] == [{"event": "put"}]
+    assert [json.loads(m.data) for k, ms in by_key.items() if k.startswith("bridges/") for m in ms] == [{"event": "put"}]
     assert len(by_key["status"]) >= 2
     data = sorted(by_key["data"], key=lambda m: m.sequence)
     seqs = [m.sequence for m in data]

@@ -273,6 +273,7 @@ def test_teleop_screen():
 def test_keys_schemas_and_prefix_moves():
     assert split_key("mcub/t1/data") == ("mcub/t1", "data")
     assert split_key("r/mag_calibration") == ("r", "mag_calibration")
+    assert split_key("a/b/bridges/0123abcd") == ("a/b", "bridges/0123abcd")
     assert schema_for("data") == "message.data" and schema_for("alive") == "liveliness" and schema_for("x") is None
     assert retarget("old/p/data", "old/p", "new") == "new/data"
     assert retarget("old/p/data", "old/p", None) == "old/p/data"
