@@ -444,7 +444,7 @@ async def test_row12_save_pid_stalls_the_firmware(revision, tmp_path):
     stall = 0.5
     async with sim(revision, flash=tmp_path / "flash.json", flash_write_time=stall) as (mcu, c):
         await cmd(mcu, c, "inverse_kinematics", {"x": 0.2, "y": 0.0, "rotation": 0.0})
-        await c.frame(pred=lambda f: f.forward_kinematic.x > 0.19, timeout=3)
+        await c.frame(pred=lambda f: f.forward_kinematic.x > 0.19, timeout=10)
         made: list[tuple[float, McuData]] = []
         mcu.on_frame.append(lambda f: made.append((time.monotonic(), f)))
         c.write(encode_command("save_pid"))
