@@ -111,9 +111,10 @@ async def test_unplug_replug_cycles_with_the_real_daemon(tmp_path):
 async def test_silence_timeout_reopens_the_port():
     async with VirtualMcu(seed=22) as mcu, RunningBridge(mcu.path, silence_timeout=0.5) as rb:
         await rb.wait_connected()
+        # Telemetry first: before any McuData the link allows a 7 s boot.
+        await until(lambda: rb.bridge.link.telemetry_since_connect, 5)
         mcu.faults.stalled = True
-        await asyncio.sleep(0.1)
-        await until(lambda: rb.bridge.link.reconnects >= 1, 5)
+        await until(lambda: rb.bridge.link.reconnects >= 1, 10)
         assert "no frame" in (rb.bridge.link.last_error or "") or rb.bridge.link.connected
         mcu.faults.stalled = False
         await rb.wait_connected()

@@ -404,6 +404,24 @@ async def _watch_survives_nan(rb) -> None:
 # --- 7. the serial writer must not wedge ------------------------------------------------
 
 
+async def _fill(fd: int) -> None:
+    """Fill a pty from its slave side until not one more byte fits, so the
+    next write to it cannot drain until the master is read. The kernel moves
+    bytes between its pty buffers a moment after a write, so fill again
+    until a round 50 ms later takes nothing."""
+    os.set_blocking(fd, False)
+    while True:
+        wrote, size = 0, 4096
+        while size:
+            try:
+                wrote += os.write(fd, b"\0" * size)
+            except BlockingIOError:
+                size //= 2
+        if not wrote:
+            return
+        await asyncio.sleep(0.05)
+
+
 def _raw_pty():
     master, slave = os.openpty()
     tty.setraw(slave)
@@ -444,10 +462,7 @@ async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer(
         assert b"hello" in got
         # A caller cancelled while its command is being written (the write
         # waits for the pty to drain): the writer finishes it and goes on.
-        os.set_blocking(slave, False)
-        with contextlib.suppress(BlockingIOError):
-            while True:
-                os.write(slave, b"\0" * 4096)  # fill the pty: the next write cannot drain
+        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         waiting = asyncio.create_task(link.send(b"x" * 100))
         await until(lambda: not link._queue, 2, "the writer took it")
         waiting.cancel()
@@ -521,10 +536,7 @@ async def test_a_motion_flood_against_a_stalled_port_drops_stale_commands(tmp_pa
             await d.connect()
             # Fill the pty (as a wedged USB endpoint would be) so the bridge's
             # next write blocks: nobody reads the master until later.
-            os.set_blocking(slave, False)
-            with contextlib.suppress(BlockingIOError):
-                while True:
-                    os.write(slave, b"\0" * 4096)
+            await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
             sent_at: dict[int, float] = {}
             outcome: dict[int, tuple[str, float]] = {}  # n -> (reply code, reply time)
             errors: dict[str, int] = {}
@@ -610,10 +622,7 @@ async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
 
     master, slave, path = _raw_pty()
     try:
-        os.set_blocking(slave, False)
-        with contextlib.suppress(BlockingIOError):
-            while True:  # a port that takes no more bytes
-                os.write(slave, b"\0" * 4096)
+        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         async with RunningBridge(path, write_timeout=30.0, motion_timeout=0) as rb:
             await until(lambda: rb.bridge.link.connected, 5)
             n = MAX_QUERIES_IN_FLIGHT + 60
@@ -733,9 +742,7 @@ async def test_the_shutdown_stop_is_written_even_after_its_wait_gave_up():
                                is_connected=lambda: link.connected)
         task = asyncio.create_task(link.run())
         await until(lambda: link.connected, 5)
-        with contextlib.suppress(BlockingIOError):
-            while True:  # a port that takes no more bytes for now
-                os.write(slave, b"\0" * 4096)
+        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         moving = [asyncio.create_task(router.execute(Motor(motor=1, velocity=float(v)))) for v in (1, 2, 3)]
         await asyncio.sleep(0.1)
         with pytest.raises(asyncio.TimeoutError):
