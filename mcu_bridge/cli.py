@@ -1,4 +1,4 @@
-"""The `mcu-bridge` command: run, simulate, call, watch, status, schema."""
+"""The `mcu-bridge` command: run, simulate, call, watch, status, dashboard, schema."""
 
 from __future__ import annotations
 
@@ -180,6 +180,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
     return _run_client(main)
 
 
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    from . import dashboard
+
+    return dashboard.run(args)
+
+
 # --- schema -------------------------------------------------------------------
 
 
@@ -246,6 +252,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("status", help="print the bridge status")
     _add_client_arguments(p)
     p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("dashboard", help="serve a web dashboard and PID tuner for one robot")
+    from . import dashboard
+
+    dashboard.add_arguments(p)
+    _add_client_arguments(p)
+    p.set_defaults(func=cmd_dashboard)
 
     p = sub.add_parser("schema", help="write JSON Schemas of every payload and command")
     p.add_argument("--out", default="schemas", help="directory (default: schemas)")

@@ -1,0 +1,62 @@
+"""`mcu-bridge dashboard`: a web page for one robot, served by a separate
+process that is a Zenoh client of a running bridge (the daemon stays lean).
+
+The UI needs the optional extra: `pip install 'mcu-bridge[dashboard]'`.
+`analysis`, `drive` and `live` do not, and are tested on their own."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+
+INSTALL_HINT = "mcu-bridge dashboard needs the dashboard extra: pip install 'mcu-bridge[dashboard]'"
+DEFAULT_HTTP = "127.0.0.1:8080"
+
+
+def parse_http(text: str) -> tuple[str, int]:
+    """HOST:PORT (IPv6 as [::1]:8080)."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host.strip("[]"), int(port)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--http",
+        type=parse_http,
+        default=parse_http(DEFAULT_HTTP),
+        metavar="HOST:PORT",
+        help=f"where the web page is served (default: {DEFAULT_HTTP}, this machine only)",
+    )
+    p.add_argument("--config", dest="zenoh_config", metavar="FILE", help="same as --zenoh-config")
+
+
+def run(args: argparse.Namespace) -> int:
+    if importlib.util.find_spec("nicegui") is None:
+        print(INSTALL_HINT, file=sys.stderr)
+        return 1
+    # NiceGUI switches to its own test mode when it sees pytest's variable,
+    # which a dashboard started from a test inherits.
+    os.environ.pop("PYTEST_CURRENT_TEST", None)
+    import logging
+
+    from ..client import McuClient
+    from .app import serve
+    from .live import RobotLink
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    client = McuClient(
+        args.prefix,
+        connect=args.connect,
+        mode=args.mode,
+        config_file=args.zenoh_config,
+        timeout=min(args.timeout, 3.0),
+        validate=False,  # the bridge is the judge; its error replies are shown on the page
+    )
+    host, port = args.http
+    print(f"mcu-bridge dashboard for {args.prefix} on http://{host}:{port}/", file=sys.stderr, flush=True)
+    serve(RobotLink(client), host, port)
+    return 0

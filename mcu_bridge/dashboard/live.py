@@ -1,0 +1,189 @@
+"""The dashboard's view of one robot: a Zenoh client of its bridge that keeps
+the newest telemetry, the bridge's status and liveliness, and the plot
+buffers. No UI in here; every page of the dashboard reads the same RobotLink.
+
+Every McuData sample goes into the buffers (100 Hz, 10 s of history); the
+pages only thin them when they draw."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import msgspec
+import zenoh
+
+from ..client import McuClient
+from ..protocol import McuData, McuMagCalibrationData, McuPid, McuSerialNumber
+from ..status import BridgeStatus
+from ..zenoh_async import Subscription
+from .analysis import RingBuffer
+
+log = logging.getLogger("mcu_bridge.dashboard")
+
+#: Seconds of history in the live plots, and the telemetry rate they are sized for.
+HISTORY_S = 10.0
+RATE_HZ = 100
+#: No McuData for this long while the link is up: the data is "stalled".
+DATA_STALE_S = 0.5
+#: No status publication for this long (the bridge sends one at least every
+#: second): the bridge is gone even if no liveliness change arrived.
+STATUS_STALE_S = 1.8
+
+
+@dataclass(frozen=True)
+class BridgeState:
+    """What the header shows. `state` is "connected", "stalled" or
+    "disconnected"; `detail` says why in words."""
+
+    state: str
+    detail: str
+    live: bool  # True only when the numbers on the page are current
+
+
+def bridge_state(
+    *, alive: bool, connected: bool, status: BridgeStatus | None, status_age: float | None, data_age: float | None
+) -> BridgeState:
+    if not alive or status is None or status_age is None or status_age > STATUS_STALE_S:
+        return BridgeState("disconnected", "no bridge answers on this prefix", False)
+    if status.state != "connected" or not connected:
+        return BridgeState("disconnected", f"bridge up, serial link down ({status.last_error or 'no port'})", False)
+    if status.stalled or data_age is None or data_age > DATA_STALE_S:
+        return BridgeState("stalled", "serial link up, but no telemetry arrives", False)
+    return BridgeState("connected", "live", True)
+
+
+class RobotLink:
+    """Subscriptions to one bridge's key space, plus its McuClient for commands."""
+
+    def __init__(self, client: McuClient) -> None:
+        self.client = client
+        self.prefix = client.prefix
+        cap = int(HISTORY_S * RATE_HZ * 1.2)  # headroom for a faster MCU clock
+        #: rx time (s), then target velocity of wheels 0..3, then actual of 0..3.
+        self.wheels = RingBuffer(cap, 8)
+        #: rx time (s), battery1 voltage, battery2 voltage.
+        self.batteries = RingBuffer(cap, 2)
+        self.data: McuData | None = None
+        self.data_time: float | None = None  # time.monotonic() of the newest sample
+        self.status: BridgeStatus | None = None
+        self.status_time: float | None = None
+        self.serial_number: str | None = None
+        self.alive = False
+        self.connected = False
+        self.samples = 0
+        self.samples_lost = 0  # gaps in the bridge's per-key sequence numbers
+        self._last_seq: int | None = None
+        #: Called with (rx time in s, McuData) for every sample (step test, magnetometer capture).
+        self.listeners: list[Callable[[float, McuData], None]] = []
+        self._subs: list[Subscription] = []
+        self._tasks: list[asyncio.Task] = []
+        self._decode_data = msgspec.json.Decoder(McuData).decode
+        self._decode_status = msgspec.json.Decoder(BridgeStatus).decode
+
+    async def start(self) -> None:
+        await self.client.open()
+        session = self.client.session
+        p = self.prefix
+        specs = [
+            (f"{p}/data", False, self._on_data),
+            (f"{p}/status", False, self._on_status),
+            (f"{p}/serial_number", False, self._on_serial),
+            (f"{p}/alive", True, self._on_alive),
+            (f"{p}/connected", True, self._on_connected),
+        ]
+        for key, liveliness, handler in specs:
+            sub = Subscription(session, key, maxlen=2000, liveliness=liveliness)
+            self._subs.append(sub)
+            self._tasks.append(asyncio.create_task(self._pump(sub, handler), name=f"dashboard {key}"))
+        self._tasks.append(asyncio.create_task(self._first_status(), name="dashboard first status"))
+
+    async def close(self) -> None:
+        for sub in self._subs:
+            sub.close()
+        for task in self._tasks:
+            task.cancel()
+        for task in self._tasks:
+            with contextlib.suppress(BaseException):
+                await task
+        await self.client.close()
+
+    async def _pump(self, sub: Subscription, handler) -> None:
+        async for sample in sub:
+            try:
+                handler(sample)
+            except Exception:  # one bad payload must not end the subscription
+                log.exception("dashboard: cannot handle a sample on %s", sample.key_expr)
+
+    async def _first_status(self) -> None:
+        # The status is published every second; a query fills the header at once.
+        with contextlib.suppress(Exception):
+            status = await self.client.status()
+            if self.status is None:
+                self.status, self.status_time = status, time.monotonic()
+                self.serial_number = self.serial_number or status.serial_number
+
+    # --- handlers (on the loop) -------------------------------------------------------
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        data = self._decode_data(sample.payload.to_bytes())
+        now = time.monotonic()
+        t = now
+        att = sample.attachment
+        if att is not None:
+            meta = json.loads(att.to_bytes())
+            seq = meta.get("seq")
+            if isinstance(seq, int):
+                if self._last_seq is not None and seq > self._last_seq + 1:
+                    self.samples_lost += seq - self._last_seq - 1
+                self._last_seq = seq
+            rx_ns = meta.get("rx_ns")
+            if isinstance(rx_ns, int):
+                t = rx_ns / 1e9  # the bridge's receive time: true spacing of the samples
+        self.data, self.data_time = data, now
+        self.samples += 1
+        self.wheels.append(t, (*data.motors_target_velocity, *data.motors_actual_velocity))
+        self.batteries.append(t, (data.battery1.voltage, data.battery2.voltage))
+        for listener in list(self.listeners):
+            listener(t, data)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self.status = self._decode_status(sample.payload.to_bytes())
+        self.status_time = time.monotonic()
+        if self.status.serial_number:
+            self.serial_number = self.status.serial_number
+
+    def _on_serial(self, sample: zenoh.Sample) -> None:
+        self.serial_number = msgspec.json.decode(sample.payload.to_bytes(), type=McuSerialNumber).serial_number
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        self.alive = sample.kind == zenoh.SampleKind.PUT
+        if not self.alive:
+            self.status = None  # nothing the gone bridge said is current any more
+            self.connected = False
+
+    def _on_connected(self, sample: zenoh.Sample) -> None:
+        self.connected = sample.kind == zenoh.SampleKind.PUT
+
+    # --- for the pages ------------------------------------------------------------------
+
+    def state(self, now: float | None = None) -> BridgeState:
+        now = time.monotonic() if now is None else now
+        return bridge_state(
+            alive=self.alive,
+            connected=self.connected,
+            status=self.status,
+            status_age=None if self.status_time is None else now - self.status_time,
+            data_age=None if self.data_time is None else now - self.data_time,
+        )
+
+    async def get_pid(self) -> McuPid:
+        return await self.client.get_pid()
+
+    async def get_mag_calibration(self) -> McuMagCalibrationData:
+        return await self.client.get_mag_calibration()
