@@ -65,6 +65,8 @@ async def test_readme_cli_examples_run_against_a_bridge():
         for argv in cli_examples():
             if argv[0] == "run":
                 continue  # the daemon itself: test_daemon_process covers `run --simulate`
+            if argv[0] == "dashboard":
+                continue  # a web server: test_dashboard_browser runs the README's line in a browser
             if argv[0] == "watch" and "--count" not in argv:
                 # The open-ended watch: start it, see it print, stop it like Ctrl-C.
                 proc = await spawn(sys.executable, "-m", "mcu_bridge", *argv, *conn)

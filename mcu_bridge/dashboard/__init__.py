@@ -7,7 +7,6 @@ The UI needs the optional extra: `pip install 'mcu-bridge[dashboard]'`.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 
@@ -35,7 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if importlib.util.find_spec("nicegui") is None:
+    try:
+        import nicegui  # noqa: F401
+    except ImportError:
         print(INSTALL_HINT, file=sys.stderr)
         return 1
     # NiceGUI switches to its own test mode when it sees pytest's variable,

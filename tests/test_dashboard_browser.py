@@ -1,0 +1,373 @@
+"""`mcu-bridge dashboard` in a real headless Chromium, against a real bridge
+process on the simulator: what the page shows, and that what it sends
+reaches the MCU (byte-exact where it matters) and stops the robot when the
+page lets go of it."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+import shlex
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import pytest_asyncio
+from browser import CHROMIUM, CHROMIUM_FLAGS, Browser, Dashboard
+from harness import endpoint, free_port, query
+from playwright.async_api import expect
+from procs import Daemon
+
+from mcu_bridge.protocol import InverseKinematics, Motor, SetMagCalibration, SetPid, SoftwareEmergencyStop, serial_number_string
+from mcu_bridge.sim import VirtualMcu
+from mcu_bridge.sim.firmware import f32
+
+ROOT = Path(__file__).resolve().parent.parent
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.asyncio(loop_scope="module")]
+
+
+@dataclass
+class Stack:
+    mcu: VirtualMcu
+    daemon: Daemon
+    dashboard: Dashboard
+    browser: Browser
+
+    async def open(self):
+        page = await self.browser.page(self.dashboard.url)
+        await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
+        return page
+
+    async def status(self) -> dict:
+        ok, status = await query(self.daemon.session, f"{self.daemon.prefix}/status")
+        assert ok
+        return status
+
+
+def is_stop(c) -> bool:
+    return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
+
+
+def readme_dashboard_argv(prefix: str, zport: int, http_port: int) -> list[str]:
+    """The README's `mcu-bridge dashboard` line, with only the endpoint, the
+    prefix and the HTTP port changed (as tests/test_readme.py does)."""
+    text = (ROOT / "README.md").read_text()
+    lines = [ln for b in re.findall(r"```sh\n(.*?)```", text, re.S) for ln in b.splitlines()]
+    line = next(ln for ln in lines if ln.strip().startswith("mcu-bridge dashboard"))
+    argv = shlex.split(re.sub(r"\s+#.*$", "", line.strip()))[2:]
+    kept = []
+    while argv:
+        a = argv.pop(0)
+        if a in ("--prefix", "--connect", "--http"):
+            argv.pop(0)
+        else:
+            kept.append(a)
+    return ["--prefix", prefix, "--connect", endpoint(zport), "--http", f"127.0.0.1:{http_port}", *kept]
+
+
+@pytest_asyncio.fixture(loop_scope="module", scope="module")
+async def stack(tmp_path_factory):
+    link = tmp_path_factory.mktemp("dash") / "tty"
+    async with VirtualMcu(link=link, revision="2026-02", seed=21) as mcu, Daemon(port=link) as daemon:
+        await daemon.connect()
+        await daemon.wait_state("connected")
+        async with Dashboard(daemon.prefix, daemon.zport) as dash, Browser() as browser:
+            yield Stack(mcu, daemon, dash, browser)
+            assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
+
+
+async def plot_data(page, plot: str) -> list[list[list[float]]]:
+    return await page.evaluate(
+        "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getOption().series.map(s => s.data)", plot
+    )
+
+
+async def wait_for(cond, timeout: float = 10.0, what: str = "condition"):
+    deadline = asyncio.get_running_loop().time() + timeout
+    while True:
+        value = await cond() if asyncio.iscoroutinefunction(cond) else cond()
+        if value:
+            return value
+        assert asyncio.get_running_loop().time() < deadline, f"timed out waiting for {what}"
+        await asyncio.sleep(0.05)
+
+
+def ci_installs_the_browser():
+    ci = (ROOT / ".ci" / "run").read_text()
+    return "command -v chromium" in ci and "apt-get install -y chromium" in ci
+
+
+async def test_ci_installs_the_browser_these_tests_drive():
+    assert ci_installs_the_browser()
+    assert os.access(CHROMIUM, os.X_OK), "install Debian's chromium: apt-get install -y chromium"
+    assert "--headless" in CHROMIUM_FLAGS and "--no-sandbox" in CHROMIUM_FLAGS
+
+
+async def test_header_serial_number_live_battery_and_plots(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    serial = serial_number_string(*mcu.model.serial)
+    assert len(serial) == 24
+    await expect(page.get_by_test_id("serial-number")).to_have_text(f"serial {serial}")
+    await expect(page.get_by_text("firmware 2026-02")).to_be_visible()
+    await expect(page.get_by_test_id("data-rate")).to_contain_text(re.compile(r"data \d+\.\d Hz"))
+    await expect(page.get_by_text(re.compile(r"watchdog (idle|armed), 0\.5 s"))).to_be_visible()
+
+    # Live: the value on the page follows the battery of the MCU (its source
+    # voltage less the sag of the logic current), with 2 decimals.
+    value = page.locator('[data-value="b1v"]')
+    for volts in (10.5, 12.5):
+        mcu.set_battery(1, volts)
+
+        async def shown(v=volts):
+            text = await value.inner_text()
+            return re.fullmatch(r"\d+\.\d\d", text) and abs(float(text) - v) < 0.1
+
+        await wait_for(shown, what=f"battery 1 near {volts} V on the page")
+
+        async def plotted(v=volts):
+            data = await plot_data(page, "batteries")
+            return data[0] and abs(data[0][-1][1] - v) < 0.1
+
+        await wait_for(plotted, what=f"battery 1 plot near {volts} V")
+
+    # The wheel plots change: a motor command shows in target and actual.
+    before = await plot_data(page, "wheel2")
+    ok, _ = await query(stack.daemon.session, f"{stack.daemon.prefix}/cmd/motor", {"motor": 2, "velocity": 2.5})
+    assert ok
+
+    async def moved():
+        target, actual = await plot_data(page, "wheel2")
+        return target and actual and max(p[1] for p in target) > 2.4 and max(p[1] for p in actual) > 1.0
+    await wait_for(moved, what="wheel 3 target and actual in the plot")
+    assert await plot_data(page, "wheel2") != before
+    ok, _ = await query(stack.daemon.session, f"{stack.daemon.prefix}/cmd/motor", {"motor": 2, "velocity": 0})
+    assert ok
+    # Every sample reaches the plot buffer: ~1,000 in 10 s at 100 Hz, none lost.
+    await expect(page.get_by_test_id("plot-note")).to_contain_text(re.compile(r"plot buffer: \d{3,4} samples .* 0 lost"))
+    await page.close()
+
+
+async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    on = page.get_by_role("button", name="Emergency stop", exact=True)
+    off = page.get_by_role("button", name="Release emergency stop", exact=True)
+    await expect(on).to_be_visible()
+    await expect(off).to_be_visible()
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=10))
+    await on.click()
+    assert (await waiter).enabled is True
+    assert mcu.model.software_estop
+    await expect(page.locator('[data-value="es_sw"]')).to_have_text("ON")
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=10))
+    await off.click()
+    assert (await waiter).enabled is False
+    await expect(page.locator('[data-value="es_sw"]')).to_have_text("off")
+    await page.close()
+
+
+async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Stack):
+    mcu = stack.mcu
+    m = mcu.model
+    m.p[1][2], m.i[1][2], m.d[1][2] = f32(3.25), f32(0.125), f32(0.0625)
+    m.pid_speed[2] = f32(9.5)
+    page = await stack.open()
+    await page.get_by_role("button", name="Get PID").click()
+    await expect(page.get_by_label("P level 2 motor 3", exact=True)).to_have_value("3.25")
+    await expect(page.get_by_label("I level 2 motor 3", exact=True)).to_have_value("0.125")
+    await expect(page.get_by_label("D level 2 motor 3", exact=True)).to_have_value("0.0625")
+    await expect(page.get_by_label("PID speed level 3 (rad/s)")).to_have_value("9.5")
+
+    # Edit one gain set (level 3, motor 2) and apply it.
+    for g, v in (("P", "1.7"), ("I", "0.35"), ("D", "0.0123")):
+        await page.get_by_label(f"{g} level 3 motor 2", exact=True).fill(v)
+    reads = len(mcu.reads)
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPid), timeout=10))
+    await page.get_by_role("button", name="Apply PID level 3 motor 2").click()
+    cmd = await waiter
+    assert (cmd.motor, cmd.level) == (1, 2)
+    wire = b"".join(list(mcu.reads)[reads:])
+    assert b"\xaa\x55Q" + struct.pack("<BB3f", 1, 2, 1.7, 0.35, 0.0123) in wire
+    assert (m.p[2][1], m.i[2][1], m.d[2][1]) == (f32(1.7), f32(0.35), f32(0.0123))
+    await expect(page.get_by_role("log", name="Messages")).to_contain_text("set_pid level 3 motor 2")
+    await page.close()
+
+
+async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    await expect(page.get_by_label("P level 1 motor 1", exact=True)).not_to_have_value("")  # fetched on load
+    await page.get_by_label("Step test motor").click()
+    await page.get_by_role("option", name="motor 2").click()
+    await page.get_by_label("Step test duration (s)").fill("1.5")
+    n = len(mcu.commands)
+    await page.get_by_role("button", name="Run step test").click()
+    # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
+    await mcu.wait_for_command(lambda c: isinstance(c, Motor) and c.motor == 1 and c.velocity == 2.0, timeout=10)
+    result = page.get_by_test_id("step-result")
+    await expect(result).to_contain_text("rise time", timeout=15_000)
+    text = await result.inner_text()
+    assert re.search(r"rise time \d+\.\d{3} s · overshoot \d+\.\d % · steady-state error [+-]\d+\.\d{3} rad/s", text), text
+    sent = [c for _, c in mcu.commands[n:]]
+    steps = [c for c in sent if isinstance(c, Motor) and c.velocity == 2.0]
+    assert len(steps) >= 5, "the step is repeated (10 Hz) so the watchdog stays fed"
+    last_step = max(i for i, c in enumerate(sent) if c in steps)
+    after = sent[last_step + 1:]
+    assert any(isinstance(c, Motor) and c.motor == 1 and c.velocity == 0 for c in after)
+    assert any(is_stop(c) for c in after)
+    assert mcu.model.motors_target_velocity == [0.0] * 4
+    target, actual = await plot_data(page, "step")
+    assert len(actual) > 20 and max(p[1] for p in actual) > 1.5
+    await page.close()
+
+
+async def hold_and_wait_moving(stack: Stack, page, name: str):
+    mcu = stack.mcu
+    button = page.get_by_role("button", name=name, exact=True)
+    await button.hover()
+    n = len(mcu.commands)
+    await page.mouse.down()
+
+    def moving_commands():
+        return [c for _, c in mcu.commands[n:] if isinstance(c, InverseKinematics) and not is_stop(c)]
+    await wait_for(lambda: len(moving_commands()) >= 3, what="inverse_kinematics repeated while held")
+    return moving_commands()
+
+
+async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    stops_before = (await stack.status())["watchdog_stops"]
+    cmds = await hold_and_wait_moving(stack, page, "Drive forward")
+    assert all(c.x > 0 and c.y == 0 and c.rotation == 0 for c in cmds)
+    assert max(mcu.model.motors_target_velocity) > 0
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    await page.mouse.up()
+    await stop
+    await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+
+    # The keyboard drives the same way: W held, then released.
+    n = len(mcu.commands)
+    await page.locator("body").click(position={"x": 5, "y": 300})
+    await page.keyboard.down("w")
+    await wait_for(lambda: sum(isinstance(c, InverseKinematics) and c.x > 0 for _, c in mcu.commands[n:]) >= 3, what="W drives")
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    await page.keyboard.up("w")
+    await stop
+    status = await stack.status()
+    assert status["watchdog_stops"] == stops_before, "the page stopped the robot, not the bridge's watchdog"
+    await page.close()
+
+
+async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    stops_before = (await stack.status())["watchdog_stops"]
+    await hold_and_wait_moving(stack, page, "Rotate left")
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    await page.close()  # with the button still held down
+    await stop
+    await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+    status = await stack.status()
+    assert status["watchdog_stops"] == stops_before, "the dashboard sent the stop itself"
+    assert status["watchdog_armed"] is False
+
+
+async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
+    mcu = stack.mcu
+    page = await stack.open()
+    await page.get_by_role("tab", name="Magnetometer calibration").click()
+    await page.get_by_role("button", name="Get calibration").click()
+    await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]")
+    await page.get_by_role("button", name="Start collecting").click()
+    await page.get_by_label("Drive turn rate (rad/s)").fill("2")
+    # Turn the robot once around with the drive pad, as a user would.
+    last = mcu.model.transform[2]
+    turned = 0.0
+    button = page.get_by_role("button", name="Rotate left", exact=True)
+    await button.hover()
+    await page.mouse.down()
+    while turned < 2 * math.pi + 0.3:
+        await asyncio.sleep(0.05)
+        now = mcu.model.transform[2]
+        turned += math.remainder(now - last, 2 * math.pi)
+        last = now
+        assert turned < 4 * math.pi + 1 or False
+    await page.mouse.up()
+    await page.get_by_role("button", name="Stop collecting").click()
+    await expect(page.get_by_test_id("mag-fit")).to_contain_text("samples · offset")
+    xy = (await plot_data(page, "mag-xy"))[0]
+    assert len(xy) > 100
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMagCalibration), timeout=10))
+    await page.get_by_role("button", name="Send calibration").click()
+    cmd = await waiter
+    # The simulator's field is 20 µT horizontal, -40 µT vertical, no hard iron.
+    for a in (0, 1):
+        assert 18.5 < cmd.hard_iron_max[a] < 21.5 and -21.5 < cmd.hard_iron_min[a] < -18.5, cmd
+    assert abs(cmd.hard_iron_max[2] + 40) < 3 and abs(cmd.hard_iron_min[2] + 40) < 3
+    diag = [cmd.soft_iron_matrix[0], cmd.soft_iron_matrix[4], cmd.soft_iron_matrix[8]]
+    assert abs(diag[0] - 1) < 0.1 and abs(diag[1] - 1) < 0.1 and diag[2] == 1.0  # z was not turned through
+    assert mcu.model.hard_iron_max == [f32(v) for v in cmd.hard_iron_max]
+    await page.close()
+
+
+async def test_screenshot_of_the_page(stack: Stack, tmp_path):
+    """The README's screenshot, made here (MCU_BRIDGE_SCREENSHOT=docs/dashboard.png
+    writes it into the repo): the robot moving, a finished step test."""
+    page = await stack.open()
+    await page.get_by_label("Use a custom step velocity").check()
+    await page.get_by_label("Step velocity (rad/s)").fill("6")
+    await page.get_by_label("Step test duration (s)").fill("1")
+    await page.get_by_role("button", name="Run step test").click()
+    await expect(page.get_by_test_id("step-result")).to_contain_text("rise time", timeout=15_000)
+    await hold_and_wait_moving(stack, page, "Drive forward")
+    await expect(page.locator('[data-value="wa0"]')).not_to_have_text("0.00")
+    out = Path(os.environ.get("MCU_BRIDGE_SCREENSHOT") or tmp_path / "dashboard.png")
+    await page.screenshot(path=str(out), full_page=True)
+    await page.mouse.up()
+    png = out.read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = struct.unpack(">II", png[16:24])
+    assert width >= 1200 and height >= 900
+    await page.close()
+
+
+async def test_errors_and_disconnect_show_on_the_page(tmp_path):
+    """A read-only bridge refuses the page's commands: the page says so. When
+    the bridge stops, the page says "disconnected" within 2 s (the issue's
+    requirement: the wait below is bounded by it) and shows no stale numbers."""
+    link = tmp_path / "tty"
+    zport, http_port = free_port(), free_port()
+    async with VirtualMcu(link=link, seed=22) as mcu, Daemon("--read-only", port=link, zport=zport) as daemon:
+        await daemon.connect()
+        await daemon.wait_state("connected")
+        argv = readme_dashboard_argv(daemon.prefix, zport, http_port)
+        dash = Dashboard(daemon.prefix, zport)
+        dash.http_port, dash.url = http_port, f"http://127.0.0.1:{http_port}/"
+        dash.args = [dash.args[0], "-m", "mcu_bridge", "dashboard", *argv]
+        async with dash, Browser() as browser:
+            page = await browser.page(dash.url)
+            state = page.get_by_test_id("bridge-state")
+            await expect(state).to_have_text("connected", timeout=20_000)
+            await expect(page.get_by_text("READ-ONLY")).to_be_visible()
+            log = page.get_by_role("log", name="Messages")
+            await page.get_by_role("button", name="Emergency stop", exact=True).click()
+            await expect(log).to_contain_text("Emergency stop failed: read_only")
+            await page.get_by_role("button", name="Drive back", exact=True).hover()
+            await page.mouse.down()
+            await expect(log).to_contain_text("drive failed: read_only")
+            await page.mouse.up()
+            assert not mcu.model.software_estop
+            await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
+
+            daemon.signal(15)
+            await expect(state).to_have_text("disconnected", timeout=2000)
+            await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
+            await page.get_by_role("button", name="Get PID").click()
+            await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
+            assert browser.outside == []
