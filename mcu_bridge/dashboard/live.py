@@ -76,6 +76,8 @@ class RobotLink:
         self.serial_number: str | None = None
         self.alive = False
         self.connected = False
+        #: Why there is no Zenoh session yet (None once it is open).
+        self.session_error: str | None = "opening the Zenoh session"
         self.samples = 0
         self.samples_lost = 0  # gaps in the bridge's per-key sequence numbers
         self._last_seq: int | None = None
@@ -87,7 +89,20 @@ class RobotLink:
         self._decode_status = msgspec.json.Decoder(BridgeStatus).decode
 
     async def start(self) -> None:
-        await self.client.open()
+        """Returns at once; the session is opened (and retried every second
+        while no endpoint answers) in the background, so the page is up
+        before the bridge and says what it waits for."""
+        self._tasks.append(asyncio.create_task(self._open(), name="dashboard open"))
+
+    async def _open(self) -> None:
+        while True:
+            try:
+                await self.client.open()
+                break
+            except Exception as e:  # zenoh.ZError: nothing listens at the endpoint yet
+                self.session_error = f"{type(e).__name__}: {str(e).split(' at ')[0]}"
+                await asyncio.sleep(1.0)
+        self.session_error = None
         session = self.client.session
         p = self.prefix
         specs = [
@@ -174,6 +189,8 @@ class RobotLink:
 
     def state(self, now: float | None = None) -> BridgeState:
         now = time.monotonic() if now is None else now
+        if self.session_error is not None:
+            return BridgeState("disconnected", f"cannot reach Zenoh, retrying: {self.session_error}", False)
         return bridge_state(
             alive=self.alive,
             connected=self.connected,

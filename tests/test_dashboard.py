@@ -1,0 +1,266 @@
+"""The dashboard's parts without a browser: the pure analysis (ring buffers,
+decimation, step metrics, magnetometer fit), the header's state rules, and
+RobotLink and DrivePad against a real bridge on the simulator."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import random
+import subprocess
+import sys
+
+import pytest
+from harness import RunningBridge, endpoint
+
+from mcu_bridge.client import McuClient
+from mcu_bridge.dashboard import INSTALL_HINT, parse_http
+from mcu_bridge.dashboard.analysis import (
+    RingBuffer,
+    apply_calibration,
+    decimate_minmax,
+    fit_magnetometer,
+    step_metrics,
+)
+from mcu_bridge.dashboard.drive import DrivePad
+from mcu_bridge.dashboard.live import DATA_STALE_S, STATUS_STALE_S, RobotLink, bridge_state
+from mcu_bridge.protocol import InverseKinematics
+from mcu_bridge.sim import VirtualMcu
+from mcu_bridge.status import BridgeStatus
+
+# --- ring buffer and decimation ---------------------------------------------------------
+
+
+def test_ring_buffer_keeps_every_sample_of_10_s_at_100_hz():
+    rb = RingBuffer(1200, 2)
+    for k in range(3000):
+        rb.append(k / 100, (k, -k))
+    assert len(rb) == 1200 and rb.total == 3000
+    t = rb.times()
+    assert t == [k / 100 for k in range(1800, 3000)]
+    assert rb.column(0) == [float(k) for k in range(1800, 3000)]
+    assert rb.last_time() == 29.99
+    wt, (a, b) = rb.window(20.0)
+    assert len(wt) == 1000 and a[0] == 2000 and a[-1] == 2999 and b[-1] == -2999  # nothing thinned
+    rb.clear()
+    assert len(rb) == 0 and rb.times() == [] and rb.last_time() is None
+
+
+def test_ring_buffer_before_it_wraps():
+    rb = RingBuffer(5, 1)
+    for k in range(3):
+        rb.append(k, (k * 10,))
+    assert rb.times() == [0, 1, 2] and rb.column(0) == [0, 10, 20]
+    with pytest.raises(ValueError):
+        RingBuffer(0, 1)
+
+
+def test_decimate_minmax_keeps_spikes_and_order():
+    t = [i / 100 for i in range(1000)]
+    v = [0.0] * 1000
+    v[437], v[812] = 9.0, -7.0  # one-sample spikes that a stride would lose
+    pts = decimate_minmax(t, v, 150)
+    assert len(pts) <= 300
+    assert (t[437], 9.0) in pts and (t[812], -7.0) in pts
+    assert [p[0] for p in pts] == sorted(p[0] for p in pts)
+    assert decimate_minmax(t[:100], v[:100], 150) == list(zip(t[:100], v[:100]))
+
+
+# --- step metrics ---------------------------------------------------------------
+
+
+def first_order(tau: float, target: float, final: float | None = None, n: int = 300, dt: float = 0.01):
+    final = target if final is None else final
+    t = [k * dt for k in range(n)]
+    return t, [final * (1 - math.exp(-ti / tau)) for ti in t]
+
+
+def test_rise_time_of_a_first_order_response():
+    t, y = first_order(0.1, 4.0)
+    m = step_metrics(t, y, 4.0)
+    assert m.rise_time_s == pytest.approx(0.1 * math.log(9), abs=0.011)  # 10 % -> 90 % of a lag
+    assert m.overshoot_pct == 0.0
+    assert m.steady_state_error == pytest.approx(0.0, abs=1e-6)
+    assert m.samples == 300
+
+
+def test_overshoot_of_an_underdamped_response():
+    zeta, wn = 0.3, 20.0
+    wd = wn * math.sqrt(1 - zeta**2)
+    phi = math.acos(zeta)
+    t = [k * 0.001 for k in range(3000)]
+    y = [2.0 * (1 - math.exp(-zeta * wn * ti) / math.sqrt(1 - zeta**2) * math.sin(wd * ti + phi)) for ti in t]
+    m = step_metrics(t, y, 2.0)
+    expected = 100 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))  # 37.2 %
+    assert m.overshoot_pct == pytest.approx(expected, abs=0.2)
+
+
+def test_steady_state_error_and_negative_targets():
+    t, y = first_order(0.05, 5.0, final=4.5)
+    m = step_metrics(t, y, 5.0)
+    assert m.steady_state_error == pytest.approx(0.5, abs=1e-3)
+    t, y = first_order(0.05, -5.0, final=-4.5)
+    neg = step_metrics(t, y, -5.0)
+    assert neg.steady_state_error == pytest.approx(-0.5, abs=1e-3)
+    assert neg.rise_time_s == pytest.approx(m.rise_time_s)
+    t, y = first_order(0.05, 5.0, final=3.0)
+    assert step_metrics(t, y, 5.0).rise_time_s is None  # never reached 90 %
+    with pytest.raises(ValueError):
+        step_metrics([], [], 1.0)
+    with pytest.raises(ValueError):
+        step_metrics([0.0], [0.0], 0.0)
+
+
+# --- magnetometer -------------------------------------------------------------------------
+
+
+def ellipsoid_samples(offset, radii, n=4000, seed=3, flat=False):
+    rng = random.Random(seed)
+    out = []
+    for _ in range(n):
+        if flat:
+            u = (rng.uniform(0, 2 * math.pi), 0.0)
+        else:
+            u = (rng.uniform(0, 2 * math.pi), math.asin(rng.uniform(-1, 1)))
+        az, el = u
+        d = (math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el))
+        out.append(tuple(o + r * di for o, r, di in zip(offset, radii, d)))
+    return out
+
+
+def test_hard_and_soft_iron_from_a_full_turn_through_every_orientation():
+    offset, radii = (5.0, -3.0, 10.0), (30.0, 20.0, 25.0)
+    fit = fit_magnetometer(ellipsoid_samples(offset, radii))
+    assert fit.offset == pytest.approx(offset, abs=0.5)
+    for a in range(3):
+        assert fit.hard_iron_max[a] == pytest.approx(offset[a] + radii[a], abs=0.5)
+        assert fit.hard_iron_min[a] == pytest.approx(offset[a] - radii[a], abs=0.5)
+    m = fit.soft_iron_matrix
+    assert [m[1], m[2], m[3], m[5], m[6], m[7]] == [0.0] * 6
+    assert [m[0], m[4], m[8]] == pytest.approx([25 / 30, 25 / 20, 1.0], abs=0.02)
+    # Calibrated, every reading has (about) the same magnitude: the sphere.
+    norms = [math.dist((0, 0, 0), apply_calibration(s, fit)) for s in ellipsoid_samples(offset, radii, n=500, seed=9)]
+    assert max(norms) / min(norms) < 1.05
+    assert fit_magnetometer(ellipsoid_samples(offset, radii), soft_iron=False).soft_iron_matrix == [1, 0, 0, 0, 1, 0, 0, 0, 1]
+
+
+def test_an_axis_not_turned_through_keeps_scale_1():
+    fit = fit_magnetometer(ellipsoid_samples((0, 0, -40), (20, 22, 25), flat=True))
+    m = fit.soft_iron_matrix
+    assert m[8] == 1.0
+    assert m[0] == pytest.approx(21 / 20, abs=0.02) and m[4] == pytest.approx(21 / 22, abs=0.02)
+    with pytest.raises(ValueError):
+        fit_magnetometer([(1, 2, 3)])
+
+
+# --- header state ------------------------------------------------------------------------
+
+
+def status(**kw) -> BridgeStatus:
+    base = dict(
+        state="connected", port="auto", device="/dev/x", serial_number="0" * 24, firmware_revision="2025-11",
+        frames={}, bytes_discarded=0, resyncs=0, data_rate_hz=100.0, reconnects=0, watchdog_stops=0,
+        watchdog_armed=False, uptime_s=1.0, last_frame_age_s=0.01, stalled=False, read_only=False,
+        motion_timeout=0.5, commands_ok={}, commands_failed={}, invalid_requests=0, gets_retried=0,
+        frames_published=0, publishes_dropped=0, last_error=None, tasks=1, open_fds=1, prefix="p", version="0",
+    )  # fmt: skip
+    return BridgeStatus(**{**base, **kw})
+
+
+def test_header_state_rules():
+    ok = dict(alive=True, connected=True, status=status(), status_age=0.2, data_age=0.01)
+    assert bridge_state(**ok).state == "connected" and bridge_state(**ok).live
+    assert bridge_state(**{**ok, "alive": False}).state == "disconnected"
+    assert bridge_state(**{**ok, "status": None}).state == "disconnected"
+    assert bridge_state(**{**ok, "status_age": STATUS_STALE_S + 0.1}).state == "disconnected"
+    down = bridge_state(**{**ok, "connected": False, "status": status(state="disconnected", last_error="no such port")})
+    assert down.state == "disconnected" and "no such port" in down.detail and not down.live
+    assert bridge_state(**{**ok, "status": status(stalled=True)}).state == "stalled"
+    stale = bridge_state(**{**ok, "data_age": DATA_STALE_S + 0.1})
+    assert stale.state == "stalled" and not stale.live
+
+
+def test_http_option():
+    assert parse_http("127.0.0.1:8080") == ("127.0.0.1", 8080)
+    assert parse_http("[::1]:9000") == ("::1", 9000)
+    for bad in ("8080", "host:", "host:0", "host:99999", ":80"):
+        with pytest.raises(Exception):
+            parse_http(bad)
+
+
+def test_without_the_extra_one_line_says_how_to_install_it():
+    code = "import sys; sys.modules['nicegui'] = None; from mcu_bridge.cli import main; sys.exit(main(['dashboard']))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert out.stderr.strip() == INSTALL_HINT
+    assert "pip install 'mcu-bridge[dashboard]'" in INSTALL_HINT
+
+
+def test_dashboard_help_lists_the_client_options():
+    out = subprocess.run([sys.executable, "-m", "mcu_bridge", "dashboard", "--help"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0
+    for opt in ("--http", "127.0.0.1:8080", "--prefix", "--connect", "--zenoh-config", "--config"):
+        assert opt in out.stdout
+
+
+# --- against a real bridge ------------------------------------------------------------------
+
+
+@pytest.mark.timeout(60)
+async def test_robot_link_keeps_every_sample_and_follows_the_bridge():
+    async with VirtualMcu(seed=31) as mcu, RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()
+        link = RobotLink(McuClient(rb.prefix, connect=[endpoint(rb.zport)]))
+        await link.start()
+        try:
+            async def until(cond, what):
+                for _ in range(400):
+                    if cond():
+                        return
+                    await asyncio.sleep(0.025)
+                raise AssertionError(f"timed out: {what}")
+
+            await until(lambda: link.state().state == "connected", "connected")
+            await until(lambda: link.samples >= 150, "150 samples")
+            assert link.serial_number and len(link.serial_number) == 24
+            # Every sample that arrived is in the plot buffer; the bridge's
+            # sequence numbers show none went missing on the way.
+            assert link.wheels.total == link.samples == link.batteries.total
+            assert link.samples_lost == 0
+            t = link.wheels.times()
+            assert t == sorted(t)
+            mcu.faults.stalled = True
+            await until(lambda: link.state().state == "stalled", "stalled")
+            assert not link.state().live
+            mcu.faults.stalled = False
+            await until(lambda: link.state().state == "connected", "connected again")
+        finally:
+            await link.close()
+
+
+@pytest.mark.timeout(60)
+async def test_drive_pad_repeats_while_held_and_stops_once_released():
+    async with VirtualMcu(seed=32) as mcu, RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()
+        errors = []
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as client:
+            pad = DrivePad(client.inverse_kinematics, errors.append, speed=0.3, turn=1.5)
+            n = len(mcu.commands)
+            pad.press("forward")
+            pad.press("rotate_left")
+            assert pad.vector() == (0.3, 0.0, 1.5)
+            for _ in range(400):
+                if pad.sent >= 4:
+                    break
+                await asyncio.sleep(0.025)
+            ik = [c for _, c in mcu.commands[n:] if isinstance(c, InverseKinematics)]
+            assert len(ik) >= 3 and all(c.x == pytest.approx(0.3) and c.rotation == 1.5 for c in ik)
+            await pad.release("rotate_left")
+            assert pad.moving and pad.vector() == (0.3, 0.0, 0.0)
+            stop = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics) and c.x == 0 and c.rotation == 0, timeout=5))
+            await pad.release("forward")
+            await stop
+            assert not pad.moving and pad.stops == 1
+            assert errors == []
+            with pytest.raises(ValueError):
+                pad.press("up")
