@@ -320,6 +320,7 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     """The README's screenshot, made here (MCU_BRIDGE_SCREENSHOT=docs/dashboard.png
     writes it into the repo): the robot moving, a finished step test."""
     page = await stack.open()
+    await page.set_viewport_size({"width": 1500, "height": 2050})  # the whole page, header on top
     await page.get_by_label("Use a custom step velocity").check()
     await page.get_by_label("Step velocity (rad/s)").fill("6")
     await page.get_by_label("Step test duration (s)").fill("1")
@@ -328,7 +329,8 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     await hold_and_wait_moving(stack, page, "Drive forward")
     await expect(page.locator('[data-value="wa0"]')).not_to_have_text("0.00")
     out = Path(os.environ.get("MCU_BRIDGE_SCREENSHOT") or tmp_path / "dashboard.png")
-    await page.screenshot(path=str(out), full_page=True)
+    await page.evaluate("window.scrollTo(0, 0)")
+    await page.screenshot(path=str(out))
     await page.mouse.up()
     png = out.read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"

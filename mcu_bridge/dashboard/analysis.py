@@ -80,7 +80,7 @@ def _first_at_or_after(t: list[float], since: float) -> int:
     return lo
 
 
-def decimate_minmax(t: Sequence[float], v: Sequence[float], buckets: int) -> list[tuple[float, float]]:
+def decimate_minmax(t: Sequence[float], v: list[float], buckets: int) -> list[tuple[float, float]]:
     """At most 2 * buckets points that keep each bucket's minimum and maximum
     in time order, so spikes survive thinning (a stride would drop them).
     Fewer samples than that are returned as they are."""
@@ -93,15 +93,15 @@ def decimate_minmax(t: Sequence[float], v: Sequence[float], buckets: int) -> lis
         hi = (b + 1) * n // buckets
         if hi <= lo:
             continue
-        imin = imax = lo
-        for i in range(lo + 1, hi):
-            x = v[i]
-            if x < v[imin]:
-                imin = i
-            if x > v[imax]:
-                imax = i
-        for i in sorted({imin, imax}):
-            out.append((t[i], v[i]))
+        seg = v[lo:hi]  # min/max/index run in C: this is called 100 times a second
+        imin = lo + seg.index(min(seg))
+        imax = lo + seg.index(max(seg))
+        if imin == imax:
+            out.append((t[imin], v[imin]))
+        else:
+            a, b_ = (imin, imax) if imin < imax else (imax, imin)
+            out.append((t[a], v[a]))
+            out.append((t[b_], v[b_]))
     return out
 
 

@@ -23,7 +23,7 @@ from .live import HISTORY_S, RobotLink
 log = logging.getLogger("mcu_bridge.dashboard")
 
 REFRESH_S = 0.1  # header, values and plots: 10 redraws a second
-PLOT_BUCKETS = 150  # per series: <= 300 points drawn out of 1,000 kept
+PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
 MOTORS, LEVELS = 4, 3
 MAG_MAX_SAMPLES = 20_000
 MAG_DRAWN = 600
@@ -53,12 +53,12 @@ def _line_chart(title: str, series: list[tuple[str, str]], *, y_name: str, x_nam
     chart = ui.echart(
         {
             "animation": False,
-            "title": {"text": title, "left": 4, "textStyle": {"fontSize": 13}},
+            "title": {"text": f"{title} ({y_name})", "left": 4, "textStyle": {"fontSize": 13}},
             "tooltip": {"trigger": "axis"},
             "legend": {"top": 0, "right": 8, "itemWidth": 14},
-            "grid": {"left": 48, "right": 12, "top": 30, "bottom": 28},
+            "grid": {"left": 40, "right": 16, "top": 30, "bottom": 24},
             "xAxis": {"type": "value", "name": x_name, "nameGap": 4, "min": -HISTORY_S, "max": 0},
-            "yAxis": {"type": "value", "name": y_name, "scale": True},
+            "yAxis": {"type": "value", "scale": True},
             "series": [
                 {"name": n, "type": "line", "showSymbol": False, "data": [], "color": c, "lineStyle": {"width": 1.5}}
                 for n, c in series
@@ -344,9 +344,10 @@ class Page:
     def refresh(self) -> None:
         link = self.link
         st = link.state()
-        self.state_badge.text = st.state
-        color = {"connected": "bg-green-700", "stalled": "bg-amber-600"}.get(st.state, "bg-red-700")
-        self.state_badge.classes(replace=f"px-2 py-1 rounded font-bold {color}")
+        if self.state_badge.text != st.state:
+            self.state_badge.text = st.state
+            color = {"connected": "bg-green-700", "stalled": "bg-amber-600"}.get(st.state, "bg-red-700")
+            self.state_badge.classes(replace=f"px-2 py-1 rounded font-bold {color}")
         self.state_detail.text = st.detail
         status = link.status
         self.hdr_serial.text = f"serial {link.serial_number or DASH}"
@@ -360,7 +361,10 @@ class Page:
             self.hdr_rate.text = "data — Hz"
             self.hdr_watchdog.text = "watchdog —"
         self.pad_state.text = f"moving {self.pad.vector()}" if self.pad.moving else "not moving"
-        self._refresh_values(link.data if st.live else None)
+        # Numbers are read, not watched: 5 a second is enough and halves the
+        # page updates (the plots, below, redraw at 10 Hz). Going stale shows at once.
+        if self.redraws % 2 == 0 or not st.live:
+            self._refresh_values(link.data if st.live else None)
         self.live_note.text = "" if st.live else f"not live: {st.detail}"
         self._refresh_plots()
         if self.step is not None:
@@ -401,23 +405,23 @@ class Page:
     def _refresh_plots(self) -> None:
         wheels, batt = self.link.wheels, self.link.batteries
         newest = wheels.last_time()
-        if newest is None:
+        if newest is None or newest == self._drawn_newest:
             return
+        self._drawn_newest = newest
         t, cols = wheels.window(newest - HISTORY_S)
-        x = [ti - newest for ti in t]
-        r = lambda v: round(v, 3)  # noqa: E731  fewer bytes on the websocket
+        x = [round(ti - newest, 3) for ti in t]  # fewer bytes on the websocket
         for m, chart in enumerate(self.wheel_charts):
-            series = []
-            for c in (m, m + 4):
-                series.append({"data": [[r(a), r(b)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)]})
+            series = [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)]} for c in (m, m + 4)]
             chart.run_chart_method("setOption", {"series": series})
         bt, bcols = batt.window(newest - HISTORY_S)
-        bx = [ti - newest for ti in bt]
+        bx = [round(ti - newest, 3) for ti in bt]
         self.battery_chart.run_chart_method(
-            "setOption", {"series": [{"data": [[r(a), r(b)] for a, b in decimate_minmax(bx, bcols[c], PLOT_BUCKETS)]} for c in (0, 1)]}
+            "setOption", {"series": [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(bx, bcols[c], PLOT_BUCKETS)]} for c in (0, 1)]}
         )
         lost = self.link.samples_lost
         self.plot_note.text = f"plot buffer: {len(t)} samples in the last {HISTORY_S:g} s, {self.link.samples} received, {lost} lost"
+
+    _drawn_newest: float | None = None
 
     # --- safety ----------------------------------------------------------------------
 
