@@ -21,7 +21,17 @@ from harness import endpoint, free_port, query
 from playwright.async_api import expect
 from procs import Daemon
 
-from mcu_bridge.protocol import InverseKinematics, Motor, SetMagCalibration, SetPid, SoftwareEmergencyStop, serial_number_string
+from mcu_bridge.protocol import (
+    InverseKinematics,
+    Motor,
+    SavePid,
+    SetMagCalibration,
+    SetMotorMaximumSpeed,
+    SetPid,
+    SetPidSpeed,
+    SoftwareEmergencyStop,
+    serial_number_string,
+)
 from mcu_bridge.sim import VirtualMcu
 from mcu_bridge.sim.firmware import f32
 
@@ -195,6 +205,44 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     assert b"\xaa\x55Q" + struct.pack("<BB3f", 1, 2, 1.7, 0.35, 0.0123) in wire
     assert (m.p[2][1], m.i[2][1], m.d[2][1]) == (f32(1.7), f32(0.35), f32(0.0123))
     await expect(page.get_by_role("log", name="Messages")).to_contain_text("set_pid level 3 motor 2")
+
+    # pid_speed and the maximum speeds, then save_pid behind its confirmation.
+    await page.get_by_label("PID speed level 3 (rad/s)").fill("8.5")
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPidSpeed), timeout=10))
+    await page.get_by_role("button", name="Set PID speed").click()
+    assert list((await waiter).pid_speed) == [2.0, 5.0, 8.5]
+    await page.get_by_label("Maximum speed motor 4 (rad/s)").fill("9.25")
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMotorMaximumSpeed), timeout=10))
+    await page.get_by_role("button", name="Set maximum speeds").click()
+    assert (await waiter).speed[3] == 9.25
+    writes = mcu.flash_writes
+    await page.get_by_role("button", name="Save PID to flash").click()
+    await expect(page.get_by_text("Save the PID gains")).to_be_visible()
+    assert not any(isinstance(c, SavePid) for _, c in mcu.commands[-3:]), "nothing saved before the confirmation"
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SavePid), timeout=10))
+    await page.get_by_role("button", name="Save", exact=True).click()
+    await waiter
+    await expect(page.get_by_role("log", name="Messages")).to_contain_text("saved to flash")
+    assert mcu.model.saved is not None and mcu.model.saved.p[2][1] == f32(1.7)
+    assert mcu.flash_writes >= writes
+    await page.close()
+
+
+async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
+    page = await stack.open()
+    unnamed = await page.evaluate(
+        """() => [...document.querySelectorAll('button, input, [role=button], [role=combobox], [role=checkbox], [role=tab]')]
+             .filter(e => e.offsetParent !== null || e.getAttribute('role') === 'checkbox')
+             .filter(e => {
+               const aria = (e.getAttribute('aria-label') || '').trim();
+               const labelled = e.labels && [...e.labels].some(l => l.textContent.trim());
+               const text = e.textContent.trim();
+               return !(aria || labelled || (e.tagName !== 'INPUT' && text));
+             })
+             .map(e => e.outerHTML.slice(0, 120))"""
+    )
+    assert unnamed == []
+    assert await page.get_by_role("button").count() >= 20  # the check above saw the page
     await page.close()
 
 
