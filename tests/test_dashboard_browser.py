@@ -326,6 +326,26 @@ async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
     assert status["watchdog_armed"] is False
 
 
+async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
+    """SIGTERM: the dashboard stops the pads it drives before it exits.
+    SIGKILL: nothing of the dashboard is left to stop the robot, so the
+    bridge's motion watchdog does."""
+    mcu = stack.mcu
+    for sig, by_watchdog in ((15, False), (9, True)):
+        async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
+            page = await stack.browser.page(dash.url)
+            await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
+            stops_before = (await stack.status())["watchdog_stops"]
+            await hold_and_wait_moving(stack, page, "Drive right")
+            stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+            os.kill(dash.proc.pid, sig)
+            await stop
+            await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+            stopped_by_watchdog = (await stack.status())["watchdog_stops"] - stops_before
+            assert stopped_by_watchdog == (1 if by_watchdog else 0), (sig, stopped_by_watchdog)
+            await page.close()
+
+
 async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     mcu = stack.mcu
     page = await stack.open()
@@ -420,4 +440,10 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
+
+            # The same bridge back on the same endpoint: the page follows it.
+            async with Daemon("--read-only", port=link, zport=zport, prefix=daemon.prefix) as again:
+                await again.connect()
+                await expect(state).to_have_text("connected", timeout=20_000)
+                await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
             assert browser.outside == []

@@ -164,7 +164,7 @@ class Page:
         ui.on("mcub_page_blur", self._page_blur)
         self.client.on_disconnect(self._page_gone)
         PAGES.add(self)
-        self.client.on_delete(lambda: PAGES.discard(self))
+        self.client.on_delete(self._deleted)
         ui.timer(0.2, self.get_pid_quietly, once=True)
 
     def _build_values(self) -> None:
@@ -243,7 +243,8 @@ class Page:
             elif e.action.keyup:
                 await self.pad.release(d)
 
-        ui.keyboard(on_key=on_key)
+        # Not ignored on buttons: after a click on the pad, the keys still drive.
+        ui.keyboard(on_key=on_key, ignore=["input", "select", "textarea"])
 
     def _build_plots(self) -> None:
         with ui.card().classes("w-full"):
@@ -440,6 +441,11 @@ class Page:
             await self.pad.stop()
         if self.step is not None and self.step.running:
             await self.stop_step()
+
+    async def _deleted(self) -> None:
+        PAGES.discard(self)
+        self.mag_stop()
+        await self._page_gone()
 
     async def _page_blur(self) -> None:
         # Focus left the page: a key held now will never report its release here.
