@@ -12,7 +12,7 @@ process, both on free loopback ports. Baselines in the same run:
 - Frame rate: the same Chromium showing a blank page, measured just after.
 
 CPU is utime+stime of the process (all threads) from /proc over the
-window, as % of one core. Frame rate is requestAnimationFrame callbacks per
+window, as % of one core; Chromium's is the sum over its processes. Frame rate is requestAnimationFrame callbacks per
 second in the page; plot redraws are the `rendered` events of one wheel
 chart per second (the page redraws every chart 10 times a second).
 Prints a table and a JSON line; writes the JSON to
@@ -75,6 +75,37 @@ async def cpu_pct(pid: int, seconds: float) -> float:
     return round(100 * (cpu_seconds(pid) - c0) / (time.monotonic() - t0), 2)
 
 
+def browser_pids(profile: str) -> list[int]:
+    """The Chromium processes of this run: the ones started with our profile dir."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if profile.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+def total_cpu(pids: list[int]) -> float:
+    total = 0.0
+    for pid in pids:
+        try:
+            total += cpu_seconds(pid)
+        except OSError:
+            pass  # a helper process that ended
+    return total
+
+
+async def rates_and_browser_cpu(page, profile: str, seconds: float) -> dict:
+    pids = browser_pids(profile)
+    c0, t0 = total_cpu(pids), time.monotonic()
+    rates = await page.evaluate(COUNT_FRAMES_JS, seconds)
+    rates["browser_cpu_pct"] = round(100 * (total_cpu(pids) - c0) / (time.monotonic() - t0), 1)
+    return rates
+
+
 async def measure(seconds: float) -> dict:
     async with Daemon("--simulate", "--simulate-revision", "2026-02") as daemon:
         await daemon.connect()
@@ -88,12 +119,12 @@ async def measure(seconds: float) -> dict:
                 await page.get_by_test_id("bridge-state").filter(has_text="connected").wait_for(timeout=20_000)
                 await asyncio.sleep(2)
                 attached_task = asyncio.create_task(cpu_pct(pid, seconds))
-                page_rates = await page.evaluate(COUNT_FRAMES_JS, seconds)
+                page_rates = await rates_and_browser_cpu(page, browser._dir, seconds)
                 attached = await attached_task
                 note = await page.get_by_test_id("plot-note").inner_text()
                 await page.close()
                 blank = await browser.page("about:blank")
-                blank_rates = await blank.evaluate(COUNT_FRAMES_JS, seconds)
+                blank_rates = await rates_and_browser_cpu(blank, browser._dir, seconds)
                 await blank.close()
                 outside = list(browser.outside)
     return {
@@ -106,6 +137,8 @@ async def measure(seconds: float) -> dict:
         "page_fps": round(page_rates["fps"], 1),
         "blank_page_fps": round(blank_rates["fps"], 1),
         "plot_redraws_per_s": round(page_rates["redraws_per_s"], 1),
+        "browser_cpu_pct": page_rates["browser_cpu_pct"],
+        "blank_browser_cpu_pct": blank_rates["browser_cpu_pct"],
         "plot_note": note,
         "requests_outside_loopback": outside,
         "cpu_target_met": attached <= TARGET_CPU_PCT,
@@ -120,6 +153,8 @@ def render(r: dict) -> str:
         ("page frame rate (requestAnimationFrame)", f"{r['page_fps']} fps"),
         ("blank page in the same browser (baseline)", f"{r['blank_page_fps']} fps"),
         ("plot redraws (one wheel chart)", f"{r['plot_redraws_per_s']} /s"),
+        ("Chromium, all its processes, showing the dashboard", f"{r['browser_cpu_pct']} % of a core"),
+        ("Chromium showing a blank page (baseline)", f"{r['blank_browser_cpu_pct']} % of a core"),
         ("page's plot buffer at the end", r["plot_note"]),
         ("requests outside loopback", str(len(r["requests_outside_loopback"]))),
     ]

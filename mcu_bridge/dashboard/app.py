@@ -22,7 +22,9 @@ from .live import HISTORY_S, RobotLink
 
 log = logging.getLogger("mcu_bridge.dashboard")
 
-REFRESH_S = 0.1  # header, values and plots: 10 redraws a second
+# Header and plots; a little faster than 10 Hz so that timer and event-loop
+# jitter still leave at least 10 redraws a second.
+REFRESH_S = 0.09
 PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
 MOTORS, LEVELS = 4, 3
 MAG_MAX_SAMPLES = 20_000
