@@ -116,10 +116,16 @@ async def measure(seconds: float) -> dict:
             idle = await cpu_pct(pid, seconds)
             async with Browser() as browser:
                 page = await browser.page(dash.url)
+                navigations = []
+                page.on("framenavigated", lambda f: navigations.append(f.url))
                 await page.get_by_test_id("bridge-state").filter(has_text="connected").wait_for(timeout=20_000)
                 await asyncio.sleep(2)
                 attached_task = asyncio.create_task(cpu_pct(pid, seconds))
-                page_rates = await rates_and_browser_cpu(page, browser._dir, seconds)
+                try:
+                    page_rates = await rates_and_browser_cpu(page, browser._dir, seconds)
+                except Exception:
+                    print(f"navigations: {navigations}\n--- dashboard log:\n{dash.output()[-4000:]}", file=sys.stderr)
+                    raise
                 attached = await attached_task
                 note = await page.get_by_test_id("plot-note").inner_text()
                 await page.close()
