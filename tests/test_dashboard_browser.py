@@ -82,7 +82,9 @@ def readme_dashboard_argv(prefix: str, zport: int, http_port: int) -> list[str]:
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def stack(tmp_path_factory):
     link = tmp_path_factory.mktemp("dash") / "tty"
-    async with VirtualMcu(link=link, revision="2026-02", seed=21) as mcu, Daemon(port=link) as daemon:
+    # A 2 s watchdog: long enough that on a loaded machine a stop sent by the
+    # page cannot be overtaken by the watchdog's, so the tests can tell who stopped.
+    async with VirtualMcu(link=link, revision="2026-02", seed=21) as mcu, Daemon("--motion-timeout", "2", port=link) as daemon:
         await daemon.connect()
         await daemon.wait_state("connected")
         async with Dashboard(daemon.prefix, daemon.zport) as dash, Browser() as browser:
@@ -125,7 +127,7 @@ async def test_header_serial_number_live_battery_and_plots(stack: Stack):
     await expect(page.get_by_test_id("serial-number")).to_have_text(f"serial {serial}")
     await expect(page.get_by_text("firmware 2026-02")).to_be_visible()
     await expect(page.get_by_test_id("data-rate")).to_contain_text(re.compile(r"data \d+\.\d Hz"))
-    await expect(page.get_by_text(re.compile(r"watchdog (idle|armed), 0\.5 s"))).to_be_visible()
+    await expect(page.get_by_text(re.compile(r"watchdog (idle|armed), 2 s"))).to_be_visible()
 
     # Live: the value on the page follows the battery of the MCU (its source
     # voltage less the sag of the logic current), with 2 decimals.
@@ -389,7 +391,9 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     writes it into the repo): the robot moving, a finished step test."""
     page = await stack.open()
     await page.set_viewport_size({"width": 1500, "height": 2050})  # the whole page, header on top
-    await page.get_by_label("Use a custom step velocity").check()
+    custom = page.get_by_label("Use a custom step velocity")
+    await custom.click()  # the box follows the server's model: wait for it, not for the click
+    await expect(custom).to_have_attribute("aria-checked", "true")
     await page.get_by_label("Step velocity (rad/s)").fill("6")
     await page.get_by_label("Step test duration (s)").fill("1")
     await page.get_by_role("button", name="Run step test").click()
@@ -438,6 +442,7 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             daemon.signal(15)
             await expect(state).to_have_text("disconnected", timeout=2000)
             await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
+            await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
 

@@ -369,7 +369,10 @@ class Page:
         if self.redraws % 2 == 0 or not st.live:
             self._refresh_values(link.data if st.live else None)
         self.live_note.text = "" if st.live else f"not live: {st.detail}"
-        self._refresh_plots()
+        if st.live:
+            self._refresh_plots()
+        else:
+            self._plots_not_live(st)
         if self.step is not None:
             self._refresh_step()
         if self.mag_collecting or self._mag_dirty:
@@ -424,13 +427,26 @@ class Page:
         lost = self.link.samples_lost
         self.plot_note.text = f"plot buffer: {len(t)} samples in the last {HISTORY_S:g} s, {self.link.samples} received, {lost} lost"
 
+    def _plots_not_live(self, st) -> None:
+        # The curves stay for reading, but say they are history.
+        text = f"NOT LIVE ({st.detail}): the plots show the last data received"
+        if self.plot_note.text != text:
+            self.plot_note.text = text
+
     _drawn_newest: float | None = None
 
     # --- safety ----------------------------------------------------------------------
 
     async def estop_on(self) -> None:
-        await self.pad.stop() if self.pad.moving else None
+        # The e-stop goes out first; the pad's own hold is ended before it
+        # (no further motion is sent) and its stop follows.
+        moving = self.pad.moving
+        self.pad.held.clear()
         await self.command("Emergency stop", lambda: self.link.client.software_emergency_stop(True), done="software emergency stop ON")
+        if moving:
+            await self.pad.stop()
+        if self.step is not None and self.step.running:
+            await self.stop_step()
 
     async def estop_off(self) -> None:
         await self.command(
