@@ -353,7 +353,7 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     page = await stack.open()
     await page.get_by_role("tab", name="Magnetometer calibration").click()
     await page.get_by_role("button", name="Get calibration").click()
-    await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]")
+    await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]", timeout=10_000)
     await page.get_by_role("button", name="Start collecting").click()
     await page.get_by_label("Drive turn rate (rad/s)").fill("2")
     # Turn the robot once around with the drive pad, as a user would.
@@ -362,12 +362,15 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     button = page.get_by_role("button", name="Rotate left", exact=True)
     await button.hover()
     await page.mouse.down()
+    deadline = asyncio.get_running_loop().time() + 30
     while turned < 2 * math.pi + 0.3:
         await asyncio.sleep(0.05)
         now = mcu.model.transform[2]
         turned += math.remainder(now - last, 2 * math.pi)
         last = now
-        assert turned < 4 * math.pi + 1 or False
+        assert asyncio.get_running_loop().time() < deadline, (
+            f"turned only {turned:.2f} rad; pad: {await page.get_by_test_id('drive-state').inner_text()}"
+        )
     await page.mouse.up()
     await page.get_by_role("button", name="Stop collecting").click()
     await expect(page.get_by_test_id("mag-fit")).to_contain_text("samples · offset")

@@ -112,10 +112,14 @@ class Page:
         code = f"{e.code}: {e.message}" if isinstance(e, McuError) else f"{type(e).__name__}: {e}"
         self.message(f"drive failed: {code}")
 
-    def _value(self, key: str, label: str) -> None:
+    def _value(self, key: str, label: str, width: str = "4.2em") -> None:
+        # Fixed widths: a number that grows a digit must not reflow the
+        # column (and move the drive pad under a finger that holds it).
         with ui.row().classes("gap-1 items-baseline no-wrap"):
-            ui.label(label).classes("text-gray-600 text-xs")
-            self.values[key] = ui.label(DASH).classes("font-mono text-sm").props(f'data-value="{key}"')
+            ui.label(label).classes("text-gray-600 text-xs whitespace-nowrap")
+            self.values[key] = (
+                ui.label(DASH).classes("font-mono text-sm whitespace-nowrap").style(f"min-width: {width}").props(f'data-value="{key}"')
+            )
 
     def _set(self, key: str, text: str) -> None:
         lab = self.values[key]
@@ -132,7 +136,7 @@ class Page:
             self.state_badge = ui.label("disconnected").classes("px-2 py-1 rounded font-bold bg-red-700").props(
                 'data-testid="bridge-state" role="status"'
             )
-            self.state_detail = ui.label("").classes("text-xs text-gray-300")
+            self.state_detail = ui.label("").classes("text-xs text-gray-300 truncate w-56")
             with ui.column().classes("gap-0 text-xs"):
                 self.hdr_serial = ui.label("serial —").props('data-testid="serial-number"')
                 self.hdr_fw = ui.label("firmware —")
@@ -145,8 +149,8 @@ class Page:
 
         with ui.row().classes("w-full gap-4 items-start no-wrap max-lg:flex-wrap"):
             with ui.column().classes("gap-3 w-96 shrink-0"):
-                self._build_values()
                 self._build_pad()
+                self._build_values()
                 with ui.card().classes("w-full"):
                     ui.label("Messages").classes("font-bold")
                     self.messages = ui.log(max_lines=30).classes("h-28 text-xs").props('aria-label="Messages" role="log"')
@@ -155,7 +159,7 @@ class Page:
                 with ui.tabs().classes("w-full") as tabs:
                     t_pid = ui.tab("PID tuner")
                     t_mag = ui.tab("Magnetometer calibration")
-                with ui.tab_panels(tabs, value=t_pid).classes("w-full"):
+                with ui.tab_panels(tabs, value=t_pid, animated=False).classes("w-full"):
                     with ui.tab_panel(t_pid):
                         self._build_pid()
                     with ui.tab_panel(t_mag):
@@ -183,7 +187,7 @@ class Page:
                 for k, lab in (("fx", "x m/s"), ("fy", "y m/s"), ("fr", "rot rad/s")):
                     self._value(k, lab)
             ui.label("wheels: target / desired / actual rad/s, CCR").classes("text-xs font-bold")
-            with ui.grid(columns=5).classes("gap-x-2 gap-y-0 text-xs"):
+            with ui.grid(columns="4em repeat(4, 4.5em)").classes("gap-x-2 gap-y-0 text-xs"):
                 for head in ("", "target", "desired", "actual", "CCR"):
                     ui.label(head).classes("text-gray-600")
                 for m in range(MOTORS):
@@ -203,7 +207,7 @@ class Page:
                 self._value("es_bat", "battery low")
             ui.label("IMU (2026-02 firmware)").classes("text-xs font-bold")
             for k, lab in (("acc", "accel m/s²"), ("gyr", "gyro rad/s"), ("mag", "mag µT")):
-                self._value(k, lab)
+                self._value(k, lab, width="14em")
 
     def _build_pad(self) -> None:
         with ui.card().classes("w-full"):
