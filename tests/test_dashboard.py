@@ -262,5 +262,25 @@ async def test_drive_pad_repeats_while_held_and_stops_once_released():
             await stop
             assert not pad.moving and pad.stops == 1
             assert errors == []
+
+        # With a hold timeout, a hold that is no longer confirmed stops (once)
+        # and resumes when the confirmations do.
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as client:
+            pad = DrivePad(client.inverse_kinematics, errors.append, speed=0.3, hold_timeout=0.3)
+            stop = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics) and c.x == 0, timeout=5))
+            pad.press("back")
+            await stop
+            assert pad.lapses == 1 and pad.moving and pad.held == {"back"}
+            sent = pad.sent
+            moving = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics) and c.x < 0, timeout=5))
+            pad.heartbeat()
+            await moving
+            for _ in range(200):  # the reply comes after the MCU has the command
+                if pad.sent > sent:
+                    break
+                await asyncio.sleep(0.01)
+            assert pad.sent > sent
+            await pad.release()
+            assert not pad.moving and errors == []
             with pytest.raises(ValueError):
                 pad.press("up")

@@ -328,6 +328,25 @@ async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
     assert status["watchdog_armed"] is False
 
 
+async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
+    """A page that hangs (or a network that goes quiet) sends no release and
+    closes no socket: the pad stops when the page's heartbeats stop, well
+    before any socket timeout, and before the bridge's watchdog would."""
+    mcu = stack.mcu
+    page = await stack.open()
+    stops_before = (await stack.status())["watchdog_stops"]
+    await hold_and_wait_moving(stack, page, "Drive left")
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    freeze = asyncio.create_task(page.evaluate("() => { const t = Date.now(); while (Date.now() - t < 4000) {} }"))
+    await stop
+    await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+    status = await stack.status()
+    assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
+    await freeze
+    await page.mouse.up()
+    await page.close()
+
+
 async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
     """SIGTERM: the dashboard stops the pads it drives before it exits.
     SIGKILL: nothing of the dashboard is left to stop the robot, so the

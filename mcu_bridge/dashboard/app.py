@@ -26,6 +26,9 @@ log = logging.getLogger("mcu_bridge.dashboard")
 # jitter still leave at least 10 redraws a second.
 REFRESH_S = 0.09
 PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
+#: A held drive pad stops when the page has not confirmed the hold for this
+#: long (it confirms 10 times a second), as the bridge's default watchdog.
+HOLD_TIMEOUT_S = 0.5
 MOTORS, LEVELS = 4, 3
 MAG_MAX_SAMPLES = 20_000
 MAG_DRAWN = 600
@@ -43,6 +46,28 @@ PAGE_JS = """
 document.addEventListener('visibilitychange', () => { if (document.hidden) emitEvent('mcub_page_hidden'); });
 window.addEventListener('pagehide', () => emitEvent('mcub_page_hidden'));
 window.addEventListener('blur', () => emitEvent('mcub_page_blur'));
+// While a drive control is held, confirm it 10 times a second: the server
+// stops the robot when these stop coming, whatever the socket says.
+(() => {
+  const held = new Set();
+  let timer = null;
+  const update = () => {
+    if (held.size && !timer) timer = setInterval(() => emitEvent('mcub_hold'), 100);
+    if (!held.size && timer) { clearInterval(timer); timer = null; }
+  };
+  const keys = new Set(['w', 'a', 's', 'd', 'q', 'e', 'arrowup', 'arrowdown', 'arrowleft', 'arrowright']);
+  document.addEventListener('pointerdown', (e) => {
+    const b = e.target.closest && e.target.closest('[data-drive]');
+    if (b && b.dataset.drive !== 'stop') { held.add('pointer'); update(); }
+  });
+  for (const t of ['pointerup', 'pointercancel']) document.addEventListener(t, () => { held.delete('pointer'); update(); });
+  document.addEventListener('keydown', (e) => {
+    const k = (e.key || '').toLowerCase();
+    if (keys.has(k) && !(e.target.closest && e.target.closest('input, textarea, select'))) { held.add(k); update(); }
+  });
+  document.addEventListener('keyup', (e) => { held.delete((e.key || '').toLowerCase()); update(); });
+  window.addEventListener('blur', () => { held.clear(); update(); });
+})();
 </script>
 """
 
@@ -76,7 +101,7 @@ class Page:
     def __init__(self, link: RobotLink, client: Client) -> None:
         self.link = link
         self.client = client
-        self.pad = DrivePad(self._drive_send, self._drive_error)
+        self.pad = DrivePad(self._drive_send, self._drive_error, hold_timeout=HOLD_TIMEOUT_S)
         self.values: dict[str, ui.label] = {}
         self.step: StepTest | None = None
         self.mag_samples: list[tuple[float, float, float]] = []
@@ -168,6 +193,7 @@ class Page:
         ui.timer(REFRESH_S, self.refresh)
         ui.on("mcub_page_hidden", self._page_gone)
         ui.on("mcub_page_blur", self._page_blur)
+        ui.on("mcub_hold", lambda: self.pad.heartbeat())
         self.client.on_disconnect(self._page_gone)
         PAGES.add(self)
         self.client.on_delete(self._deleted)
@@ -764,5 +790,8 @@ def serve(link: RobotLink, host: str, port: int) -> None:
         show_welcome_message=False,
         favicon="🤖",
         uvicorn_logging_level="warning",
-        reconnect_timeout=3.0,
+        # The socket's own timeouts scale with this (ping every 8 s, 4 s to
+        # answer): generous, so a busy browser is not reloaded; the drive
+        # pad does not rely on them (see HOLD_TIMEOUT_S).
+        reconnect_timeout=10.0,
     )

@@ -35,15 +35,33 @@ class DrivePad:
     a failed one (the hold then ends: repeating a refused command ten times a
     second helps nobody)."""
 
-    def __init__(self, send: Send, on_error: Callable[[Exception], None], *, speed: float = 0.2, turn: float = 1.0) -> None:
+    def __init__(
+        self,
+        send: Send,
+        on_error: Callable[[Exception], None],
+        *,
+        speed: float = 0.2,
+        turn: float = 1.0,
+        hold_timeout: float | None = None,
+    ) -> None:
+        """With `hold_timeout`, a hold also needs heartbeat() at least that
+        often: the page confirms that it is still held. Without them (a
+        browser frozen, a network gone quiet, before any socket timeout
+        notices) the pad sends one stop and nothing more until they resume."""
         self._send = send
         self._on_error = on_error
         self.speed = speed
         self.turn = turn
+        self.hold_timeout = hold_timeout
         self.held: set[str] = set()
         self._task: asyncio.Task | None = None
+        self._last_beat = 0.0
         self.sent = 0  # motion commands sent (for tests and the page)
         self.stops = 0
+        self.lapses = 0  # holds paused because the heartbeats stopped
+
+    def heartbeat(self) -> None:
+        self._last_beat = asyncio.get_running_loop().time()
 
     def vector(self) -> tuple[float, float, float]:
         x = y = r = 0.0
@@ -61,6 +79,7 @@ class DrivePad:
         if direction not in DIRECTIONS:
             raise ValueError(f"unknown direction {direction!r}")
         self.held.add(direction)
+        self.heartbeat()
         if not self.moving:
             self._task = asyncio.create_task(self._repeat(), name="drive pad")
 
@@ -92,10 +111,20 @@ class DrivePad:
         loop = asyncio.get_running_loop()
         period = 1.0 / RATE_HZ
         next_at = loop.time()
+        lapsed = False
         while self.held:
             try:
-                await self._send(*self.vector())
-                self.sent += 1
+                if self.hold_timeout is not None and loop.time() - self._last_beat > self.hold_timeout:
+                    if not lapsed:  # one stop; the hold resumes if the heartbeats do
+                        lapsed = True
+                        self.lapses += 1
+                        log.warning("drive pad: the page stopped confirming the hold; stopping")
+                        await self._send(0.0, 0.0, 0.0)
+                        self.stops += 1
+                else:
+                    lapsed = False
+                    await self._send(*self.vector())
+                    self.sent += 1
             except asyncio.CancelledError:
                 raise
             except Exception as e:
