@@ -37,6 +37,8 @@ class Browser:
     def __init__(self, viewport: tuple[int, int] = (1500, 1100)) -> None:
         self.viewport = viewport
         self.outside: list[str] = []
+        #: Console lines of every page (NiceGUI says here why it reloads a page).
+        self.console: list[str] = []
         self._pw = None
         self._ctx = None
         self._dir: str | None = None
@@ -54,6 +56,7 @@ class Browser:
             viewport={"width": self.viewport[0], "height": self.viewport[1]},
         )
         self._ctx.on("request", self._on_request)
+        self._ctx.on("console", lambda m: self.console.append(m.text))
         return self
 
     def _on_request(self, request) -> None:

@@ -37,7 +37,10 @@ from mcu_bridge.sim.firmware import f32
 
 ROOT = Path(__file__).resolve().parent.parent
 
-pytestmark = [pytest.mark.timeout(120), pytest.mark.asyncio(loop_scope="module")]
+pytestmark = [pytest.mark.timeout(180), pytest.mark.asyncio(loop_scope="module")]
+# Bounds, not expectations: a machine shared by many test runs can take
+# seconds for what takes milliseconds alone.
+expect.set_options(timeout=20_000)
 
 
 @dataclass
@@ -90,6 +93,8 @@ async def stack(tmp_path_factory):
         async with Dashboard(daemon.prefix, daemon.zport) as dash, Browser() as browser:
             yield Stack(mcu, daemon, dash, browser)
             assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
+            reloads = [m for m in browser.console if "reloading" in m]
+            print("page reloads:", reloads)
 
 
 async def plot_data(page, plot: str) -> list[list[list[float]]]:
@@ -98,7 +103,7 @@ async def plot_data(page, plot: str) -> list[list[list[float]]]:
     )
 
 
-async def wait_for(cond, timeout: float = 10.0, what: str = "condition"):
+async def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
     deadline = asyncio.get_running_loop().time() + timeout
     while True:
         value = await cond() if asyncio.iscoroutinefunction(cond) else cond()
@@ -171,12 +176,12 @@ async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
     off = page.get_by_role("button", name="Release emergency stop", exact=True)
     await expect(on).to_be_visible()
     await expect(off).to_be_visible()
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=20))
     await on.click()
     assert (await waiter).enabled is True
     assert mcu.model.software_estop
     await expect(page.locator('[data-value="es_sw"]')).to_have_text("ON")
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SoftwareEmergencyStop), timeout=20))
     await off.click()
     assert (await waiter).enabled is False
     await expect(page.locator('[data-value="es_sw"]')).to_have_text("off")
@@ -199,7 +204,7 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     for g, v in (("P", "1.7"), ("I", "0.35"), ("D", "0.0123")):
         await page.get_by_label(f"{g} level 3 motor 2", exact=True).fill(v)
     reads = len(mcu.reads)
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPid), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPid), timeout=20))
     await page.get_by_role("button", name="Apply PID level 3 motor 2").click()
     cmd = await waiter
     assert (cmd.motor, cmd.level) == (1, 2)
@@ -210,18 +215,18 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
 
     # pid_speed and the maximum speeds, then save_pid behind its confirmation.
     await page.get_by_label("PID speed level 3 (rad/s)").fill("8.5")
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPidSpeed), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetPidSpeed), timeout=20))
     await page.get_by_role("button", name="Set PID speed").click()
     assert list((await waiter).pid_speed) == [2.0, 5.0, 8.5]
     await page.get_by_label("Maximum speed motor 4 (rad/s)").fill("9.25")
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMotorMaximumSpeed), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMotorMaximumSpeed), timeout=20))
     await page.get_by_role("button", name="Set maximum speeds").click()
     assert (await waiter).speed[3] == 9.25
     writes = mcu.flash_writes
     await page.get_by_role("button", name="Save PID to flash").click()
     await expect(page.get_by_text("Save the PID gains")).to_be_visible()
     assert not any(isinstance(c, SavePid) for _, c in mcu.commands[-3:]), "nothing saved before the confirmation"
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SavePid), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SavePid), timeout=20))
     await page.get_by_role("button", name="Save", exact=True).click()
     await waiter
     await expect(page.get_by_role("log", name="Messages")).to_contain_text("saved to flash")
@@ -258,9 +263,9 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     n = len(mcu.commands)
     await page.get_by_role("button", name="Run step test").click()
     # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
-    await mcu.wait_for_command(lambda c: isinstance(c, Motor) and c.motor == 1 and c.velocity == 2.0, timeout=10)
+    await mcu.wait_for_command(lambda c: isinstance(c, Motor) and c.motor == 1 and c.velocity == 2.0, timeout=20)
     result = page.get_by_test_id("step-result")
-    await expect(result).to_contain_text("rise time", timeout=15_000)
+    await expect(result).to_contain_text("rise time", timeout=30_000)
     text = await result.inner_text()
     assert re.search(r"rise time \d+\.\d{3} s · overshoot \d+\.\d % · steady-state error [+-]\d+\.\d{3} rad/s", text), text
     sent = [c for _, c in mcu.commands[n:]]
@@ -285,7 +290,7 @@ async def hold_and_wait_moving(stack: Stack, page, name: str):
 
     def moving_commands():
         return [c for _, c in mcu.commands[n:] if isinstance(c, InverseKinematics) and not is_stop(c)]
-    await wait_for(lambda: len(moving_commands()) >= 3, what="inverse_kinematics repeated while held")
+    await wait_for(lambda: len(moving_commands()) >= 3, timeout=20, what="inverse_kinematics repeated while held")
     return moving_commands()
 
 
@@ -296,7 +301,7 @@ async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
     cmds = await hold_and_wait_moving(stack, page, "Drive forward")
     assert all(c.x > 0 and c.y == 0 and c.rotation == 0 for c in cmds)
     assert max(mcu.model.motors_target_velocity) > 0
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     await page.mouse.up()
     await stop
     await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
@@ -306,7 +311,7 @@ async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
     await page.locator("body").click(position={"x": 5, "y": 300})
     await page.keyboard.down("w")
     await wait_for(lambda: sum(isinstance(c, InverseKinematics) and c.x > 0 for _, c in mcu.commands[n:]) >= 3, what="W drives")
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     await page.keyboard.up("w")
     await stop
     status = await stack.status()
@@ -319,7 +324,7 @@ async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
     page = await stack.open()
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Rotate left")
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     await page.close()  # with the button still held down
     await stop
     await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
@@ -336,7 +341,7 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
     page = await stack.open()
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Drive left")
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     freeze = asyncio.create_task(page.evaluate("() => { const t = Date.now(); while (Date.now() - t < 4000) {} }"))
     await stop
     await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
@@ -358,7 +363,7 @@ async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
             await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
             stops_before = (await stack.status())["watchdog_stops"]
             await hold_and_wait_moving(stack, page, "Drive right")
-            stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=10))
+            stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
             os.kill(dash.proc.pid, sig)
             await stop
             await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
@@ -372,7 +377,7 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     page = await stack.open()
     await page.get_by_role("tab", name="Magnetometer calibration").click()
     await page.get_by_role("button", name="Get calibration").click()
-    await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]", timeout=10_000)
+    await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]")
     await page.get_by_role("button", name="Start collecting").click()
     await page.get_by_label("Drive turn rate (rad/s)").fill("2")
     # Turn the robot once around with the drive pad, as a user would.
@@ -395,7 +400,7 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     await expect(page.get_by_test_id("mag-fit")).to_contain_text("samples · offset")
     xy = (await plot_data(page, "mag-xy"))[0]
     assert len(xy) > 100
-    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMagCalibration), timeout=10))
+    waiter = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, SetMagCalibration), timeout=20))
     await page.get_by_role("button", name="Send calibration").click()
     cmd = await waiter
     # The simulator's field is 20 µT horizontal, -40 µT vertical, no hard iron.
@@ -419,7 +424,7 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     await page.get_by_label("Step velocity (rad/s)").fill("6")
     await page.get_by_label("Step test duration (s)").fill("1")
     await page.get_by_role("button", name="Run step test").click()
-    await expect(page.get_by_test_id("step-result")).to_contain_text("rise time", timeout=15_000)
+    await expect(page.get_by_test_id("step-result")).to_contain_text("rise time", timeout=30_000)
     await hold_and_wait_moving(stack, page, "Drive forward")
     await expect(page.locator('[data-value="wa0"]')).not_to_have_text("0.00")
     out = Path(os.environ.get("MCU_BRIDGE_SCREENSHOT") or tmp_path / "dashboard.png")

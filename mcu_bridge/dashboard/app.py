@@ -29,6 +29,8 @@ PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
 #: A held drive pad stops when the page has not confirmed the hold for this
 #: long (it confirms 10 times a second), as the bridge's default watchdog.
 HOLD_TIMEOUT_S = 0.5
+#: Messages still waiting for the socket above which a plot redraw is skipped.
+OUTBOX_BACKLOG = 40
 MOTORS, LEVELS = 4, 3
 MAG_MAX_SAMPLES = 20_000
 MAG_DRAWN = 600
@@ -399,10 +401,14 @@ class Page:
         if self.redraws % 2 == 0 or not st.live:
             self._refresh_values(link.data if st.live else None)
         self.live_note.text = "" if st.live else f"not live: {st.detail}"
-        if st.live:
-            self._refresh_plots()
-        else:
+        if not st.live:
             self._plots_not_live(st)
+        elif self._backlog() > OUTBOX_BACKLOG:
+            # The browser (or this process) is not keeping up: skip this
+            # redraw rather than queue it; the next one shows the same data.
+            self.skipped += 1
+        else:
+            self._refresh_plots()
         if self.step is not None:
             self._refresh_step()
         if self.mag_collecting or self._mag_dirty:
@@ -410,6 +416,11 @@ class Page:
         self.redraws += 1
 
     _mag_dirty = False
+    skipped = 0
+
+    def _backlog(self) -> int:
+        outbox = getattr(self.client, "outbox", None)
+        return len(getattr(outbox, "messages", ()))
 
     def _refresh_values(self, d: McuData | None) -> None:
         s = self._set
