@@ -160,10 +160,11 @@ class Page:
         ui.page_title(f"mcu-bridge {self.link.prefix}")
         with ui.header().classes("bg-slate-800 items-center gap-4 py-2 px-4 flex-wrap"):
             ui.label(f"mcu-bridge · {self.link.prefix}").classes("text-lg font-bold")
-            self.state_badge = ui.label("disconnected").classes("px-2 py-1 rounded font-bold bg-red-700").props(
-                'data-testid="bridge-state" role="status"'
-            )
-            self.state_detail = ui.label("").classes("text-xs text-gray-300 truncate w-56")
+            with ui.column().classes("gap-0 items-start"):
+                self.state_badge = ui.label("disconnected").classes("px-2 py-1 rounded font-bold bg-red-700").props(
+                    'data-testid="bridge-state" role="status"'
+                )
+                self.state_detail = ui.label("").classes("text-xs text-gray-300 truncate max-w-[16rem]")
             with ui.column().classes("gap-0 text-xs"):
                 self.hdr_serial = ui.label("serial —").props('data-testid="serial-number"')
                 self.hdr_fw = ui.label("firmware —")
@@ -223,16 +224,15 @@ class Page:
                     for k in ("wt", "wd", "wa", "wc"):
                         self.values[f"{k}{m}"] = ui.label(DASH).classes("font-mono").props(f'data-value="{k}{m}"')
             ui.label("batteries").classes("text-xs font-bold")
-            with ui.row().classes("gap-3"):
-                self._value("b1v", "battery 1 V")
-                self._value("b1c", "A")
-                self._value("b2v", "battery 2 V")
-                self._value("b2c", "A")
+            for b in (1, 2):
+                with ui.row().classes("gap-3"):
+                    self._value(f"b{b}v", f"battery {b} V")
+                    self._value(f"b{b}c", "A")
             ui.label("emergency stops").classes("text-xs font-bold")
             with ui.row().classes("gap-3"):
-                self._value("es_sw", "software")
-                self._value("es_hw", "hardware")
-                self._value("es_bat", "battery low")
+                self._value("es_sw", "software", width="2em")
+                self._value("es_hw", "hardware", width="2em")
+                self._value("es_bat", "battery low", width="2em")
             ui.label("IMU (2026-02 firmware)").classes("text-xs font-bold")
             for k, lab in (("acc", "accel m/s²"), ("gyr", "gyro rad/s"), ("mag", "mag µT")):
                 self._value(k, lab, width="14em")
