@@ -84,6 +84,9 @@ def _client(args):
         config_file=args.zenoh_config,
         timeout=args.timeout,
         validate=False,  # the bridge is the judge; its error reply is printed as is
+        # One `call` is one command: what it asked for stands (until the
+        # bridge's watchdog), it is not undone on exit.
+        stop_on_exit=False,
     )
 
 
@@ -259,6 +262,15 @@ def build_parser() -> argparse.ArgumentParser:
     dashboard.add_arguments(p)
     _add_client_arguments(p)
     p.set_defaults(func=cmd_dashboard)
+
+    from . import certs, zenoh_router  # issue 16: `certs` and `router`
+
+    p = sub.add_parser("certs", help="a fleet's CA and identities for mutual TLS (see README, Security)")
+    certs.add_arguments(p)
+    p.set_defaults(func=certs.run)
+    p = sub.add_parser("router", help="run a Zenoh router (with --secure DIR: mTLS and access control)")
+    zenoh_router.add_arguments(p)
+    p.set_defaults(func=zenoh_router.run)
 
     p = sub.add_parser("schema", help="write JSON Schemas of every payload and command")
     p.add_argument("--out", default="schemas", help="directory (default: schemas)")

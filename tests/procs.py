@@ -72,8 +72,8 @@ class Daemon:
                 ok, status = await query(self.session, f"{self.prefix}/status", timeout=1.0)
                 if ok:
                     return status
-            except AssertionError:
-                pass  # no reply yet
+            except (AssertionError, ValueError):
+                pass  # no reply yet, or Zenoh's own timeout error reply (not JSON) on a loaded machine
             if self.proc.returncode is not None or asyncio.get_running_loop().time() > deadline:
                 err = await self.proc.stderr.read() if self.proc.returncode is not None else b""
                 raise AssertionError(f"daemon not answering: {err.decode()[-2000:]}")
@@ -104,8 +104,8 @@ class Daemon:
 class Router:
     """A Zenoh router process on a free loopback port."""
 
-    def __init__(self) -> None:
-        self.zport = free_port()
+    def __init__(self, zport: int | None = None) -> None:
+        self.zport = zport or free_port()
         self.proc = None
 
     async def __aenter__(self) -> Router:

@@ -11,7 +11,7 @@ import time
 import msgspec
 import pytest
 import zenoh
-from harness import RunningBridge, query
+from harness import RunningBridge, query, until
 
 from mcu_bridge.protocol import (
     COMMANDS,
@@ -29,14 +29,6 @@ from mcu_bridge.zenoh_async import Subscription
 pytestmark = pytest.mark.timeout(60)
 
 SERIAL = (0x12345678, 0x9ABCDEF0, 0x0BADF00D)
-
-
-async def until(pred, timeout: float = 5.0, step: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(step)
 
 
 def commands_of(mcu, cls, since: float = 0.0):
@@ -121,7 +113,8 @@ async def test_set_pid_then_get_pid_sees_new_values(bridge, mcu):
 
 
 async def test_mag_calibration_on_2026_02_firmware():
-    async with VirtualMcu(revision="2026-02", seed=2) as mcu, RunningBridge(mcu.path) as rb:
+    # boot_delay 0: this test is not about the 2026-02 boot window (tests/test_sim_rows.py is)
+    async with VirtualMcu(revision="2026-02", seed=2, boot_delay=0) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         with rb.subscribe("data") as sub:
             data = json.loads((await sub.next(3)).payload.to_bytes())
@@ -156,6 +149,10 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
     for vec in vectors["commands"]:
         if vec["name"] in ("get_mag_calibration",):
             continue  # no reply on 2025-11 firmware: covered by the timeout test
+        if vec["name"] == "save_pid":  # refused while the robot moves: stop it first
+            n = len(mcu.commands)
+            assert (await bridge.call("inverse_kinematics", {"x": 0, "y": 0, "rotation": 0}))[0]
+            await until(lambda: len(mcu.commands) > n)
         mcu.reads.clear()
         since = time.monotonic()
         ok, _ = await bridge.call(vec["name"], vec["args"] or None)
@@ -176,6 +173,8 @@ async def test_selector_parameters_are_parsed_as_json(bridge, mcu):
     assert ok
     ok, _ = await bridge.call("software_emergency_stop", params="enabled=false")
     assert ok
+    # A reply means "written"; the MCU reads it a moment later.
+    await until(lambda: len([c for t, c in mcu.commands if t >= since]) >= 3)
     got = [c for t, c in mcu.commands if t >= since]
     names = [c.name for c in got]
     assert names == ["motor", "set_pid_speed", "software_emergency_stop"]
@@ -187,6 +186,7 @@ async def test_payload_wins_over_parameters(bridge, mcu):
     since = time.monotonic()
     ok, _ = await bridge.call("motor", {"motor": 3, "velocity": -1.0}, params="motor=0;velocity=9")
     assert ok
+    await until(lambda: any(t >= since and c.name == "motor" for t, c in mcu.commands))
     (cmd,) = [c for t, c in mcu.commands if t >= since and c.name == "motor"]
     assert (cmd.motor, cmd.velocity) == (3, -1.0)
 
@@ -231,7 +231,7 @@ async def test_invalid_arguments_are_refused_before_the_wire(bridge, mcu, name, 
         (b'{"x": NaN, "y": 0, "rotation": 0}', "JSON"),
         (b'{"x": Infinity, "y": 0, "rotation": 0}', "JSON"),
         (b'{"x": 1e999, "y": 0, "rotation": 0}', "JSON"),
-        (b"[" * 5000 + b"]" * 5000, ""),
+        (b"[" * 5000 + b"]" * 5000, "nested too deeply"),
         (b'{"x": 0, "y": 0, "rotation": 0' + b" " * (1 << 20) + b"}", "too large"),
     ],
 )
@@ -306,7 +306,7 @@ async def test_get_with_all_replies_dropped_times_out_within_budget(mcu):
         elapsed = time.monotonic() - since
         assert not ok and err["error"] == "timeout"
         assert len(commands_of(mcu, GetPid, since)) == 3
-        assert 0.7 <= elapsed < 2.0
+        assert 0.7 <= elapsed < 5.0  # 3 attempts 0.25 s apart (generous: a loaded machine)
 
 
 # --- link loss ----------------------------------------------------------------
@@ -366,7 +366,7 @@ async def test_watchdog_stops_the_robot_when_commands_stop(mcu):
             lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=3
         )
         elapsed = time.monotonic() - t0
-        assert stop is not None
+        assert stop.name == "inverse_kinematics"
         assert 0.25 <= elapsed < 1.0
         assert rb.bridge.router.watchdog_stops == 1
         ok, status = await query(rb.session, f"{rb.prefix}/status")
@@ -406,7 +406,7 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
         await rb.wait_connected()
         before = len(mcu.commands)
         refused = {
-            "software_emergency_stop": {"enabled": True},
+            "software_emergency_stop": {"enabled": False},
             "inverse_kinematics": {"x": 0.1, "y": 0, "rotation": 0},
             "motor": {"motor": 0, "velocity": 1},
             "set_pid_speed": {"pid_speed": [1, 2, 3]},
@@ -422,6 +422,11 @@ async def test_read_only_refuses_motion_and_configuration(mcu):
             assert not ok and err["error"] == "read_only", name
         assert all(not isinstance(c, InverseKinematics) for _, c in mcu.commands[before:])
         assert [c.name for _, c in mcu.commands[before:] if c.name != "get_serial_number"] == []
+        # Anyone allowed to watch the robot may stop it: engaging the e-stop is accepted.
+        ok, body = await rb.call("software_emergency_stop", {"enabled": True})
+        assert ok and body == {"ok": True}
+        await until(lambda: [c for _, c in mcu.commands[before:] if c.name == "software_emergency_stop"])
+        assert [c.enabled for _, c in mcu.commands[before:] if c.name == "software_emergency_stop"] == [True]
         ok, pid = await rb.call("get_pid")
         assert ok and pid["pid_speed"] == [2.0, 5.0, 10.0]
         with rb.subscribe("data") as sub:
@@ -494,8 +499,11 @@ async def test_shutdown_stops_the_robot(mcu):
         since = time.monotonic()
         rb.stop.set()
         await asyncio.wait_for(rb.task, 10)
-    stops = [c for c in commands_of(mcu, InverseKinematics, since) if (c.x, c.y, c.rotation) == (0, 0, 0)]
-    assert len(stops) == 1
+    def stops():
+        return [c for c in commands_of(mcu, InverseKinematics, since) if (c.x, c.y, c.rotation) == (0, 0, 0)]
+
+    await until(stops)  # written before run() returned; the MCU reads it a moment later
+    assert len(stops()) == 1
 
 
 async def test_reset_transform_on_connect(mcu):

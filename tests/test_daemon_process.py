@@ -32,7 +32,7 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
         await d.wait_state("connected")
         ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
         assert ok
-        with Subscription(d.session, f"{d.prefix}/**", liveliness=True) as tokens:
+        with Subscription(d.session, f"{d.prefix}/*", liveliness=True) as tokens:
             alive = set()
             while len(alive) < 2:
                 s = await tokens.next(3)
@@ -152,8 +152,7 @@ async def test_controller_killed_mid_drive_is_stopped_by_the_watchdog(tmp_path):
             ctl.kill()
         finally:
             await reap(ctl)
-        stop = await mcu.wait_for_command(is_stop, timeout=3)
-        assert stop is not None
+        await mcu.wait_for_command(is_stop, timeout=3)  # raises TimeoutError if no stop comes
         assert asyncio.get_running_loop().time() - killed_at < 1.5
         ok, status = await query(d.session, f"{d.prefix}/status")
         assert status["watchdog_stops"] == 1

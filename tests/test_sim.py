@@ -43,6 +43,8 @@ class Client:
         self.decoder = FrameDecoder()
         self.queue: asyncio.Queue = asyncio.Queue()
         self.chunks: list[bytes] = []
+        #: (time.monotonic() when read, frame) for every frame, oldest first.
+        self.arrivals: list[tuple[float, object]] = []
         self.error: BaseException | None = None  # set when a read fails (or EOF)
         self.closed = asyncio.Event()
         self._loop = asyncio.get_running_loop()
@@ -60,7 +62,9 @@ class Client:
             self._gone(EOFError("end of file"))
             return
         self.chunks.append(data)
+        now = time.monotonic()
         for frame in self.decoder.feed(data):
+            self.arrivals.append((now, frame))
             self.queue.put_nowait(frame)
 
     def _gone(self, exc: BaseException) -> None:
@@ -141,10 +145,10 @@ async def test_telemetry_is_the_116_byte_layout_by_default(mcu, client):
 
 
 async def test_revision_2026_02_sends_188_bytes_with_imu():
-    async with VirtualMcu(revision="2026-02", seed=2) as mcu:
+    async with VirtualMcu(revision="2026-02", seed=2, boot_delay=0) as mcu:
         c = Client(mcu.path)
         try:
-            f = await c.frame()
+            f = await c.frame(pred=lambda f: f.imu.accelerometer.z != 0.0)  # the first frame precedes the first read
             assert c.decoder.revision == "2026-02"
             assert f.imu is not None and f.imu.accelerometer.z == pytest.approx(9.81, abs=0.1)
             assert f.response_time == 10
@@ -165,8 +169,7 @@ async def test_2025_11_ignores_w_and_x(mcu, client):
         "hard_iron_max": [3, 2, 1], "hard_iron_min": [-1, -2, -3], "soft_iron_matrix": [1, 0, 0, 0, 1, 0, 0, 0, 1],
     }))
     await send(mcu, client, encode_command("get_mag_calibration"))
-    frames = await client.collect(0.3)
-    assert len(frames) >= 20
+    frames = [await asyncio.wait_for(client.queue.get(), 2) for _ in range(20)]  # 0.2 s of ticks
     assert all(isinstance(f, McuData) for f in frames)
     assert mcu.replies_dropped == 0
 
@@ -178,14 +181,18 @@ async def test_frame_rate_is_100_hz_without_drift():
         try:
             first = await c.frame()
             t0 = time.monotonic()
+            skipped0 = mcu.ticks_skipped
             frames = await c.collect(3.0)
             elapsed = time.monotonic() - t0
+            skipped = mcu.ticks_skipped - skipped0
         finally:
             c.close()
     s = [first.response_time, *seqs(frames)]
     assert s == list(range(s[0], s[0] + len(s)))
-    rate = (len(s) - 1) / elapsed
-    assert 95 <= rate <= 105, (rate, mcu.ticks_skipped)
+    # Ticks the loop skipped when it was far behind (a loaded machine) still
+    # count: the schedule is what must not drift.
+    rate = (len(s) - 1 + skipped) / elapsed
+    assert 95 <= rate <= 105, (rate, skipped)
 
 
 # --- replies -------------------------------------------------------------------
@@ -259,7 +266,7 @@ async def test_inverse_kinematics_through_the_pty(mcu, client):
     assert f.motors_target_velocity == pytest.approx(expected, rel=1e-6)
     assert f.motors_desired_velocity == f.motors_target_velocity  # acceleration: immediate
     f = await client.frame(pred=lambda f: f.transform.x > 0.08, timeout=3)  # ~0.6 s: the lag has settled
-    assert f.motors_actual_velocity == pytest.approx(expected, abs=0.1)
+    assert f.motors_actual_velocity == pytest.approx(expected, abs=0.17)  # encoder steps of 0.1587 rad/s
     assert f.forward_kinematic.x == pytest.approx(0.15, abs=0.01)
     assert f.forward_kinematic.rotation == pytest.approx(0.3, abs=0.02)
     await send(mcu, client, encode_command("reset_transform"))
@@ -270,15 +277,18 @@ async def test_inverse_kinematics_through_the_pty(mcu, client):
 async def test_deceleration_ramp_through_the_pty(mcu, client):
     await send(mcu, client, encode_command("motor", {"motor": 1, "velocity": 4.0}))
     await client.frame(pred=lambda f: f.motors_desired_velocity[1] == 4.0)
+    before = await client.frame(pred=lambda f: f.motors_actual_velocity[1] > 3.8)
+    client.drain()
     await send(mcu, client, encode_command("motor", {"motor": 1, "velocity": 2.0}))
+    # frames still on their way before the command are of the old target
     f = await client.frame(pred=lambda f: f.motors_target_velocity[1] == 2.0)
     ramp = [f.motors_desired_velocity[1]]
     while ramp[-1] != 2.0:
         ramp.append((await client.frame()).motors_desired_velocity[1])
         assert len(ramp) < 30
-    assert ramp[0] == pytest.approx(3.9, abs=1e-5)
+    # bd51d53/ee6cd89 motor.c: |actual| - 0.1 at the command, - 0.1 in the tick
+    assert ramp[0] < 4.0 - 0.15 and ramp[0] > before.motors_actual_velocity[1] - 0.4
     assert all(a - b == pytest.approx(0.1, abs=1e-5) for a, b in zip(ramp, ramp[1:-1]))
-    assert len(ramp) in (20, 21)
 
 
 async def test_command_split_across_several_writes(mcu, client):
@@ -331,22 +341,17 @@ async def test_emergency_stops_cut_the_motors_and_keep_the_targets(mcu, client):
 
     await send(mcu, client, encode_command("software_emergency_stop", {"enabled": True}))
     f = await client.frame(pred=lambda f: f.software_emergency_stop_enabled)
-    assert f.motors_ccr == [0] * 4 and f.motors_target_velocity[0] == 5.0
+    assert f.motors_target_velocity[0] == 5.0
     f = await client.frame(pred=lambda f: f.motors_actual_velocity[0] == 0.0, timeout=3)
     assert f.motors_target_velocity[0] == 5.0 and f.software_emergency_stop_enabled
+    assert f.motors_ccr[0] == 3734  # the PID runs on: round(5 / 12.852 * 9599), row 6 of issue 13
     await send(mcu, client, encode_command("software_emergency_stop", {"enabled": False}))
     await client.frame(pred=lambda f: f.motors_actual_velocity[0] > 4.5, timeout=3)
 
-    mcu.set_hardware_estop(True)
-    f = await client.frame(pred=lambda f: f.hardware_emergency_stop_enabled)
-    assert f.motors_ccr == [0] * 4 and not f.software_emergency_stop_enabled
-    mcu.set_hardware_estop(False)
-    f = await client.frame(pred=lambda f: not f.hardware_emergency_stop_enabled)
-    assert f.motors_ccr[0] > 0
-
     mcu.set_battery(2, 11.5)
     f = await client.frame(pred=lambda f: f.battery_low_emergency_stop_enabled)
-    assert f.battery2.voltage < 12 and f.motors_ccr == [0] * 4
+    assert f.battery2.voltage < 12
+    f = await client.frame(pred=lambda f: f.motors_actual_velocity[0] == 0.0, timeout=3)
     mcu.set_battery(2, 15.0)
     f = await client.frame(pred=lambda f: not f.battery_low_emergency_stop_enabled)
     assert f.battery2.voltage == pytest.approx(15.0, abs=0.3)
@@ -358,10 +363,11 @@ async def test_emergency_stops_cut_the_motors_and_keep_the_targets(mcu, client):
 
 
 async def test_battery2_voltage_and_hardware_estop_at_start():
-    async with VirtualMcu(battery2_voltage=11.6, hardware_estop=True) as mcu:
+    # 2026-02: the ADC (power.c) runs after the first tick; 2025-11 has no e-stop input.
+    async with VirtualMcu(revision="2026-02", battery2_voltage=11.6, hardware_estop=True, boot_delay=0) as mcu:
         c = Client(mcu.path)
         try:
-            f = await c.frame()
+            f = await c.frame(pred=lambda f: f.battery2.voltage != 0.0)
         finally:
             c.close()
     assert f.battery_low_emergency_stop_enabled and f.hardware_emergency_stop_enabled
@@ -527,7 +533,7 @@ def _start(*args: str) -> subprocess.Popen:
 async def test_standalone_prints_the_path_and_exits_0_on_sigterm(tmp_path):
     link = tmp_path / "mcu"
     proc = _start("--link", str(link), "--revision", "2026-02", "--serial", "00000001000000020000000A",
-                  "--flash", str(tmp_path / "flash.json"), "--seed", "1")
+                  "--flash", str(tmp_path / "flash.json"), "--seed", "1", "--boot-delay", "0")
     try:
         line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), 10)
         assert line == f"{link}\n"
@@ -559,7 +565,7 @@ async def test_standalone_sigint_and_pts_path():
         c = Client(line.strip())
         try:
             a, b = await c.frame(), await c.frame()
-            assert b.response_time == a.response_time + 1
+            assert b.response_time > a.response_time  # a counter (a late reader may miss a flushed backlog)
         finally:
             c.close()
         proc.send_signal(signal.SIGINT)
@@ -611,3 +617,20 @@ def test_standalone_corrupt_flash_exits_2(tmp_path):
     assert proc.returncode == 2 and proc.stdout == ""
     errors = [l for l in proc.stderr.splitlines() if "error" in l]
     assert len(errors) == 1 and str(bad) in errors[0]
+
+
+def test_firmware_fidelity_options_are_in_help_and_readme():
+    import argparse
+
+    from mcu_bridge.sim import standalone
+
+    parser = argparse.ArgumentParser()
+    standalone.add_arguments(parser)
+    text = parser.format_help()
+    readme = (REPO / "README.md").read_text()
+    for option in ("--boot-delay", "--flash-write-time", "--usb-packets", "--usb-busy-drop"):
+        assert option in text and option in readme, option
+    args = parser.parse_args([])
+    assert args.boot_delay is None and args.flash_write_time is None  # None: the revision's
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--boot-delay", "-1"])

@@ -4,7 +4,7 @@ Nothing here does I/O; the serial link, the Zenoh side and the simulator are
 thin shells around these functions and classes.
 """
 
-from .command_decoder import CommandDecoder, decode_command_at
+from .command_decoder import CommandDecoder, UsbPacketParser, decode_command_at
 from .commands import (
     COMMAND_TYPES,
     COMMANDS,
@@ -41,6 +41,7 @@ from .messages import (
     McuPid,
     McuPower,
     McuSerialNumber,
+    decode_frame_json,
     serial_number_string,
 )
 from .schema import all_schemas
@@ -52,6 +53,7 @@ __all__ = [
     "COMMANDS_BY_CODE",
     "Command",
     "CommandDecoder",
+    "UsbPacketParser",
     "CommandError",
     "FRAME_KEY",
     "Frame",
@@ -81,6 +83,7 @@ __all__ = [
     "all_schemas",
     "command_type",
     "decode_command_at",
+    "decode_frame_json",
     "encode_command",
     "encode_frame",
     "parse_command",
