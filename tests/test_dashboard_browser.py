@@ -19,7 +19,7 @@ import pytest_asyncio
 from browser import CHROMIUM, CHROMIUM_FLAGS, Browser, Dashboard
 from harness import endpoint, free_port, query
 from playwright.async_api import expect
-from procs import Daemon
+from procs import Daemon, reap
 
 from mcu_bridge.protocol import (
     InverseKinematics,
@@ -439,7 +439,8 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
 
 
 async def test_errors_and_disconnect_show_on_the_page(tmp_path):
-    """A read-only bridge refuses the page's commands: the page says so. When
+    """A read-only bridge refuses the page's commands (all but the e-stop):
+    the page says so. When
     the bridge stops, the page says "disconnected" within 2 s (the issue's
     requirement: the wait below is bounded by it) and shows no stale numbers."""
     link = tmp_path / "tty"
@@ -457,13 +458,17 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             await expect(state).to_have_text("connected", timeout=20_000)
             await expect(page.get_by_text("READ-ONLY")).to_be_visible()
             log = page.get_by_role("log", name="Messages")
+            # Read-only still lets anyone stop the robot (the contract), not release it.
             await page.get_by_role("button", name="Emergency stop", exact=True).click()
-            await expect(log).to_contain_text("Emergency stop failed: read_only")
+            await expect(log).to_contain_text("software emergency stop ON")
+            assert mcu.model.software_estop
+            await page.get_by_role("button", name="Release emergency stop", exact=True).click()
+            await expect(log).to_contain_text("Release emergency stop failed: read_only")
             await page.get_by_role("button", name="Drive back", exact=True).hover()
             await page.mouse.down()
             await expect(log).to_contain_text("drive failed: read_only")
             await page.mouse.up()
-            assert not mcu.model.software_estop
+            assert mcu.model.software_estop
             await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
 
             daemon.signal(15)
@@ -473,7 +478,9 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
 
-            # The same bridge back on the same endpoint: the page follows it.
+            # The same bridge back on the same endpoint: the page follows it
+            # (once the old process has let go of the port).
+            assert await reap(daemon.proc, 15) == 0
             async with Daemon("--read-only", port=link, zport=zport, prefix=daemon.prefix) as again:
                 await again.connect()
                 await expect(state).to_have_text("connected", timeout=20_000)
