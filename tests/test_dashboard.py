@@ -201,6 +201,17 @@ def test_dashboard_help_lists_the_client_options():
     assert out.returncode == 0
     for opt in ("--http", "127.0.0.1:8080", "--prefix", "--connect", "--zenoh-config", "--config"):
         assert opt in out.stdout
+    assert "the bridge's TOML config file" in out.stdout  # --config means what it means for `call`
+
+
+def test_dashboard_takes_prefix_and_endpoint_from_the_bridge_config(tmp_path):
+    from mcu_bridge.cli import build_parser
+    from mcu_bridge.client_config import resolve_client_arguments
+
+    toml = tmp_path / "bridge.toml"
+    toml.write_text('prefix = "robot7/mcu"\n[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7999"]\n')
+    args = resolve_client_arguments(build_parser().parse_args(["dashboard", "--config", str(toml)]))
+    assert args.prefix == "robot7/mcu" and args.connect == ["tcp/127.0.0.1:7999"]
 
 
 # --- against a real bridge ------------------------------------------------------------------

@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="HOST:PORT",
         help=f"where the web page is served (default: {DEFAULT_HTTP}, this machine only)",
     )
-    p.add_argument("--config", dest="zenoh_config", metavar="FILE", help="same as --zenoh-config")
+    # --config is the bridge's TOML, as for every client command (client_config).
 
 
 def run(args: argparse.Namespace) -> int:
