@@ -4,6 +4,7 @@
     python benchmarks/_bare.py pub --connect PORT --key KEY --free-run HZ   (client, until SIGTERM)
     python benchmarks/_bare.py queryable --listen PORT --key KEY
     python benchmarks/_bare.py ptypub --listen PORT --key KEY --pty PATH
+    python benchmarks/_bare.py relay --listen PORT --key KEY --pty PATH
 
 `pub` publishes exactly what the bridge publishes for a McuData frame:
 the same JSON payload (the same 256 template frames, `response_time`
@@ -24,6 +25,14 @@ the same precomputed payload (sequence number from bytes 3..6, no decode,
 no encode), attachment rx_ns = time.time_ns() after the read. Runs until
 SIGTERM.
 
+`relay` is the like-for-like baseline of the daemon: the shortest honest
+serial -> Zenoh bridge in Python. A blocking os.read on the same kind of
+pty, each whole McuData frame checked (header, type, trailer) and decoded
+with `struct`, its JSON built with the standard library (byte for byte the
+bridge's payload: `relay_payload`, checked by a test), one put per frame
+with the bridge's attachment. No asyncio, no decoder object, no status.
+Runs until SIGTERM.
+
 `queryable` answers every query with {"ok": true, "t": <monotonic ns at
 the callback>}: a trivial queryable, the baseline of a bridge command.
 """
@@ -33,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import struct
 import sys
 import time
 from pathlib import Path
@@ -169,6 +179,77 @@ def cmd_ptypub(args) -> int:
     return 0
 
 
+_DATA = struct.Struct("<I3f3f4f4f4f4I2f2f???")  # McuData 2025-11 body (PROTOCOL.md)
+_DATA_LEN = 3 + _DATA.size + 2
+
+
+def relay_payload(buf, off: int) -> bytes | None:
+    """The JSON of the McuData frame at buf[off:off + 116], or None if the
+    bytes there are not one (the relay then slides one byte)."""
+    if buf[off] != 0xAA or buf[off + 1] != 0x55 or buf[off + 2] != 0x44:
+        return None
+    if buf[off + _DATA_LEN - 2] != 0xA5 or buf[off + _DATA_LEN - 1] != 0x5A:
+        return None
+    v = _DATA.unpack_from(buf, off + 3)
+    return json.dumps({
+        "response_time": v[0],
+        "transform": {"x": v[1], "y": v[2], "rotation": v[3]},
+        "forward_kinematic": {"x": v[4], "y": v[5], "rotation": v[6]},
+        "motors_target_velocity": list(v[7:11]),
+        "motors_desired_velocity": list(v[11:15]),
+        "motors_actual_velocity": list(v[15:19]),
+        "motors_ccr": list(v[19:23]),
+        "battery1": {"voltage": v[23], "current": v[24]},
+        "battery2": {"voltage": v[25], "current": v[26]},
+        "software_emergency_stop_enabled": v[27],
+        "hardware_emergency_stop_enabled": v[28],
+        "battery_low_emergency_stop_enabled": v[29],
+        "imu": None,
+    }, separators=(",", ":")).encode()
+
+
+def cmd_relay(args) -> int:
+    import os
+
+    import zenoh
+
+    session = open_session(args)
+    pub = session.declare_publisher(
+        args.key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
+    )
+    put = pub.put
+    wall = time.time_ns
+    fd = os.open(args.pty, os.O_RDWR | os.O_NOCTTY)
+    signal.signal(signal.SIGTERM, _exit)
+    print("ready", flush=True)
+    buf = b""
+    seq = 0
+    try:
+        while True:
+            data = os.read(fd, 65536)
+            if not data:
+                break
+            rx = wall()
+            buf += data
+            p = 0
+            while len(buf) - p >= _DATA_LEN:
+                payload = relay_payload(buf, p)
+                if payload is None:
+                    p += 1
+                    continue
+                seq += 1
+                put(payload, attachment=b'{"seq":%d,"rx_ns":%d}' % (seq, rx))
+                p += _DATA_LEN
+            buf = buf[p:]
+    except (SystemExit, OSError):
+        pass
+    finally:
+        os.close(fd)
+        pub.undeclare()
+        session.close()
+    return 0
+
+
 def cmd_queryable(args) -> int:
     import zenoh
 
@@ -200,15 +281,15 @@ def cmd_queryable(args) -> int:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["pub", "queryable", "ptypub"])
+    ap.add_argument("what", choices=["pub", "queryable", "ptypub", "relay"])
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--listen", type=int)
     g.add_argument("--connect", type=int)
     ap.add_argument("--key", required=True)
     ap.add_argument("--free-run", type=float, default=0.0, metavar="HZ")
-    ap.add_argument("--pty", help="ptypub: the pty slave to read")
+    ap.add_argument("--pty", help="ptypub, relay: the pty slave to read")
     args = ap.parse_args()
-    return {"pub": cmd_pub, "queryable": cmd_queryable, "ptypub": cmd_ptypub}[args.what](args)
+    return {"pub": cmd_pub, "queryable": cmd_queryable, "ptypub": cmd_ptypub, "relay": cmd_relay}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -283,6 +283,7 @@ class Pty:
         self.cmd = CommandDecoder()
         self._pending = b""  # bytes accepted by nobody yet (a short write)
         self.bytes_written = 0
+        self.frames_dropped = 0  # by the dropping writer (write_paced(drop=True))
 
     def close(self) -> None:
         for fd in (self.master, self.slave):
@@ -340,19 +341,52 @@ class Pty:
     def write_frames(self, first_seq: int, count: int) -> None:
         self._write_all(b"".join(self.frame(s) for s in range(first_seq, first_seq + count)))
 
-    def write_paced(self, first_seq: int, count: int, rate: float, start: float | None = None) -> dict[int, int]:
+    def write_paced(self, first_seq: int, count: int, rate: float, start: float | None = None,
+                    *, drop: bool = False) -> dict[int, int]:
         """Write `count` frames at `rate` frames/s against absolute deadlines
         (frame i at `start` + i / rate, CLOCK_MONOTONIC seconds); each frame
         due by the time of a write goes out in that write. Returns
-        {seq: monotonic_ns at write}."""
+        {seq: monotonic_ns at write} of the frames written.
+
+        The default writer blocks until the pty takes every byte: it waits
+        for the daemon, so nothing can be lost before the daemon's read.
+        `drop=True` behaves like the firmware, which drops a frame when USB
+        is busy: a frame the pty has no room for is not written (and not in
+        the result; `frames_dropped` counts it). A frame the pty took only
+        part of is completed first, as the wire never carries half a frame
+        followed by another."""
         sent: dict[int, int] = {}
         for i, due in paced(count, rate, start):
             stamp = time.monotonic_ns()
             seqs = range(first_seq + i, first_seq + due)
+            if drop:
+                for s in seqs:
+                    if self._write_or_drop(self.frame(s)):
+                        sent[s] = stamp
+                    else:
+                        self.frames_dropped += 1
+                self.drain()
+                continue
             self._write_all(b"".join(self.frame(s) for s in seqs))
             for s in seqs:
                 sent[s] = stamp
         return sent
+
+    def _write_or_drop(self, frame: bytes) -> bool:
+        """One frame without waiting for room: True if it went in (whole,
+        or partly with the rest completed here), False if the pty was full."""
+        if self._pending:
+            # The tail of a frame the pty took only part of: it must go first, whatever it takes.
+            self._write_all(b"")
+        try:
+            n = os.write(self.master, frame)
+        except BlockingIOError:
+            return False
+        self.bytes_written += n
+        if n < len(frame):
+            self._pending = frame[n:]
+            self._write_all(b"")
+        return True
 
     def write_flat_out(self, first_seq: int, seconds: float, batch: int = 64) -> int:
         """Write frames as fast as the pty takes them for `seconds`; returns
@@ -395,6 +429,56 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def cpu_ns(pid: int) -> int:
+    """CPU time of a process's live threads, ns, from /proc/<pid>/task/*/schedstat
+    (the scheduler's own accounting: ns resolution, where utime/stime count
+    10 ms ticks). Threads that exited are not in it: use on steady processes."""
+    total = 0
+    for run_ns, _slices in thread_stats(pid).values():
+        total += run_ns
+    return total
+
+
+def thread_stats(pid: int) -> dict[str, tuple[int, int]]:
+    """{"<tid> <name>": (cpu ns, times scheduled in)} of every live thread:
+    how often each thread woke up, and what it cost."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                run_ns, _wait_ns, slices = map(int, f.read().split())
+        except (OSError, ValueError):
+            continue  # the thread ended meanwhile
+        out[f"{tid} {name}"] = (run_ns, slices)
+    return out
+
+
+def thread_profile(before: dict, after: dict, seconds: float) -> list[dict]:
+    """Per-thread wake-ups/s, % of a core and us per wake-up between two
+    thread_stats() snapshots; threads that did not run are left out,
+    threads of the same name are summed (Zenoh's rx-0, rx-1 ... stay apart)."""
+    by_name: dict[str, list[int]] = {}
+    for key, (run1, sl1) in after.items():
+        run0, sl0 = before.get(key, (0, 0))
+        name = key.split(" ", 1)[1]
+        acc = by_name.setdefault(name, [0, 0])
+        acc[0] += run1 - run0
+        acc[1] += sl1 - sl0
+    rows = []
+    for name, (run, sl) in sorted(by_name.items(), key=lambda kv: -kv[1][0]):
+        if sl <= 0:
+            continue
+        rows.append({
+            "thread": name,
+            "wakeups_per_s": round(sl / seconds, 1),
+            "cpu_pct": round(100 * run / 1e9 / seconds, 3),
+            "us_per_wakeup": round(run / 1e3 / sl, 1),
+        })
+    return rows
 
 
 def mem_kb(pid: int) -> dict[str, int]:

@@ -11,7 +11,7 @@ Baseline: a `_bare.py pub` process (peer, listening on a loopback port)
           put) -> the same subscriber process(es).
 
 The sequence number rides in McuData.response_time (u32) in both cases.
-`pubsub_pair` runs both pipelines at once, interleaved (latency, resources);
+`pubsub_pair` runs the bridge and its baselines at once, interleaved (latency, resources);
 `pubsub` runs one alone (fan-out, where 2 x 16 subscribers would crowd
 each other).
 """
@@ -24,7 +24,7 @@ import uuid
 from _common import (
     Procs,
     Pty,
-    cpu_seconds,
+    cpu_ns,
     daemon_args,
     free_port,
     json,
@@ -33,6 +33,8 @@ from _common import (
     mem_kb,
     open_client,
     script,
+    thread_profile,
+    thread_stats,
     wait_status,
 )
 
@@ -68,8 +70,8 @@ class BridgeSource:
         self.pty.write_frames(self._warm, 1)
         self._warm += 1
 
-    def run(self, first: int, count: int, rate: float, start: float | None = None) -> dict[int, int]:
-        return self.pty.write_paced(first, count, rate, start)
+    def run(self, first: int, count: int, rate: float, start: float | None = None, *, drop: bool = False) -> dict[int, int]:
+        return self.pty.write_paced(first, count, rate, start, drop=drop)
 
     def flat_out(self, first: int, seconds: float) -> int:
         return self.pty.write_flat_out(first, seconds)
@@ -132,12 +134,33 @@ class PtyFloorSource:
 
     warm = BridgeSource.warm
     run = BridgeSource.run
+    flat_out = BridgeSource.flat_out
 
     def status(self) -> None:
         return None
 
     def close(self) -> None:
         pass
+
+
+class RelaySource(PtyFloorSource):
+    """`_bare.py relay` on its own pty: the like-for-like baseline of the
+    daemon (read the pty, check and decode each frame with struct, encode
+    the same JSON, one put per frame); frames written here."""
+
+    kind = "relay"
+
+    def __init__(self, procs: Procs, pty: Pty) -> None:
+        self.pty = pty
+        self.zport = free_port()
+        self.key = f"{unique_prefix('r')}/data"
+        self.proc = procs.start("relay", script("_bare.py", "relay", "--listen", str(self.zport), "--key", self.key,
+                                                "--pty", pty.path))
+        assert self.proc.readline() == "ready"
+        self._warm = WARM_SEQ
+
+
+PTY_BASELINES = {"pty_floor": PtyFloorSource, "relay": RelaySource}
 
 
 class Subscribers:
@@ -225,7 +248,7 @@ def _finish(source, subs, sent, c0, c1, seconds, resources: bool) -> dict:
     out = {"kind": source.kind}
     out.update(match(sent, subs.dump()))
     out["seconds"] = round(seconds, 2)
-    out["cpu_pct"] = round(100 * (c1 - c0) / seconds, 2)
+    out["cpu_pct"] = round(100 * (c1 - c0) / 1e9 / seconds, 3)  # c0, c1: cpu_ns
     if resources:
         m = mem_kb(source.proc.pid)
         out["rss_mb"] = round(m["VmRSS"] / 1024, 1)
@@ -245,9 +268,9 @@ def pubsub(kind: str, rate: float, count: int, n_subs: int = 1, *, resources: bo
         try:
             subs = Subscribers(procs, source, n_subs)
             subs.warm_up(source)
-            c0, t0 = cpu_seconds(source.proc.pid), time.monotonic()
+            c0, t0 = cpu_ns(source.proc.pid), time.monotonic()
             sent = source.run(0, count, rate)
-            c1, t1 = cpu_seconds(source.proc.pid), time.monotonic()
+            c1, t1 = cpu_ns(source.proc.pid), time.monotonic()
             subs.settle()
             out = _finish(source, subs, sent, c0, c1, t1 - t0, resources)
             out.update(rate_hz=rate, subscribers=n_subs)
@@ -257,54 +280,78 @@ def pubsub(kind: str, rate: float, count: int, n_subs: int = 1, *, resources: bo
 
 
 def pubsub_pair(rate: float, count: int, n_subs: int = 1, *, resources: bool = False, idle: float = 0.0,
-                floor: bool = False) -> dict:
-    """The bridge and its baseline side by side, interleaved: both run at
-    once on fresh processes, the baseline's deadlines a fraction of a period
-    after the bridge's, so any noise on the machine hits both alike while
-    their own work (well under a period at these rates) rarely overlaps.
-    `floor`: a third pipeline, the pty floor (PtyFloorSource), on its own
-    pty, written by a second thread of this process.
-    `idle`: first measure the daemon's CPU for that long with no frames."""
+                baselines: tuple[str, ...] = (), repeats: int = 1) -> dict:
+    """The bridge and its baselines side by side, interleaved: all run at
+    once on fresh processes, each baseline's deadlines a fraction of a
+    period after the previous one's, so any noise on the machine hits all
+    alike while their own work (well under a period at these rates) rarely
+    overlaps. The bare publisher always runs; `baselines` adds pipelines
+    that read their own pty (PTY_BASELINES: "pty_floor", "relay"), each
+    written by its own thread of this process.
+    `idle`: first measure every process's CPU for that long with no
+    frames (after a quiet second), with the daemon's per-thread wake-ups.
+    `repeats`: run the stream that many times on the same processes; the
+    result holds each run (`runs`) and the first run's full figures."""
+    import contextlib
     import threading
 
-    with Pty() as pty, Pty() as pty2, Procs() as procs:  # the processes end before their ptys close
+    with contextlib.ExitStack() as stack, Procs() as procs:  # the processes end before their ptys close
+        pty = stack.enter_context(Pty())
         b = BridgeSource(procs, pty)
         try:
             z = BareSource(procs)
-            f = PtyFloorSource(procs, pty2) if floor else None
-            sources = [b, z] + ([f] if f else [])
+            extra = [PTY_BASELINES[k](procs, stack.enter_context(Pty())) for k in baselines]
+            sources = [b, z, *extra]
             subs = [Subscribers(procs, src, n_subs) for src in sources]
             for src, sb in zip(sources, subs):
                 sb.warm_up(src)
             out: dict = {"rate_hz": rate, "subscribers": n_subs, "frames": count}
             if idle:
-                c0, t0 = cpu_seconds(b.proc.pid), time.monotonic()
+                time.sleep(1.0)  # the warm-up's last samples and status queries are over
+                c0 = [cpu_ns(src.proc.pid) for src in sources]
+                th0, t0 = thread_stats(b.proc.pid), time.monotonic()
                 time.sleep(idle)
-                c1, t1 = cpu_seconds(b.proc.pid), time.monotonic()
-                out["daemon_idle_cpu_pct"] = round(100 * (c1 - c0) / (t1 - t0), 2)
+                c1 = [cpu_ns(src.proc.pid) for src in sources]
+                th1, t1 = thread_stats(b.proc.pid), time.monotonic()
+                out["idle_seconds"] = round(t1 - t0, 2)
+                out["idle_cpu_pct"] = {src.kind: round(100 * (y - x) / 1e9 / (t1 - t0), 3)
+                                       for src, x, y in zip(sources, c0, c1)}
+                out["daemon_idle_cpu_pct"] = out["idle_cpu_pct"]["bridge"]
+                out["daemon_idle_threads"] = thread_profile(th0, th1, t1 - t0)
             n = len(sources)
-            start = time.monotonic() + 0.05
-            c0 = [cpu_seconds(src.proc.pid) for src in sources]
-            t0 = time.monotonic()
-            z.proc.send(f"run 0 {count} {rate} {start + 1.0 / n / rate!r}")
-            sent_f: dict = {}
-            th = None
-            if f:
-                th = threading.Thread(target=lambda: sent_f.update(f.run(0, count, rate, start + 2.0 / n / rate)))
-                th.start()
-            sent_b = b.run(0, count, rate, start)
-            if th:
-                th.join()
-            zd = json.loads(z.proc.readline(timeout=30 + 2 * count / rate))
-            c1 = [cpu_seconds(src.proc.pid) for src in sources]
-            t1 = time.monotonic()
-            sent = [sent_b, dict(zip(zd["seq"], zd["mono"])), sent_f]
-            for sb in subs:
-                sb.settle()
-            out["bridge"] = _finish(b, subs[0], sent[0], c0[0], c1[0], t1 - t0, resources)
-            out["bare"] = _finish(z, subs[1], sent[1], c0[1], c1[1], t1 - t0, resources)
-            if f:
-                out["pty_floor"] = _finish(f, subs[2], sent[2], c0[2], c1[2], t1 - t0, resources)
+            runs = []
+            first = 0
+            for _ in range(repeats):
+                start = time.monotonic() + 0.05
+                c0 = [cpu_ns(src.proc.pid) for src in sources]
+                th0 = thread_stats(b.proc.pid)
+                t0 = time.monotonic()
+                z.proc.send(f"run {first} {count} {rate} {start + 1.0 / n / rate!r}")
+                sent_x: list[dict] = [{} for _ in extra]
+                threads = [
+                    threading.Thread(target=lambda d=d, src=src, k=k: d.update(
+                        src.run(first, count, rate, start + (2.0 + k) / n / rate)))
+                    for k, (src, d) in enumerate(zip(extra, sent_x))
+                ]
+                for th in threads:
+                    th.start()
+                sent_b = b.run(first, count, rate, start)
+                for th in threads:
+                    th.join()
+                zd = json.loads(z.proc.readline(timeout=30 + 2 * count / rate))
+                c1 = [cpu_ns(src.proc.pid) for src in sources]
+                th1 = thread_stats(b.proc.pid)
+                t1 = time.monotonic()
+                sent = [sent_b, dict(zip(zd["seq"], zd["mono"])), *sent_x]
+                for sb in subs:
+                    sb.settle()
+                run = {src.kind: _finish(src, sb, snt, x, y, t1 - t0, resources)
+                       for src, sb, snt, x, y in zip(sources, subs, sent, c0, c1)}
+                run["daemon_threads"] = thread_profile(th0, th1, t1 - t0)
+                runs.append(run)
+                first += count
+            out.update(runs[0])
+            out["runs"] = runs
             return out
         finally:
             b.close()

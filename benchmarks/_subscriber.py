@@ -13,7 +13,9 @@ Per sample it records, in the Zenoh callback: CLOCK_MONOTONIC ns at entry
 (system-wide on Linux, so comparable with the sender's stamps), the
 sequence number in the payload's `response_time`, the key, and
 time.time_ns() minus the attachment's `rx_ns` (for the bridge: serial read
--> here; for the bare publisher: put -> here).
+-> here; for the bare publisher: put -> here), and the attachment's `seq`
+(the sender's per-key count: gaps in it are samples lost on the way;
+`dump` also gives {key: samples skipped} since the last dump, as "gaps").
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ def main() -> int:
 
     lock = threading.Lock()
     rec = {"seq": [], "mono": [], "from_rx": [], "keys": {}}
+    last_seq: dict[str, int] = {}  # per key, the attachment seq last seen
+    gaps: dict[str, int] = {}  # per key, seq numbers skipped since the last dump
     mono = time.monotonic_ns
     wall = time.time_ns
 
@@ -58,10 +62,13 @@ def main() -> int:
             seq = -1
         att = sample.attachment
         from_rx = -1
+        att_seq = -1
         if att is not None:
             a = att.to_bytes()
             try:
                 from_rx = w - int(a[a.rindex(b":") + 1 : -1])
+                if a.startswith(b'{"seq":'):
+                    att_seq = int(a[7 : a.index(b",")])
             except ValueError:
                 pass
         key = str(sample.key_expr)
@@ -71,6 +78,11 @@ def main() -> int:
             rec["from_rx"].append(from_rx)
             keys = rec["keys"]
             keys[key] = keys.get(key, 0) + 1
+            if att_seq >= 0:
+                prev = last_seq.get(key)
+                if prev is not None and att_seq > prev + 1:
+                    gaps[key] = gaps.get(key, 0) + att_seq - prev - 1
+                last_seq[key] = att_seq
 
     eps = [f"tcp/127.0.0.1:{p}" for p in args.connect]
     session = zenoh.open(zenoh_config(mode="client", connect=eps, listen=[], multicast_scouting=False))
@@ -86,6 +98,8 @@ def main() -> int:
             elif cmd == "dump":
                 with lock:
                     out = dict(rec)
+                    out["gaps"] = dict(gaps)
+                    gaps.clear()
                     rec.update(seq=[], mono=[], from_rx=[], keys={})
                 print(json.dumps(out, separators=(",", ":")), flush=True)
             elif cmd == "quit":

@@ -1,9 +1,10 @@
 """Codec throughput: FrameDecoder on 116-byte McuData frames fed in 4 KiB chunks,
 decode + JSON encode, and a bare struct.unpack_from loop as the floor.
 
-    python benchmarks/codec.py [--frames N] [--json]
+    python benchmarks/codec.py [--frames N] [--runs N]
 
-Prints a table and, last, one JSON line with every figure.
+Each figure is the best of `--runs` passes over the same bytes. Prints a
+table and, last, one JSON line with every figure.
 """
 
 from __future__ import annotations

@@ -11,7 +11,10 @@ pays for its simulator's 100 Hz frames). The explicit --listen keeps each
 daemon off the default tcp/127.0.0.1:7447 (without it a second client-mode
 daemon on the machine fails to start: see RESULTS.md).
 Baseline: N `_bare.py pub --connect <router> --key robotK/data --free-run 100`.
-Router: tests/zenoh_router.py. Latency = subscriber arrival minus the
+Router: tests/zenoh_router.py. Lost = the gaps in each robot's attachment
+`seq` (the sender's count of its puts) seen by the subscriber over the
+window. Sizes 1, 16 and 64 (quick: 1 and 4); a size that cannot start or
+lost frames is reported as such, and the next size still runs. Latency = subscriber arrival minus the
 attachment's rx_ns (bridge: the serial read; baseline: the put), both
 CLOCK_REALTIME on this machine. The simulator does not stamp frames, so the
 pty leg is not in this figure (section 2 measures it).
@@ -23,7 +26,7 @@ import json
 import sys
 import time
 
-from _common import PY, Procs, ROOT, cpu_seconds, daemon_args, endpoint, free_port, lat_stats, log, module_main, open_client, query_json, ratio, script, table, wait_status
+from _common import PY, Procs, ROOT, cpu_seconds, mem_kb, daemon_args, endpoint, free_port, lat_stats, log, module_main, open_client, query_json, ratio, script, table, wait_status
 
 
 def _statuses(session, n: int) -> list[dict | None]:
@@ -85,6 +88,7 @@ def fleet(kind: str, n: int, secs: float) -> dict:
             st1 = _statuses(session, n) if kind == "bridge" else None
             window = t1 - t0
             received = len(d["seq"])
+            lost = sum(d.get("gaps", {}).values())
             per_robot = [d["keys"].get(f"robot{k}/data", 0) for k in range(n)]
             out = {
                 "kind": kind,
@@ -93,6 +97,9 @@ def fleet(kind: str, n: int, secs: float) -> dict:
                 "seconds": round(window, 2),
                 "received": received,
                 "received_fps": round(received / window, 1),
+                "lost": lost,
+                "lost_robots": sum(1 for v in d.get("gaps", {}).values() if v),
+                "router_rss_mb": round(mem_kb(router.pid)["VmRSS"] / 1024, 1),
                 "expected_fps": 100 * n,
                 "per_robot_fps_min": round(min(per_robot) / window, 1),
                 "per_robot_fps_max": round(max(per_robot) / window, 1),
@@ -116,19 +123,23 @@ def fleet(kind: str, n: int, secs: float) -> dict:
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
-    sizes = [1, 4] if quick else [1, 4, 16]
+    sizes = [1, 4] if quick else [1, 16, 64]
     secs = 1.5 if quick else 5.0
     out = {}
     for n in sizes:
-        b = fleet("bridge", n, secs)
-        z = fleet("bare", n, secs)
-        out[str(n)] = {
-            "bridge": b,
-            "bare": z,
-            "fps_ratio": ratio(b["received_fps"], z["received_fps"]),
-            "p99_ratio": ratio(b["latency"]["p99_us"], z["latency"]["p99_us"]),
-        }
-        log(f"fleet N={n}: bridge {b['received_fps']} fps p99 {b['latency']['p99_us']} us; bare {z['received_fps']} fps")
+        v: dict = {}
+        for kind in ("bridge", "bare"):
+            try:
+                v[kind] = fleet(kind, n, secs)
+            except Exception as e:  # this size is beyond the machine: say so, try the next
+                v[kind] = {"kind": kind, "robots": n, "error": f"{type(e).__name__}: {e}"}
+        b, z = v["bridge"], v["bare"]
+        if "error" not in b and "error" not in z:
+            v["fps_ratio"] = ratio(b["received_fps"], z["received_fps"])
+            v["p99_ratio"] = ratio(b["latency"]["p99_us"], z["latency"]["p99_us"])
+            v["bridge_without_loss"] = b["lost"] == 0
+            log(f"fleet N={n}: bridge {b['received_fps']} fps, lost {b['lost']}; bare {z['received_fps']} fps, lost {z['lost']}")
+        out[str(n)] = v
     return out
 
 
@@ -137,13 +148,17 @@ def render(r: dict) -> str:
     for n, v in r.items():
         for kind in ("bridge", "bare"):
             x = v[kind]
-            rows.append([f"N={n} {kind}", x["expected_fps"], x.get("published_fps"), x["received_fps"],
+            if "error" in x:
+                rows.append([f"N={n} {kind}", 100 * int(n), None, None, None, None, None, None, None, None, None, x["error"][:60]])
+                continue
+            rows.append([f"N={n} {kind}", x["expected_fps"], x.get("published_fps"), x["received_fps"], x["lost"],
                          f"{x['per_robot_fps_min']:.0f}-{x['per_robot_fps_max']:.0f}", x["latency"]["p50_us"],
-                         x["latency"]["p99_us"], x["latency"]["max_us"], x["senders_cpu_pct"], x["router_cpu_pct"], x["startup_s"]])
-        rows.append([f"N={n} bridge/bare", None, None, v["fps_ratio"], None, None, v["p99_ratio"], None, None, None, None])
+                         x["latency"]["p99_us"], x["senders_cpu_pct"], x["router_cpu_pct"], x["startup_s"], None])
+        if "fps_ratio" in v:
+            rows.append([f"N={n} bridge/bare", None, None, v["fps_ratio"], None, None, None, v["p99_ratio"], None, None, None, None])
     return table("6. fleet: N bridges (--simulate, in-process MCU) -> router -> one '*/data' subscriber",
-                 ["fleet", "expected/s", "published/s", "received/s", "per robot/s", "p50 us", "p99 us", "max us",
-                  "senders cpu%", "router cpu%", "startup s"], rows)
+                 ["fleet", "expected/s", "published/s", "received/s", "lost", "per robot/s", "p50 us", "p99 us",
+                  "senders cpu%", "router cpu%", "startup s", "error"], rows)
 
 
 def main() -> None:

@@ -3,19 +3,23 @@ publisher sending the same payloads to the same kind of subscriber.
 
     python benchmarks/latency.py [--quick] [--frames N]
 
-Three pipelines run at once on fresh processes, interleaved (each a third
+Four pipelines run at once on fresh processes, interleaved (each a quarter
 of a period after the previous), so noise on the machine hits all alike:
-the bridge; the baseline (bare Zenoh publisher); and `pty_floor`, the
-least any Python serial -> Zenoh relay pays (a process doing a blocking
-read on its own pty and one put per frame, no decode; _bare.py ptypub).
-bridge/bare is the ratio the target is set on; pty_floor/bare is how much
-of it the extra pty hop alone costs; bridge/pty_floor is what the bridge's
-own code adds on top.
+the bridge; `bare`, a bare Zenoh publisher (_bare.py pub, no pty); `relay`,
+the like-for-like baseline (_bare.py relay: a blocking read on its own
+pty, struct decode, JSON encode, one put per frame: the shortest honest
+bridge); and `pty_floor`, the least any Python serial -> Zenoh relay pays
+(_bare.py ptypub: a blocking read and one put of a precomputed payload per
+frame, no decode). bridge/bare is the ratio the target is set on;
+bridge/relay is what the daemon costs over the shortest bridge;
+pty_floor/bare is what the extra pty hop alone costs.
 Latency = CLOCK_MONOTONIC at the subscriber's callback minus CLOCK_MONOTONIC
-just before the frame was written to the pty master (bridge) or just
-before the put (baseline). `from_rx` is the bridge's own share: its serial
-read (attachment rx_ns) -> the subscriber, on CLOCK_REALTIME; `to_rx` is
-the rest: pty write -> the daemon's read (taken after decoding).
+just before the frame was written to the pty master (bridge, relay,
+pty_floor) or just before the put (bare). For the pty pipelines it is also
+split at the reader's serial read (the attachment's rx_ns, taken right
+after the read returned and before decoding): `to_rx` is pty write ->
+read, `from_rx` is read -> subscriber (CLOCK_REALTIME, both clocks read
+together in the subscriber, so their offset cancels).
 """
 
 from __future__ import annotations
@@ -34,18 +38,26 @@ def plan(quick: bool, frames: int | None):
 def measure(quick: bool = False, frames: int | None = None) -> dict:
     out = {}
     for rate, count in plan(quick, frames):
-        r = pubsub_pair(rate, count, floor=True)
-        b, z, f = r["bridge"], r["bare"], r["pty_floor"]
+        r = pubsub_pair(rate, count, baselines=("relay", "pty_floor"))
+        b, z, rl, f = r["bridge"], r["bare"], r["relay"], r["pty_floor"]
+
+        def p(x, q):
+            return x["latency"][f"{q}_us"]
+
         out[f"{rate}hz"] = {
             "bridge": b,
             "bare": z,
+            "relay": rl,
             "pty_floor": f,
-            "p50_ratio": ratio(b["latency"]["p50_us"], z["latency"]["p50_us"]),
-            "p99_ratio": ratio(b["latency"]["p99_us"], z["latency"]["p99_us"]),
-            "floor_p50_ratio": ratio(f["latency"]["p50_us"], z["latency"]["p50_us"]),
-            "floor_p99_ratio": ratio(f["latency"]["p99_us"], z["latency"]["p99_us"]),
-            "bridge_vs_floor_p50": ratio(b["latency"]["p50_us"], f["latency"]["p50_us"]),
-            "bridge_vs_floor_p99": ratio(b["latency"]["p99_us"], f["latency"]["p99_us"]),
+            "p50_ratio": ratio(p(b, "p50"), p(z, "p50")),
+            "p99_ratio": ratio(p(b, "p99"), p(z, "p99")),
+            "relay_p50_ratio": ratio(p(rl, "p50"), p(z, "p50")),
+            "floor_p50_ratio": ratio(p(f, "p50"), p(z, "p50")),
+            "floor_p99_ratio": ratio(p(f, "p99"), p(z, "p99")),
+            "bridge_vs_relay_p50": ratio(p(b, "p50"), p(rl, "p50")),
+            "bridge_vs_relay_p99": ratio(p(b, "p99"), p(rl, "p99")),
+            "bridge_vs_floor_p50": ratio(p(b, "p50"), p(f, "p50")),
+            "bridge_vs_floor_p99": ratio(p(b, "p99"), p(f, "p99")),
         }
     return out
 
@@ -53,7 +65,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
 def render(r: dict) -> str:
     rows = []
     for name, v in r.items():
-        for kind in ("bridge", "pty_floor", "bare"):
+        for kind in ("bridge", "relay", "pty_floor", "bare"):
             x = v[kind]
             L = x["latency"]
             br = kind != "bare"
@@ -61,6 +73,7 @@ def render(r: dict) -> str:
                          x["to_rx"]["p50_us"] if br else None, x["to_rx"]["p99_us"] if br else None,
                          x["from_rx"]["p50_us"] if br else None, x["from_rx"]["p99_us"] if br else None, x["cpu_pct"]])
         rows.append([f"{name} bridge/bare", None, None, v["p50_ratio"], v["p99_ratio"], None, None, None, None, None, None])
+        rows.append([f"{name} bridge/relay", None, None, v["bridge_vs_relay_p50"], v["bridge_vs_relay_p99"], None, None, None, None, None, None])
         rows.append([f"{name} pty_floor/bare", None, None, v["floor_p50_ratio"], v["floor_p99_ratio"], None, None, None, None, None, None])
         rows.append([f"{name} bridge/pty_floor", None, None, v["bridge_vs_floor_p50"], v["bridge_vs_floor_p99"], None, None, None, None, None, None])
     return table("2. serial -> subscriber latency (us); bridge split at its serial read",

@@ -1,14 +1,20 @@
-"""CPU and memory of the daemon at 100 Hz, against a bare Zenoh publisher
-process doing the same publishing (same payloads, one subscriber).
+"""CPU and memory of the daemon at 100 Hz, against its like-for-like
+baseline (`relay`: the shortest honest bridge, reading its own pty,
+decoding with struct, encoding the same JSON, one put per frame) and a bare
+Zenoh publisher of the same stream (`bare`: no pty, no decoding).
 
     python benchmarks/resources.py [--quick]
 
-From /proc/<pid>: utime+stime over the run (all threads; % of one core),
-VmRSS at the end and VmHWM (peak RSS). The daemon is also measured idle
-(connected, no frames) just before, to show what the 100 Hz stream adds.
-The two run at once, interleaved (see _pubsub.pubsub_pair); each figure
-is its own process's. The baseline process imports the same libraries
-(msgspec, mcu_bridge.protocol for its payloads) but has no serial side.
+The three run at once, interleaved (see _pubsub.pubsub_pair), one
+subscriber each, and the 100 Hz stream is repeated (`runs`) on the same
+processes so the spread between runs is in the results. CPU is the sum of
+every live thread's /proc/<pid>/task/*/schedstat run time (ns resolution)
+over the run, as % of one core; memory is VmRSS at the end and VmHWM (peak
+RSS). Before the stream, every process is measured idle (connected, one
+subscriber, no frames), with the daemon's per-thread wake-ups: which
+threads wake, how often, and what each wake-up costs. Both the relay and
+the bare publisher import the same libraries (msgspec, mcu_bridge.protocol
+for the payloads) as the daemon.
 """
 
 from __future__ import annotations
@@ -20,40 +26,69 @@ from _pubsub import pubsub_pair
 
 TARGET_CPU_PCT = 3.0
 TARGET_RSS_MB = 80.0
+TARGET_IDLE_PCT = 0.3
+TARGET_VS_RELAY = 1.0
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
     secs = 2 if quick else 10
     count = frames or 100 * secs
-    r = pubsub_pair(100, count, resources=True, idle=1 if quick else 5)
-    b, z = r["bridge"], r["bare"]
+    repeats = 2 if quick else 3
+    r = pubsub_pair(100, count, resources=True, idle=2 if quick else 10, baselines=("relay",), repeats=repeats)
+    runs = []
+    for run in r["runs"]:
+        b, rl, z = run["bridge"], run["relay"], run["bare"]
+        runs.append({
+            "daemon_cpu_pct": b["cpu_pct"],
+            "relay_cpu_pct": rl["cpu_pct"],
+            "bare_cpu_pct": z["cpu_pct"],
+            "vs_relay": ratio(b["cpu_pct"], rl["cpu_pct"]),
+            "vs_bare": ratio(b["cpu_pct"], z["cpu_pct"]),
+            "lost": {k: run[k]["lost"] for k in ("bridge", "relay", "bare")},
+            "daemon_threads": run["daemon_threads"],
+        })
+    last = r["runs"][-1]
+    vs_relay = [x["vs_relay"] for x in runs]
     return {
         "seconds": round(count / 100, 1),
-        "daemon_cpu_pct": b["cpu_pct"],
+        "repeats": repeats,
+        "runs": runs,
+        "idle_seconds": r["idle_seconds"],
+        "idle_cpu_pct": r["idle_cpu_pct"],
         "daemon_idle_cpu_pct": r["daemon_idle_cpu_pct"],
-        "daemon_rss_mb": b["rss_mb"],
-        "daemon_peak_rss_mb": b["peak_rss_mb"],
-        "bare_cpu_pct": z["cpu_pct"],
-        "bare_rss_mb": z["rss_mb"],
-        "bare_peak_rss_mb": z["peak_rss_mb"],
-        "cpu_ratio": ratio(b["cpu_pct"], z["cpu_pct"]),
-        "rss_ratio": ratio(b["peak_rss_mb"], z["peak_rss_mb"]),
-        "lost": b["lost"],
-        "cpu_target_met": b["cpu_pct"] <= TARGET_CPU_PCT,
-        "rss_target_met": b["peak_rss_mb"] <= TARGET_RSS_MB,
+        "daemon_idle_threads": r["daemon_idle_threads"],
+        "daemon_cpu_pct": max(x["daemon_cpu_pct"] for x in runs),
+        "daemon_rss_mb": last["bridge"]["rss_mb"],
+        "daemon_peak_rss_mb": last["bridge"]["peak_rss_mb"],
+        "relay_rss_mb": last["relay"]["rss_mb"],
+        "relay_peak_rss_mb": last["relay"]["peak_rss_mb"],
+        "bare_rss_mb": last["bare"]["rss_mb"],
+        "bare_peak_rss_mb": last["bare"]["peak_rss_mb"],
+        "vs_relay_min": min(vs_relay),
+        "vs_relay_max": max(vs_relay),
+        "vs_bare_min": min(x["vs_bare"] for x in runs),
+        "vs_bare_max": max(x["vs_bare"] for x in runs),
+        "rss_ratio": ratio(last["bridge"]["peak_rss_mb"], last["bare"]["peak_rss_mb"]),
+        "cpu_target_met": all(x["daemon_cpu_pct"] <= TARGET_CPU_PCT for x in runs),
+        "rss_target_met": last["bridge"]["peak_rss_mb"] <= TARGET_RSS_MB,
+        "idle_target_met": r["daemon_idle_cpu_pct"] <= TARGET_IDLE_PCT,
+        "vs_relay_target_met": all(x is not None and x <= TARGET_VS_RELAY for x in vs_relay),
     }
 
 
 def render(r: dict) -> str:
-    rows = [
-        ["daemon, idle (connected, no frames)", r["daemon_idle_cpu_pct"], None, None],
-        ["daemon, 100 Hz", r["daemon_cpu_pct"], r["daemon_rss_mb"], r["daemon_peak_rss_mb"]],
-        ["bare Zenoh publisher, 100 Hz", r["bare_cpu_pct"], r["bare_rss_mb"], r["bare_peak_rss_mb"]],
-        ["daemon / bare", r["cpu_ratio"], None, r["rss_ratio"]],
-        [f"target (<= {TARGET_CPU_PCT}% , <= {TARGET_RSS_MB:.0f} MB)",
-         "met" if r["cpu_target_met"] else "MISSED", None, "met" if r["rss_target_met"] else "MISSED"],
-    ]
-    return table(f"4. CPU and memory over {r['seconds']} s", ["process", "% of a core", "RSS MB", "peak RSS MB"], rows)
+    idle = r["idle_cpu_pct"]
+    rows = [["idle (connected, no frames)", idle["bridge"], idle["relay"], idle["bare"], None, None]]
+    for i, x in enumerate(r["runs"], 1):
+        rows.append([f"100 Hz, run {i}", x["daemon_cpu_pct"], x["relay_cpu_pct"], x["bare_cpu_pct"], x["vs_relay"], x["vs_bare"]])
+    rows.append(["peak RSS MB", r["daemon_peak_rss_mb"], r["relay_peak_rss_mb"], r["bare_peak_rss_mb"], None, r["rss_ratio"]])
+    t = table(f"4. CPU (% of one core) and memory, {r['repeats']} x {r['seconds']} s at 100 Hz",
+              ["what", "daemon", "relay", "bare", "daemon/relay", "daemon/bare"], rows)
+    rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["daemon_idle_threads"]]
+    t += "\n" + table(f"4b. daemon threads idle ({r['idle_seconds']} s)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
+    rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["runs"][0]["daemon_threads"]]
+    t += "\n" + table("4c. daemon threads at 100 Hz (run 1)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
+    return t
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """mcu-bridge benchmarks: every figure is a comparison measured side by side
 in the same run (absolute times drift on a shared machine; ratios hold).
 
-    python benchmarks/run.py [--quick] [--only NAME ...] [--frames N]
+    python benchmarks/run.py [--quick] [--only NAME ...] [--frames N] [--json FILE]
 
 Measures (NAME): codec, latency, query, resources, throughput, fleet.
 --quick runs in under a minute (shorter runs, fleet of 1 and 4);
@@ -9,6 +9,11 @@ Measures (NAME): codec, latency, query, resources, throughput, fleet.
 measures and of the fan-out (for smoke tests; the figures are then rough).
 Prints a table per measure as it completes, a summary of the targets,
 and, last, one JSON line with every figure. Progress goes to stderr.
+--json FILE also writes that JSON, indented, to FILE: the date, the
+machine (CPU model, cores, memory, kernel, load average before and after),
+the versions (Python, Zenoh, msgspec, pyserial, the bridge and its git
+commit) and every figure of every measure. `benchmarks/report.py` renders
+RESULTS.md's tables and the README's benchmark table from such a file.
 Exit status 1 if a measure failed (its JSON entry then holds "error").
 """
 
@@ -33,6 +38,69 @@ import query  # noqa: E402
 import resources  # noqa: E402
 import throughput  # noqa: E402
 from _common import log, table  # noqa: E402
+
+
+def _version(dist: str) -> str | None:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _git(*args: str) -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def machine_facts() -> dict:
+    """Date, machine and versions: what a figure needs to be read later."""
+    cpu_model = None
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu_model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    mem_mb = None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    mem_mb = int(line.split()[1]) // 1024
+    except OSError:
+        pass
+    import mcu_bridge
+
+    return {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "machine": {
+            "cpu_model": cpu_model,
+            "cpus": os.cpu_count(),
+            "mem_total_mb": mem_mb,
+            "kernel": platform.release(),
+            "platform": platform.platform(),
+            "load_avg_start": [round(x, 2) for x in os.getloadavg()],
+        },
+        "versions": {
+            "python": platform.python_version(),
+            "eclipse-zenoh": _version("eclipse-zenoh"),
+            "msgspec": _version("msgspec"),
+            "pyserial": _version("pyserial"),
+            "pyserial-asyncio": _version("pyserial-asyncio"),
+            "mcu-bridge": mcu_bridge.__version__,
+            "git_commit": _git("rev-parse", "HEAD"),
+            "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        },
+    }
 
 
 def codec_measure(quick: bool, frames: int | None) -> dict:
@@ -67,12 +135,19 @@ def targets(res: dict) -> dict:
     if r and "error" not in r:
         t["cpu_100hz_le_3pct"] = {"value": r["daemon_cpu_pct"], "met": r["cpu_target_met"]}
         t["peak_rss_le_80mb"] = {"value": r["daemon_peak_rss_mb"], "met": r["rss_target_met"]}
+        t["idle_cpu_le_0.3pct"] = {"value": r["daemon_idle_cpu_pct"], "met": r["idle_target_met"]}
+        t["cpu_100hz_le_1.0x_relay_every_run"] = {"value": r["vs_relay_max"], "met": r["vs_relay_target_met"]}
     lat = res.get("latency")
     if lat and "error" not in lat:
         for name, v in lat.items():
             for q in ("p50", "p99"):
                 x = v[f"{q}_ratio"]
                 t[f"latency_{name}_{q}_within_2x_bare"] = {"value": x, "met": x is not None and x <= 2.0}
+    q = res.get("query")
+    if q and "error" not in q:
+        for what in ("deliver", "reply"):
+            x = q[f"{what}_p50_ratio"]
+            t[f"query_{what}_p50_within_1.3x_bare"] = {"value": x, "met": x is not None and x <= 1.3}
     th = res.get("throughput")
     if th and "error" not in th:
         t["zero_loss_ge_5000fps"] = {"value": th["max_zero_loss_fps"], "met": th["target_met"]}
@@ -90,21 +165,12 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="+", action="extend", choices=list(MEASURES), metavar="NAME",
                     help=f"run only these ({', '.join(MEASURES)})")
     ap.add_argument("--frames", type=int, help="cap frame/query counts (smoke tests)")
+    ap.add_argument("--json", metavar="FILE", help="also write every figure, with date, machine and versions, to FILE")
     args = ap.parse_args(argv)
     names = [n for n in MEASURES if not args.only or n in args.only]
 
     started = time.monotonic()
-    results: dict = {
-        "meta": {
-            "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "quick": args.quick,
-            "frames": args.frames,
-            "cpus": os.cpu_count(),
-            "load_avg_start": [round(x, 2) for x in os.getloadavg()],
-            "python": platform.python_version(),
-            "platform": platform.platform(),
-        }
-    }
+    results: dict = {"meta": {**machine_facts(), "quick": args.quick, "frames": args.frames, "measures": names}}
     failed = False
     for name in names:
         fn, render = MEASURES[name]
@@ -124,10 +190,13 @@ def main(argv=None) -> int:
     if t:
         print(targets_render(t))
         results["targets"] = t
-    results["meta"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    results["meta"]["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     results["meta"]["seconds"] = round(time.monotonic() - started, 1)
     print(f"\n(total {results['meta']['seconds']} s)")
     print(json.dumps(results, separators=(",", ":")), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
+        log(f"results written to {args.json}")
     return 1 if failed else 0
 
 

@@ -1,20 +1,33 @@
 """Maximum sustained rate, and latency with 1, 4 and 16 subscribers; each
-against the bare Zenoh publisher in the same setup.
+against its baselines in the same setup.
 
     python benchmarks/throughput.py [--quick]
 
-Rate sweep: one fresh daemon (or bare publisher) and one subscriber
-process; frames are written at 2k, 5k, 10k, 20k frames/s against absolute
-deadlines (every frame due by the time of a write goes out in that write),
-then as fast as the pty takes them ("flat out", 64 frames per write).
-After each step the subscriber is given time to catch up. Lost = written
-(or put) but never received by the subscriber. The max sustained rate is
-the highest step such that it and every step below it were delivered
-with zero loss at >= 97 % of their target rate.
-A step that loses frames is run a second time (this machine is shared:
-one descheduled subscriber makes Zenoh's congestion control DROP frames);
-the better attempt is kept and `lost_per_attempt` shows both. Both the
-bridge and the baseline get the same treatment.
+Rate sweep: one fresh sender and one subscriber process; frames are
+written at 2k, 5k, 10k, 20k, 40k frames/s against absolute deadlines
+(every frame due by the time of a write goes out in that write), then as
+fast as the pty takes them ("flat out", 64 frames per write). After each
+step the subscriber is given time to catch up. Senders: the bridge; the
+relay (the like-for-like baseline: _bare.py relay on its own pty); the
+bare Zenoh publisher (no pty).
+
+Two pty writers, labelled in the results:
+- `blocking`: the writer waits until the pty takes every byte, so it waits
+  for the reader. Nothing can be lost before the reader's read: this
+  measures "the daemon never loses what it read" (decoded = published =
+  written), and loss downstream of its put.
+- `dropping`: like the firmware, which drops a frame when USB is busy, a
+  frame the pty has no room for is not sent (`dropped`: what the reader
+  missed because it did not read in time). Loss = dropped + lost
+  downstream. No flat-out step (it would only measure the pty).
+
+Lost = written (or put) but never received by the subscriber. A step that
+loses frames is run a second time (this machine is shared: one descheduled
+process makes frames drop), for every sender alike, and both attempts are
+kept. One rule for every sender, two readings of it: `max_zero_loss_fps_first`
+is the highest step such that it and every step below it lost nothing on
+the first attempt at >= 97 % of the target rate; `max_zero_loss_fps` lets
+each step have its second attempt.
 
 Fan-out: 1,000 Hz to N subscriber processes (separate client sessions);
 latency pooled over all of them.
@@ -26,9 +39,10 @@ import sys
 import time
 
 from _common import Procs, Pty, cpu_seconds, module_main, ratio, table
-from _pubsub import BareSource, BridgeSource, Subscribers, match, pubsub
+from _pubsub import BareSource, BridgeSource, RelaySource, Subscribers, match, pubsub
 
 TARGET_FPS = 5000
+MIN_RATE_FRACTION = 0.97
 
 
 def _diff(st0, st1, key):
@@ -39,9 +53,28 @@ def _diff(st0, st1, key):
     return st1[key] - st0[key]
 
 
-def sweep(kind: str, rates: list[int], secs: float) -> dict:
-    with Pty() as pty, Procs() as procs:  # the daemon ends before its pty closes
-        src = BridgeSource(procs, pty) if kind == "bridge" else BareSource(procs)
+def max_zero_loss(steps: list[dict], attempt: int | None) -> int:
+    """The highest target rate such that it and every step below it lost
+    nothing at >= 97 % of the rate: on the first attempt (`attempt=0`) or
+    on the better of the attempts (`None`). A later lucky step does not count."""
+    best = 0
+    for s in steps:
+        tries = s["attempts"] if attempt is None else s["attempts"][attempt : attempt + 1]
+        if not any(a["lost"] == 0 and a["write_fps"] >= MIN_RATE_FRACTION * s["target_fps"] for a in tries):
+            break
+        best = s["target_fps"]
+    return best
+
+
+def sweep(kind: str, rates: list[int], secs: float, *, drop: bool = False) -> dict:
+    with Pty() as pty, Procs() as procs:  # the sender ends before its pty closes
+        if kind == "bridge":
+            src = BridgeSource(procs, pty)
+        elif kind == "relay":
+            src = RelaySource(procs, pty)
+        else:
+            assert not drop, "the bare publisher has no pty to drop at"
+            src = BareSource(procs)
         try:
             subs = Subscribers(procs, src, 1)
             subs.warm_up(src)
@@ -52,31 +85,40 @@ def sweep(kind: str, rates: list[int], secs: float) -> dict:
                 attempts = []
                 for _ in range(2):  # a second attempt only when the first lost frames
                     st0 = src.status()
+                    d0 = pty.frames_dropped
                     c0, t0 = cpu_seconds(src.proc.pid), time.monotonic()
-                    sent = src.run(seq, count, rate)
+                    sent = src.run(seq, count, rate, drop=True) if drop else src.run(seq, count, rate)
                     c1, t1 = cpu_seconds(src.proc.pid), time.monotonic()
                     subs.settle(timeout=15)
                     st1 = src.status()
                     m = match(sent, subs.dump())
                     seq += count
+                    dropped = pty.frames_dropped - d0
                     attempts.append({
-                        "target_fps": rate,
-                        "written": count,
+                        "written": count - dropped,
                         "write_fps": round(count / (t1 - t0)),
+                        "dropped": dropped,
                         "received": m["received"],
-                        "lost": m["lost"],
+                        "lost_downstream": m["lost"],
+                        "lost": m["lost"] + dropped,
                         "decoded": _diff(st0, st1, "D"),
                         "published": _diff(st0, st1, "frames_published"),
                         "p50_us": m["latency"]["p50_us"],
                         "p99_us": m["latency"]["p99_us"],
                         "sender_cpu_pct": round(100 * (c1 - c0) / (t1 - t0), 1),
                     })
-                    if m["lost"] == 0:
+                    if attempts[-1]["lost"] == 0:
                         break
-                best = min(attempts, key=lambda a: a["lost"])
-                best["lost_per_attempt"] = [a["lost"] for a in attempts]
-                steps.append(best)
-            # Flat out.
+                steps.append({"target_fps": rate, "frames": count, "attempts": attempts,
+                              "lost_per_attempt": [a["lost"] for a in attempts]})
+            out = {
+                "writer": "dropping" if drop else ("blocking" if kind != "bare" else "none (no pty)"),
+                "steps": steps,
+                "max_zero_loss_fps_first": max_zero_loss(steps, 0),
+                "max_zero_loss_fps": max_zero_loss(steps, None),
+            }
+            if drop:
+                return out
             st0 = src.status()
             c0, t0 = cpu_seconds(src.proc.pid), time.monotonic()
             n = src.flat_out(seq, secs)
@@ -86,7 +128,7 @@ def sweep(kind: str, rates: list[int], secs: float) -> dict:
             got = set()
             for d in subs.dump():
                 got.update(s for s in d["seq"] if seq <= s < seq + n)
-            flat = {
+            out["flat_out"] = {
                 "written": n,
                 "write_fps": round(n / (t1 - t0)),
                 "received": len(got),
@@ -96,13 +138,7 @@ def sweep(kind: str, rates: list[int], secs: float) -> dict:
                 "published": _diff(st0, st1, "frames_published"),
                 "sender_cpu_pct": round(100 * (c1 - c0) / (t1 - t0), 1),
             }
-            # Sustained up to the first step that failed (a later lucky step does not count).
-            best = 0
-            for s in steps:
-                if s["lost"] != 0 or s["write_fps"] < 0.97 * s["target_fps"]:
-                    break
-                best = s["target_fps"]
-            return {"steps": steps, "flat_out": flat, "max_zero_loss_fps": best}
+            return out
         finally:
             src.close()
 
@@ -110,8 +146,16 @@ def sweep(kind: str, rates: list[int], secs: float) -> dict:
 def measure(quick: bool = False, frames: int | None = None) -> dict:
     rates = [2000, 5000] if quick else [2000, 5000, 10000, 20000, 40000]
     secs = 1.0 if quick else 3.0
-    b = sweep("bridge", rates, secs)
-    z = sweep("bare", rates, secs)
+    sweeps = {
+        "bridge": sweep("bridge", rates, secs),
+        "relay": sweep("relay", rates, secs),
+        "bare": sweep("bare", rates, secs),
+        "bridge_dropping": sweep("bridge", rates, secs, drop=True),
+        "relay_dropping": sweep("relay", rates, secs, drop=True),
+    }
+    # The daemon never loses what it read: decoded = published = written at every blocking step.
+    b = sweeps["bridge"]
+    kept = [a for s in b["steps"] for a in s["attempts"]] + [b["flat_out"]]
     fan = {}
     fan_secs = 1 if quick else 3
     for n in [1, 4] if quick else [1, 4, 16]:
@@ -128,32 +172,35 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         v["bridge_p99_vs_1_sub"] = ratio(v["bridge"]["latency"]["p99_us"], base["p99_us"])
         v["bridge_p50_vs_1_sub"] = ratio(v["bridge"]["latency"]["p50_us"], base["p50_us"])
     return {
-        "bridge": b,
-        "bare": z,
-        "max_zero_loss_fps": b["max_zero_loss_fps"],
-        "bare_max_zero_loss_fps": z["max_zero_loss_fps"],
-        "flat_out_received_fps": b["flat_out"]["received_fps"],
-        "bare_flat_out_received_fps": z["flat_out"]["received_fps"],
-        "flat_out_ratio": ratio(b["flat_out"]["received_fps"], z["flat_out"]["received_fps"]),
-        "target_met": b["max_zero_loss_fps"] >= TARGET_FPS,
+        "sweeps": sweeps,
+        "step_seconds": secs,
+        "daemon_read_all": all(a["decoded"] == a["published"] == a["written"] for a in kept),
+        "daemon_flat_out_fps": b["flat_out"]["write_fps"],
+        "max_zero_loss_fps": b["max_zero_loss_fps_first"],
+        "target_met": b["max_zero_loss_fps_first"] >= TARGET_FPS,
         "fanout_1000hz": fan,
     }
 
 
 def render(r: dict) -> str:
     rows = []
-    for kind in ("bridge", "bare"):
-        for s in r[kind]["steps"]:
-            rows.append([f"{kind} {s['target_fps']:,}/s", s["written"], s["write_fps"], s["decoded"], s["published"],
-                         s["received"], "/".join(map(str, s["lost_per_attempt"])), s["p50_us"], s["p99_us"], s["sender_cpu_pct"]])
-        f = r[kind]["flat_out"]
-        rows.append([f"{kind} flat out", f["written"], f["write_fps"], f["decoded"], f["published"], f["received"], f["lost"],
-                     None, None, f["sender_cpu_pct"]])
-    t1 = table("5a. sustained rate (frames/s; latency us; sender = daemon or bare publisher)", ["step", "written",
-               "write/s", "decoded", "published", "received", "lost (attempts)", "p50", "p99", "sender cpu%"], rows)
-    t1 += (f"\nmax zero-loss rate: bridge {r['max_zero_loss_fps']:,}/s, bare {r['bare_max_zero_loss_fps']:,}/s;"
-           f" flat out received: bridge {r['flat_out_received_fps']:,}/s, bare {r['bare_flat_out_received_fps']:,}/s"
-           f" (ratio {r['flat_out_ratio']}); target >= {TARGET_FPS:,}/s {'met' if r['target_met'] else 'MISSED'}")
+    for name, sw in r["sweeps"].items():
+        for s in sw["steps"]:
+            for k, a in enumerate(s["attempts"]):
+                rows.append([f"{name} {s['target_fps']:,}/s" + (f" (retry)" if k else ""), a["written"], a["write_fps"],
+                             a["dropped"], a["decoded"], a["published"], a["received"], a["lost"], a["p50_us"],
+                             a["sender_cpu_pct"]])
+        f = sw.get("flat_out")
+        if f:
+            rows.append([f"{name} flat out", f["written"], f["write_fps"], None, f["decoded"], f["published"],
+                         f["received"], f["lost"], None, f["sender_cpu_pct"]])
+    t1 = table("5a. sustained rate (frames/s; latency us; sender = daemon, relay or bare publisher)",
+               ["step", "written", "write/s", "dropped", "decoded", "published", "received", "lost", "p50", "sender cpu%"], rows)
+    rows = [[name, sw["writer"], sw["max_zero_loss_fps_first"], sw["max_zero_loss_fps"]] for name, sw in r["sweeps"].items()]
+    t1 += "\n" + table("5a. max zero-loss rate, one rule for every sender",
+                       ["sender", "pty writer", "first attempt", "with a retry"], rows)
+    t1 += (f"\ndaemon decoded = published = written at every blocking step: {r['daemon_read_all']};"
+           f" target >= {TARGET_FPS:,}/s (bridge, first attempt) {'met' if r['target_met'] else 'MISSED'}")
     rows = []
     for n, v in r["fanout_1000hz"].items():
         b, z = v["bridge"], v["bare"]
