@@ -124,13 +124,13 @@ def wait_status(session, prefix: str, procs: list, *, state: str | None = None, 
 class Child:
     """One child process: stdin/stdout pipes for line commands, stderr to a file."""
 
-    def __init__(self, name: str, args: list[str]) -> None:
+    def __init__(self, name: str, args: list[str], env: dict[str, str] | None = None, cwd: Path | None = None) -> None:
         self.name = name
         self.args = args
         self._err = tempfile.TemporaryFile()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(
-            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env, cwd=str(ROOT)
+            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env, cwd=str(cwd or ROOT)
         )
         self.pid = self.proc.pid
         self._buf = b""
@@ -198,8 +198,8 @@ class Procs:
     def __init__(self) -> None:
         self.children: list[Child] = []
 
-    def start(self, name: str, args: list[str]) -> Child:
-        c = Child(name, args)
+    def start(self, name: str, args: list[str], env: dict[str, str] | None = None, cwd: Path | None = None) -> Child:
+        c = Child(name, args, env, cwd)
         self.children.append(c)
         return c
 
@@ -224,9 +224,10 @@ class Procs:
 
 
 def daemon_args(port_path: str | None, prefix: str, *, listen: int | None = None, connect: int | None = None,
-                extra: tuple[str, ...] = (), wrap: tuple[str, ...] = ()) -> list[str]:
-    """`python -m mcu_bridge run ...`; `wrap` prefixes it (a profiler)."""
-    args = [*wrap, PY, "-m", "mcu_bridge", "run", "--prefix", prefix, "--motion-timeout", "0", "--log-level", "warning"]
+                extra: tuple[str, ...] = (), wrap: tuple[str, ...] = (), entry: tuple[str, ...] = ()) -> list[str]:
+    """`python -m mcu_bridge run ...`; `wrap` prefixes it (a profiler);
+    `entry` replaces `-m mcu_bridge` (a script that runs the same CLI)."""
+    args = [*wrap, PY, *(entry or ("-m", "mcu_bridge")), "run", "--prefix", prefix, "--motion-timeout", "0", "--log-level", "warning"]
     if port_path is not None:
         args += ["--port", port_path]
     if listen is not None:
@@ -234,6 +235,28 @@ def daemon_args(port_path: str | None, prefix: str, *, listen: int | None = None
     if connect is not None:
         args += ["--mode", "client", "--connect", endpoint(connect)]
     return args + list(extra)
+
+
+#: A git ref whose daemon runs beside the current one ("bridge_before"), set
+#: by run.py --before REF: a before/after comparison in the same run.
+BEFORE_REF: str | None = os.environ.get("MCU_BENCH_BEFORE") or None
+_checkouts: dict[str, Path] = {}
+
+
+def checkout(ref: str) -> Path:
+    """A directory holding `mcu_bridge/` as of git `ref` (git archive, once
+    per process, removed at exit). `python -m mcu_bridge` started there runs
+    that version: the current directory comes first on sys.path."""
+    if ref not in _checkouts:
+        import atexit
+        import shutil
+
+        d = Path(tempfile.mkdtemp(prefix="mcub-before-"))
+        atexit.register(shutil.rmtree, d, True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "mcu_bridge"], capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", str(d)], input=archive.stdout, check=True)
+        _checkouts[ref] = d
+    return _checkouts[ref]
 
 
 def script(name: str, *args: str) -> list[str]:

@@ -50,12 +50,21 @@ class BridgeSource:
 
     kind = "bridge"
 
-    def __init__(self, procs: Procs, pty: Pty, *, extra: tuple[str, ...] = (), wrap: tuple[str, ...] = ()) -> None:
+    def __init__(self, procs: Procs, pty: Pty, *, extra: tuple[str, ...] = (), wrap: tuple[str, ...] = (),
+                 entry: tuple[str, ...] = (), env: dict[str, str] | None = None, before: str | None = None) -> None:
+        """`before`: run the daemon of that git ref instead (kind "bridge_before")."""
         self.pty = pty
+        cwd = None
+        if before:
+            from _common import checkout
+
+            cwd = checkout(before)
+            self.kind = "bridge_before"
         self.zport = free_port()
         self.prefix = unique_prefix("b")
         self.key = f"{self.prefix}/data"
-        self.proc = procs.start("daemon", daemon_args(pty.path, self.prefix, listen=self.zport, extra=extra, wrap=wrap))
+        self.proc = procs.start("daemon", daemon_args(pty.path, self.prefix, listen=self.zport, extra=extra, wrap=wrap,
+                                                      entry=entry), env, cwd)
         self.session = open_client(self.zport)
         try:
             wait_status(self.session, self.prefix, [self.proc], state="connected")
@@ -160,7 +169,13 @@ class RelaySource(PtyFloorSource):
         self._warm = WARM_SEQ
 
 
-PTY_BASELINES = {"pty_floor": PtyFloorSource, "relay": RelaySource}
+def _before_source(procs: Procs, pty: Pty):
+    from _common import BEFORE_REF
+
+    return BridgeSource(procs, pty, before=BEFORE_REF)
+
+
+PTY_BASELINES = {"pty_floor": PtyFloorSource, "relay": RelaySource, "bridge_before": _before_source}
 
 
 class Subscribers:
@@ -298,9 +313,11 @@ def pubsub_pair(rate: float, count: int, n_subs: int = 1, *, resources: bool = F
     with contextlib.ExitStack() as stack, Procs() as procs:  # the processes end before their ptys close
         pty = stack.enter_context(Pty())
         b = BridgeSource(procs, pty)
+        extra: list = []
         try:
             z = BareSource(procs)
-            extra = [PTY_BASELINES[k](procs, stack.enter_context(Pty())) for k in baselines]
+            for k in baselines:
+                extra.append(PTY_BASELINES[k](procs, stack.enter_context(Pty())))
             sources = [b, z, *extra]
             subs = [Subscribers(procs, src, n_subs) for src in sources]
             for src, sb in zip(sources, subs):
@@ -354,4 +371,5 @@ def pubsub_pair(rate: float, count: int, n_subs: int = 1, *, resources: bool = F
             out["runs"] = runs
             return out
         finally:
-            b.close()
+            for src in (b, *extra):
+                src.close()

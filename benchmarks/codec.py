@@ -73,6 +73,11 @@ def measure(count: int, runs: int = 5) -> dict:
         for off in range(3, len(data), 116):
             unpack(data, off)
 
+    # What the bridge publishes per frame: the JSON of each of the 256 distinct
+    # frames (sizes vary with the floats' digits) and its attachment.
+    sizes = [len(encoder.encode(f)) for f in FrameDecoder().feed(make_stream(256))]
+    attachment = len(b'{"seq":%d,"rx_ns":%d}' % (1_000_000, time.time_ns()))
+
     t_dec = best_of(runs, decode)
     t_json = best_of(runs, decode_json)
     t_floor = best_of(runs, floor)
@@ -82,6 +87,8 @@ def measure(count: int, runs: int = 5) -> dict:
         "decode_json_fps": round(count / t_json),
         "struct_unpack_fps": round(count / t_floor),
         "decode_vs_unpack": round(t_dec / t_floor, 2),
+        "payload_bytes": {"frames": len(sizes), "min": min(sizes), "max": max(sizes),
+                          "mean": round(sum(sizes) / len(sizes), 1), "attachment": attachment},
     }
 
 

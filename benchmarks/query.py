@@ -11,6 +11,16 @@ CommandDecoder, matched by x = the query number); `reply` = the
 Baseline: the same get to a `_bare.py queryable` process; `deliver` = its
 CLOCK_MONOTONIC at the query callback (carried back in the reply), `reply`
 = the reply callback here. The queries go one at a time.
+
+Profile (`profile`): a third run on `_stamped_daemon.py`, the same daemon
+with CLOCK_MONOTONIC stamps at each stage of the command path (see that
+file), so each query's time splits into: get -> queryable callback (Zenoh,
+client to daemon), the hand-off to the loop, parsing and validation, the
+task start, the router, the writer task, the write, the pty hop to the
+bytes read here, the drain and reply, and the reply's way back. Medians of
+each stage over the queries (with run.py --before REF, the daemon of
+git REF is measured too, `bridge_before`); the stamps cost a little, so the stamped
+run's total is a bit above the plain run's.
 """
 
 from __future__ import annotations
@@ -21,12 +31,15 @@ import sys
 import threading
 import time
 
-from _common import Procs, Pty, free_port, lat_stats, module_main, open_client, ratio, script, table
+from pathlib import Path
+
+import _common
+from _common import HERE, Procs, Pty, free_port, lat_stats, module_main, open_client, percentile, ratio, script, table
 from _pubsub import BridgeSource, unique_prefix
 from mcu_bridge.protocol import InverseKinematics
 
 
-def _run_gets(session, selector: str, n: int, warm: int, deliver) -> dict:
+def _run_gets(session, selector: str, n: int, warm: int, deliver, keep: bool = False) -> dict:
     """`deliver(i, t0)` blocks until query i reached its target; returns its ns."""
     got = threading.Event()
     box: dict = {}
@@ -37,6 +50,7 @@ def _run_gets(session, selector: str, n: int, warm: int, deliver) -> dict:
         got.set()
 
     d_lat, r_lat, errors = [], [], 0
+    raw = []  # (i, t0, t_deliver, t_reply) of every query, for the profile
     for i in range(warm + n):
         got.clear()
         box.clear()
@@ -47,16 +61,72 @@ def _run_gets(session, selector: str, n: int, warm: int, deliver) -> dict:
         if not got.wait(5.0) or box.get("reply") is None or t_del is None:
             errors += 1
             continue
+        raw.append((i, t0, t_del, box["t"]))
         if i >= warm:
             d_lat.append(t_del - t0)
             r_lat.append(box["t"] - t0)
         time.sleep(0.002)
-    return {"queries": n, "errors": errors, "deliver": lat_stats(d_lat), "reply": lat_stats(r_lat)}
+    out = {"queries": n, "errors": errors, "deliver": lat_stats(d_lat), "reply": lat_stats(r_lat)}
+    if keep:
+        out["raw"] = raw
+    return out
 
 
-def bridge(n: int, warm: int) -> dict:
+STAGES = ["thread", "loop", "parsed", "task", "send", "write", "written", "reply", "replied"]
+# (label, from, to): the stages of one command, in the order they happen.
+SPANS = [
+    ("get -> queryable callback (Zenoh, client to daemon)", "t0", "thread"),
+    ("hand-off: Zenoh thread -> event loop", "thread", "loop"),
+    ("parse + validate the JSON", "loop", "parsed"),
+    ("query task starts", "parsed", "task"),
+    ("router (checks, counters)", "task", "send"),
+    ("writer task takes the command", "send", "write"),
+    ("os.write to the pty", "write", "written"),
+    ("pty hop: written -> bytes read by the benchmark", "written", "deliver"),
+    ("drain + router returns -> reply starts", "written", "reply"),
+    ("query.reply", "reply", "replied"),
+    ("reply's way back to the querier", "replied", "reply_rx"),
+    ("total: get -> bytes at the pty", "t0", "deliver"),
+    ("total: get -> reply", "t0", "reply_rx"),
+]
+
+
+def profile(raw: list, stamps: list, warm: int) -> list[dict]:
+    """Median and p90 (us) of each span over the queries after the warm-up.
+    Query k's stamps are the k-th run of stamps that starts at "thread"
+    (one query at a time, so they cannot interleave)."""
+    per_query: list[dict] = []
+    for stage, ns in stamps:
+        if stage == "thread":
+            per_query.append({})
+        if per_query and stage not in per_query[-1]:
+            per_query[-1][stage] = ns
+    if len(per_query) != len(raw):
+        return [{"span": f"stamps of {len(per_query)} queries for {len(raw)} sent: not matched", "p50_us": None, "p90_us": None, "n": 0}]
+    rows = []
+    for label, a, b in SPANS:
+        vals = []
+        for (i, t0, t_del, t_rep), st in zip(raw, per_query):
+            if i < warm:
+                continue
+            st = {**st, "t0": t0, "deliver": t_del, "reply_rx": t_rep}
+            if a in st and b in st:
+                vals.append(st[b] - st[a])
+        v = sorted(vals)
+        rows.append({"span": label, "n": len(v), "p50_us": round(percentile(v, 50) / 1e3, 1) if v else None,
+                     "p90_us": round(percentile(v, 90) / 1e3, 1) if v else None})
+    return rows
+
+
+def bridge(n: int, warm: int, *, stamps_file: str | None = None, before: str | None = None) -> dict:
     with Pty() as pty, Procs() as procs:  # the daemon ends before its pty closes
-        src = BridgeSource(procs, pty)
+        if before:
+            src = BridgeSource(procs, pty, before=before)
+        elif stamps_file:
+            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),),
+                               env={"MCU_BENCH_STAMPS": stamps_file})
+        else:
+            src = BridgeSource(procs, pty)
         try:
 
             def deliver(i, t0, box, got):
@@ -68,7 +138,7 @@ def bridge(n: int, warm: int) -> dict:
                     select.select([pty.master], [], [], 0.5)
                 return None
 
-            r = _run_gets(src.session, f"{src.prefix}/cmd/inverse_kinematics", n, warm, deliver)
+            r = _run_gets(src.session, f"{src.prefix}/cmd/inverse_kinematics", n, warm, deliver, keep=bool(stamps_file))
             st = src.status() or {}
             r["daemon_commands_ok"] = (st.get("commands_ok") or {}).get("inverse_kinematics")
             return r
@@ -100,12 +170,37 @@ def bare(n: int, warm: int) -> dict:
             session.close()
 
 
+def stamped(n: int, warm: int) -> dict:
+    import os
+    import tempfile
+
+    fd, path = tempfile.mkstemp(prefix="mcub-stamps-", suffix=".json")
+    os.close(fd)
+    try:
+        r = bridge(n, warm, stamps_file=path)  # the daemon has exited (and written its stamps) on return
+        stamps = json.loads(Path(path).read_text() or "[]")
+    finally:
+        os.unlink(path)
+    raw = r.pop("raw")
+    r["profile"] = profile(raw, stamps, warm)
+    return r
+
+
 def measure(quick: bool = False, frames: int | None = None) -> dict:
     n = frames or (200 if quick else 1000)
     warm = 20
     b = bridge(n, warm)
     z = bare(n, warm)
+    p = stamped(min(n, 300), warm)
+    out = {}
+    if _common.BEFORE_REF:
+        bb = bridge(n, warm, before=_common.BEFORE_REF)
+        out = {"before_ref": _common.BEFORE_REF, "bridge_before": bb,
+               "before_deliver_p50_ratio": ratio(bb["deliver"]["p50_us"], z["deliver"]["p50_us"]),
+               "before_reply_p50_ratio": ratio(bb["reply"]["p50_us"], z["reply"]["p50_us"])}
     return {
+        **out,
+        "stamped": p,
         "bridge": b,
         "bare": z,
         "deliver_p50_ratio": ratio(b["deliver"]["p50_us"], z["deliver"]["p50_us"]),
@@ -123,7 +218,9 @@ def render(r: dict) -> str:
         rows.append([f"{kind}: get -> reply", None, None, x["reply"]["p50_us"], x["reply"]["p99_us"], x["reply"]["max_us"]])
     rows.append(["bridge/bare: delivery", None, None, r["deliver_p50_ratio"], r["deliver_p99_ratio"], None])
     rows.append(["bridge/bare: reply", None, None, r["reply_p50_ratio"], r["reply_p99_ratio"], None])
-    return table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
+    t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
+    rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"]] for x in r["stamped"]["profile"]]
+    return t + "\n" + table("3b. where a command's time goes (stamped daemon, us)", ["span", "queries", "p50", "p90"], rows)
 
 
 def main() -> None:

@@ -12,7 +12,8 @@ every live thread's /proc/<pid>/task/*/schedstat run time (ns resolution)
 over the run, as % of one core; memory is VmRSS at the end and VmHWM (peak
 RSS). Before the stream, every process is measured idle (connected, one
 subscriber, no frames), with the daemon's per-thread wake-ups: which
-threads wake, how often, and what each wake-up costs. Both the relay and
+threads wake, how often, and what each wake-up costs. With run.py --before REF, the daemon of git REF runs beside them too
+(`bridge_before`): a before/after comparison in the same run. Both the relay and
 the bare publisher import the same libraries (msgspec, mcu_bridge.protocol
 for the payloads) as the daemon.
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import sys
 
+import _common
 from _common import module_main, ratio, table
 from _pubsub import pubsub_pair
 
@@ -34,7 +36,9 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     secs = 2 if quick else 10
     count = frames or 100 * secs
     repeats = 2 if quick else 3
-    r = pubsub_pair(100, count, resources=True, idle=2 if quick else 10, baselines=("relay",), repeats=repeats)
+    before = _common.BEFORE_REF
+    r = pubsub_pair(100, count, resources=True, idle=2 if quick else 10,
+                    baselines=("relay", "bridge_before") if before else ("relay",), repeats=repeats)
     runs = []
     for run in r["runs"]:
         b, rl, z = run["bridge"], run["relay"], run["bare"]
@@ -47,9 +51,13 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
             "lost": {k: run[k]["lost"] for k in ("bridge", "relay", "bare")},
             "daemon_threads": run["daemon_threads"],
         })
+        if before:
+            runs[-1]["before_cpu_pct"] = run["bridge_before"]["cpu_pct"]
+            runs[-1]["vs_before"] = ratio(b["cpu_pct"], run["bridge_before"]["cpu_pct"])
     last = r["runs"][-1]
     vs_relay = [x["vs_relay"] for x in runs]
     return {
+        "before_ref": before,
         "seconds": round(count / 100, 1),
         "repeats": repeats,
         "runs": runs,
@@ -78,12 +86,13 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
 
 def render(r: dict) -> str:
     idle = r["idle_cpu_pct"]
-    rows = [["idle (connected, no frames)", idle["bridge"], idle["relay"], idle["bare"], None, None]]
+    rows = [["idle (connected, no frames)", idle["bridge"], idle["relay"], idle["bare"], None, None, idle.get("bridge_before")]]
     for i, x in enumerate(r["runs"], 1):
-        rows.append([f"100 Hz, run {i}", x["daemon_cpu_pct"], x["relay_cpu_pct"], x["bare_cpu_pct"], x["vs_relay"], x["vs_bare"]])
-    rows.append(["peak RSS MB", r["daemon_peak_rss_mb"], r["relay_peak_rss_mb"], r["bare_peak_rss_mb"], None, r["rss_ratio"]])
+        rows.append([f"100 Hz, run {i}", x["daemon_cpu_pct"], x["relay_cpu_pct"], x["bare_cpu_pct"], x["vs_relay"], x["vs_bare"],
+                     x.get("before_cpu_pct")])
+    rows.append(["peak RSS MB", r["daemon_peak_rss_mb"], r["relay_peak_rss_mb"], r["bare_peak_rss_mb"], None, r["rss_ratio"], None])
     t = table(f"4. CPU (% of one core) and memory, {r['repeats']} x {r['seconds']} s at 100 Hz",
-              ["what", "daemon", "relay", "bare", "daemon/relay", "daemon/bare"], rows)
+              ["what", "daemon", "relay", "bare", "daemon/relay", "daemon/bare", f"daemon of {r['before_ref']}"], rows)
     rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["daemon_idle_threads"]]
     t += "\n" + table(f"4b. daemon threads idle ({r['idle_seconds']} s)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
     rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["runs"][0]["daemon_threads"]]

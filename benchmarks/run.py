@@ -1,7 +1,7 @@
 """mcu-bridge benchmarks: every figure is a comparison measured side by side
 in the same run (absolute times drift on a shared machine; ratios hold).
 
-    python benchmarks/run.py [--quick] [--only NAME ...] [--frames N] [--json FILE]
+    python benchmarks/run.py [--quick] [--only NAME ...] [--frames N] [--json FILE] [--before REF]
 
 Measures (NAME): codec, latency, query, resources, throughput, fleet.
 --quick runs in under a minute (shorter runs, fleet of 1 and 4);
@@ -14,6 +14,9 @@ machine (CPU model, cores, memory, kernel, load average before and after),
 the versions (Python, Zenoh, msgspec, pyserial, the bridge and its git
 commit) and every figure of every measure. `benchmarks/report.py` renders
 RESULTS.md's tables and the README's benchmark table from such a file.
+--before REF also runs the daemon of git REF (git archive into a temporary
+directory) beside the current one in `resources` and `query`, so a change
+is measured before/after in the same run.
 Exit status 1 if a measure failed (its JSON entry then holds "error").
 """
 
@@ -165,12 +168,19 @@ def main(argv=None) -> int:
     ap.add_argument("--only", nargs="+", action="extend", choices=list(MEASURES), metavar="NAME",
                     help=f"run only these ({', '.join(MEASURES)})")
     ap.add_argument("--frames", type=int, help="cap frame/query counts (smoke tests)")
+    ap.add_argument("--before", metavar="REF", help="also run the daemon of git REF beside the current one "
+                    "(resources, query): before/after in the same run")
     ap.add_argument("--json", metavar="FILE", help="also write every figure, with date, machine and versions, to FILE")
     args = ap.parse_args(argv)
     names = [n for n in MEASURES if not args.only or n in args.only]
+    if args.before:
+        import _common
+
+        _common.BEFORE_REF = args.before
 
     started = time.monotonic()
-    results: dict = {"meta": {**machine_facts(), "quick": args.quick, "frames": args.frames, "measures": names}}
+    results: dict = {"meta": {**machine_facts(), "quick": args.quick, "frames": args.frames, "measures": names,
+                              "before_ref": args.before}}
     failed = False
     for name in names:
         fn, render = MEASURES[name]

@@ -1,0 +1,418 @@
+"""RESULTS.md's tables and the README's benchmark table, rendered from a
+results file written by `run.py --json`: no figure is typed in by hand.
+
+    python benchmarks/report.py [RESULTS_JSON]          # rewrite the blocks
+    python benchmarks/report.py [RESULTS_JSON] --check  # exit 1 if a block is stale
+
+RESULTS_JSON defaults to benchmarks/results.json (the committed full run).
+Each generated block sits between `<!-- report:NAME -->` and
+`<!-- /report:NAME -->` in benchmarks/RESULTS.md or README.md; the prose
+around the blocks is written by hand and carries no figure. A measure
+missing from the results renders as "(not in this results file)".
+tests/test_benchmarks_report.py checks that the committed files match the
+committed results file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import re
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+DEFAULT_RESULTS = HERE / "results.json"
+TARGETS = {"RESULTS.md": HERE / "RESULTS.md", "README.md": ROOT / "README.md"}
+MISSING = "(not in this results file)"
+
+# --- formatting ------------------------------------------------------------------
+
+
+def fmt(x, digits: int | None = None) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, int):
+        return f"{x:,}"
+    if isinstance(x, float):
+        if digits is not None:
+            return f"{x:,.{digits}f}"
+        return f"{x:,.1f}" if abs(x) >= 10 else f"{x:.2f}"
+    return str(x)
+
+
+def pct(x) -> str:
+    return "–" if x is None else f"{x:.2f} %"
+
+
+def span(values: list, digits: int = 2, unit: str = "") -> str:
+    """"a" if all equal, else "min–max" (the spread of repeated runs)."""
+    v = [x for x in values if x is not None]
+    if not v:
+        return "–"
+    lo, hi = min(v), max(v)
+    if f"{lo:.{digits}f}" == f"{hi:.{digits}f}":
+        return f"{lo:.{digits}f}{unit}"
+    return f"{lo:.{digits}f}–{hi:.{digits}f}{unit}"
+
+
+def md_table(header: list[str], rows: list[list], align: str | None = None) -> str:
+    align = align or ("l" + "r" * (len(header) - 1))
+    sep = ["---" if a == "l" else "---:" for a in align]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(sep) + "|"]
+    for r in rows:
+        lines.append("| " + " | ".join(c if isinstance(c, str) else fmt(c) for c in r) + " |")
+    return "\n".join(lines)
+
+
+def _ok(res: dict, name: str) -> dict | None:
+    r = res.get(name)
+    return r if isinstance(r, dict) and "error" not in r else None
+
+
+# --- blocks ------------------------------------------------------------------------
+
+
+def block_run(res: dict) -> str:
+    m = res["meta"]
+    mach, ver = m.get("machine", {}), m.get("versions", {})
+    load = f"{fmt(mach.get('load_avg_start', [None])[0])} at the start, {fmt((mach.get('load_avg_end') or [None])[0])} at the end"
+    kind = "quick" if m.get("quick") else "full"
+    commit = (ver.get("git_commit") or "?")[:10] + (" (with uncommitted changes)" if ver.get("git_dirty") else "")
+    return "\n".join([
+        f"- run: `benchmarks/run.py` ({kind}), {m['date']}, {fmt(m.get('seconds'))} s, commit {commit}",
+        f"- machine: {mach.get('cpus')} × {mach.get('cpu_model')}, {fmt(mach.get('mem_total_mb'))} MB, Linux {mach.get('kernel')}",
+        f"- load: the machine was shared with other sessions' test suites; 1-minute load average {load}",
+        "- versions: " + ", ".join(f"{k} {v}" for k, v in ver.items() if k not in ("git_commit", "git_dirty") and v),
+    ])
+
+
+def block_targets(res: dict) -> str:
+    t = res.get("targets")
+    if not t:
+        return MISSING
+    rows = [[f"`{k}`", fmt(v["value"]), "met" if v["met"] else "**missed**"] for k, v in t.items()]
+    return md_table(["target", "this run", "result"], rows, "lrl")
+
+
+def block_codec(res: dict) -> str:
+    c = _ok(res, "codec")
+    if not c:
+        return MISSING
+    floor = c["struct_unpack_fps"]
+    rows = [
+        ["FrameDecoder.feed, 116-byte frames in 4 KiB chunks", c["decode_fps"], fmt(floor / c["decode_fps"])],
+        ["decode + msgspec JSON encode", c["decode_json_fps"], fmt(floor / c["decode_json_fps"])],
+        ["`struct.unpack_from` loop over the same bytes (floor)", floor, "1.00"],
+    ]
+    return md_table(["what", "frames/s", "x the floor's cost"], rows)
+
+
+def block_latency(res: dict) -> str:
+    lat = _ok(res, "latency")
+    if not lat:
+        return MISSING
+    rows = []
+    for name, v in lat.items():
+        hz = name.replace("hz", " Hz")
+        for kind in ("bridge", "relay", "pty_floor", "bare"):
+            x = v.get(kind)
+            if not x:
+                continue
+            L = x["latency"]
+            pty = kind != "bare"
+            rows.append([f"{hz} {kind}", x["sent"], x["lost"], L["p50_us"], L["p99_us"],
+                         x["to_rx"]["p50_us"] if pty else None, x["from_rx"]["p50_us"] if pty else None])
+        rows.append([f"**{hz} bridge/bare**", "", "", f"**{fmt(v['p50_ratio'])}**", fmt(v["p99_ratio"]), "", ""])
+        if "bridge_vs_relay_p50" in v:
+            rows.append([f"{hz} bridge/relay", "", "", fmt(v["bridge_vs_relay_p50"]), fmt(v["bridge_vs_relay_p99"]), "", ""])
+        rows.append([f"{hz} pty_floor/bare", "", "", fmt(v["floor_p50_ratio"]), fmt(v["floor_p99_ratio"]), "", ""])
+    return md_table(["scenario", "frames", "lost", "p50", "p99", "pty→read p50", "read→sub p50"], rows)
+
+
+def block_query(res: dict) -> str:
+    q = _ok(res, "query")
+    if not q:
+        return MISSING
+    b, z = q["bridge"], q["bare"]
+    rows = [
+        ["bridge: get → bytes at the pty master", b["queries"], b["errors"], b["deliver"]["p50_us"], b["deliver"]["p99_us"]],
+        ["bridge: get → reply", "", "", b["reply"]["p50_us"], b["reply"]["p99_us"]],
+        ["bare: get → queryable callback", z["queries"], z["errors"], z["deliver"]["p50_us"], z["deliver"]["p99_us"]],
+        ["bare: get → reply", "", "", z["reply"]["p50_us"], z["reply"]["p99_us"]],
+        ["**bridge/bare, delivery / reply**", "", "",
+         f"**{fmt(q['deliver_p50_ratio'])} / {fmt(q['reply_p50_ratio'])}**",
+         f"{fmt(q['deliver_p99_ratio'])} / {fmt(q['reply_p99_ratio'])}"],
+    ]
+    return md_table(["path", "queries", "errors", "p50", "p99"], rows)
+
+
+def block_query_profile(res: dict) -> str:
+    q = _ok(res, "query")
+    if not q or "stamped" not in q:
+        return MISSING
+    rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"]] for x in q["stamped"]["profile"]]
+    return md_table(["span", "queries", "p50 µs", "p90 µs"], rows)
+
+
+def block_resources(res: dict) -> str:
+    r = _ok(res, "resources")
+    if not r:
+        return MISSING
+    idle = r["idle_cpu_pct"]
+    rows = [[f"idle (connected, one subscriber, no frames), {fmt(r['idle_seconds'])} s",
+             pct(idle["bridge"]), pct(idle.get("relay")), pct(idle.get("bare")), "", ""]]
+    for i, x in enumerate(r["runs"], 1):
+        rows.append([f"100 Hz, run {i} of {len(r['runs'])}, {fmt(r['seconds'])} s", pct(x["daemon_cpu_pct"]),
+                     pct(x["relay_cpu_pct"]), pct(x["bare_cpu_pct"]), fmt(x["vs_relay"]), fmt(x["vs_bare"])])
+    rows.append(["peak RSS (MB)", fmt(r["daemon_peak_rss_mb"]), fmt(r["relay_peak_rss_mb"]), fmt(r["bare_peak_rss_mb"]),
+                 "", fmt(r["rss_ratio"])])
+    return md_table(["what", "daemon", "relay", "bare publisher", "daemon/relay", "daemon/bare"], rows)
+
+
+def _threads(rows: list[dict]) -> str:
+    return md_table(["thread", "wake-ups/s", "% of a core", "µs per wake-up"],
+                    [[x["thread"], x["wakeups_per_s"], fmt(x["cpu_pct"], 3), x["us_per_wakeup"]] for x in rows])
+
+
+def block_threads_idle(res: dict) -> str:
+    r = _ok(res, "resources")
+    return _threads(r["daemon_idle_threads"]) if r else MISSING
+
+
+def block_threads_100hz(res: dict) -> str:
+    r = _ok(res, "resources")
+    return _threads(r["runs"][0]["daemon_threads"]) if r else MISSING
+
+
+def block_sweep(res: dict) -> str:
+    th = _ok(res, "throughput")
+    if not th:
+        return MISSING
+    rows = []
+    for name, sw in th["sweeps"].items():
+        for s in sw["steps"]:
+            for k, a in enumerate(s["attempts"]):
+                rows.append([f"{name} {s['target_fps']:,}/s" + (" (2nd attempt)" if k else ""), sw["writer"], a["written"],
+                             a["dropped"] if sw["writer"] == "dropping" else None, a["decoded"], a["received"], a["lost"],
+                             a["p50_us"], a["sender_cpu_pct"]])
+        f = sw.get("flat_out")
+        if f:
+            rows.append([f"{name} flat out ({f['write_fps']:,}/s written)", sw["writer"], f["written"], None, f["decoded"],
+                         f["received"], f["lost"], None, f["sender_cpu_pct"]])
+    return md_table(["step", "pty writer", "written", "dropped at the pty", "decoded", "received", "lost", "p50 µs",
+                     "sender % core"], rows, "llrrrrrrr")
+
+
+def block_loss_free(res: dict) -> str:
+    th = _ok(res, "throughput")
+    if not th:
+        return MISSING
+    rows = [[name, sw["writer"], sw["max_zero_loss_fps_first"], sw["max_zero_loss_fps"]] for name, sw in th["sweeps"].items()]
+    return md_table(["sender", "pty writer", "first attempt", "with one retry"], rows, "llrr")
+
+
+def block_fanout(res: dict) -> str:
+    th = _ok(res, "throughput")
+    if not th:
+        return MISSING
+    rows = []
+    for n, v in th["fanout_1000hz"].items():
+        b, z = v["bridge"], v["bare"]
+        rows.append([n, b["latency"]["p50_us"], z["latency"]["p50_us"], v["p50_ratio"], v["bridge_p50_vs_1_sub"],
+                     f"{b['lost']} / {z['lost']}", b["cpu_pct"]])
+    return md_table(["subscribers", "bridge p50", "bare p50", "p50 ratio", "bridge p50 vs 1 subscriber",
+                     "lost (bridge / bare)", "daemon % core"], rows)
+
+
+def block_fleet(res: dict) -> str:
+    fl = _ok(res, "fleet")
+    if not fl:
+        return MISSING
+    rows = []
+    for n, v in fl.items():
+        for kind in ("bridge", "bare"):
+            x = v[kind]
+            if "error" in x:
+                rows.append([f"N={n} {kind}", 100 * int(n), f"failed: {x['error'][:80]}", "", "", "", "", "", ""])
+                continue
+            rows.append([f"N={n} {kind}", x["expected_fps"], x["received_fps"], x["lost"],
+                         f"{x['per_robot_fps_min']:.0f}–{x['per_robot_fps_max']:.0f}", x["latency"]["p50_us"],
+                         x["latency"]["p99_us"], x["senders_cpu_pct"], x["router_cpu_pct"]])
+    return md_table(["fleet", "expected/s", "received/s", "lost", "per robot/s", "p50 µs", "p99 µs", "senders % core",
+                     "router % core"], rows)
+
+
+def fleet_model(res: dict) -> dict | None:
+    """What one router carries, from the measured fleet: payload size,
+    messages/s and bytes/s at 100 Hz x N robots, and the router's CPU per
+    message (from the largest fleet that ran without loss)."""
+    fl = _ok(res, "fleet")
+    if not fl:
+        return None
+    payload = (_ok(res, "codec") or {}).get("payload_bytes")
+    best = None
+    for n, v in fl.items():
+        if not n.isdigit():
+            continue
+        b = v.get("bridge", {})
+        if "error" in b or b.get("lost", 1) != 0 or not b.get("received_fps"):
+            continue
+        if best is None or int(n) > best[0]:
+            best = (int(n), b)
+    if best is None:
+        return None
+    n, b = best
+    us_per_msg = 1e6 * (b["router_cpu_pct"] / 100) / b["received_fps"] if b["received_fps"] else None
+    return {"robots": n, "received_fps": b["received_fps"], "router_cpu_pct": b["router_cpu_pct"],
+            "router_us_per_msg": us_per_msg, "payload": payload}
+
+
+def block_fleet_model(res: dict) -> str:
+    m = fleet_model(res)
+    if m is None:
+        return MISSING
+    p = m["payload"]
+    mean = p["mean"] if p else None
+    lines = []
+    if p:
+        lines.append(f"- payload: {p['min']}–{p['max']} bytes of JSON (mean {mean:.0f}), measured over the "
+                     f"{p['frames']} template frames, plus an attachment of about {p['attachment']} bytes")
+    lines.append(f"- measured here: {m['robots']} robots, {fmt(m['received_fps'])} messages/s through the router at "
+                 f"{fmt(m['router_cpu_pct'])} % of one core: {fmt(m['router_us_per_msg'])} µs of router CPU per message "
+                 "(one publisher in, one subscriber out)")
+    if m["router_us_per_msg"]:
+        per_core = 1e6 / m["router_us_per_msg"]
+        lines.append(f"- at that cost one router core forwards about {per_core:,.0f} messages/s: "
+                     f"{per_core / 100:,.0f} robots at 100 Hz with one subscriber each")
+    if mean:
+        rows = []
+        for n in (1, 16, 64, 256, 1000):
+            msgs = 100 * n
+            mbit = msgs * (mean + (p["attachment"] if p else 0)) * 8 / 1e6
+            cpu = msgs * m["router_us_per_msg"] / 1e4 if m["router_us_per_msg"] else None
+            rows.append([n, msgs, f"{mbit:,.1f}", f"{cpu:,.0f} %" if cpu is not None else "–"])
+        lines.append("")
+        lines.append(md_table(["robots at 100 Hz", "messages/s into the router", "Mbit/s of payload",
+                               "router CPU at the measured cost (% of one core)"], rows))
+    return "\n".join(lines)
+
+
+def block_readme(res: dict) -> str:
+    rows = []
+    c = _ok(res, "codec")
+    if c:
+        rows.append(["decode, 116-byte frames", f"{c['decode_fps']:,} frames/s; {c['decode_json_fps']:,} with JSON",
+                     f"`struct.unpack_from` loop: {c['struct_unpack_fps']:,}/s"])
+    lat = _ok(res, "latency")
+    if lat and {"100hz", "1000hz"} <= set(lat):
+        a, b = lat["100hz"], lat["1000hz"]
+        rows.append(["serial → subscriber p50, 100 Hz / 1 kHz",
+                     f"{fmt(a['p50_ratio'])}x / {fmt(b['p50_ratio'])}x a bare Zenoh publisher",
+                     f"like-for-like relay: {fmt(a.get('relay_p50_ratio'))}x / {fmt(b.get('relay_p50_ratio'))}x"])
+    r = _ok(res, "resources")
+    if r:
+        runs = r["runs"]
+        rows.append([f"CPU at 100 Hz, {len(runs)} runs", span([x["daemon_cpu_pct"] for x in runs], unit=" %") + " of one core",
+                     f"relay: {span([x['relay_cpu_pct'] for x in runs], unit=' %')}; bare publisher: "
+                     f"{span([x['bare_cpu_pct'] for x in runs], unit=' %')}"])
+        idle = r["idle_cpu_pct"]
+        rows.append(["CPU idle (connected, no frames)", pct(idle["bridge"]),
+                     f"relay: {pct(idle.get('relay'))}; bare publisher: {pct(idle.get('bare'))}"])
+        rows.append(["memory", f"{fmt(r['daemon_peak_rss_mb'])} MB peak RSS", f"bare publisher: {fmt(r['bare_peak_rss_mb'])} MB"])
+    th = _ok(res, "throughput")
+    if th:
+        sw = th["sweeps"]
+        rows.append(["loss-free rate, blocking pty writer (first attempt)", f"{sw['bridge']['max_zero_loss_fps_first']:,} frames/s",
+                     f"relay: {sw['relay']['max_zero_loss_fps_first']:,}/s; bare publisher: {sw['bare']['max_zero_loss_fps_first']:,}/s"])
+        if "bridge_dropping" in sw:
+            rows.append(["loss-free rate, dropping (firmware-like) writer (first attempt)",
+                         f"{sw['bridge_dropping']['max_zero_loss_fps_first']:,} frames/s",
+                         f"relay: {sw['relay_dropping']['max_zero_loss_fps_first']:,}/s"])
+    q = _ok(res, "query")
+    if q:
+        rows.append(["command p50: get → bytes at the MCU / → reply",
+                     f"{fmt(q['bridge']['deliver']['p50_us'])} / {fmt(q['bridge']['reply']['p50_us'])} µs "
+                     f"({fmt(q['deliver_p50_ratio'])}x / {fmt(q['reply_p50_ratio'])}x)",
+                     f"bare get → queryable: {fmt(q['bare']['deliver']['p50_us'])} / {fmt(q['bare']['reply']['p50_us'])} µs"])
+    fl = _ok(res, "fleet")
+    if fl:
+        sizes = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
+        if sizes:
+            n = max(sizes, key=int)
+            b, z = fl[n]["bridge"], fl[n]["bare"]
+            zs = f"{fmt(z['received_fps'])} received, {z['lost']} lost" if "error" not in z else "failed"
+            rows.append([f"{n} bridges behind one router", f"{fmt(b['received_fps'])} of {b['expected_fps']:,} frames/s received, "
+                         f"{b['lost']} lost", f"{n} bare publishers: {zs}"])
+    if not rows:
+        return MISSING
+    m = res["meta"]
+    table = md_table(["measure", "mcu-bridge", "baseline in the same run"], rows, "lll")
+    return table + f"\n\n(Generated by `benchmarks/report.py` from `benchmarks/results.json`: the run of {m['date']}.)"
+
+
+BLOCKS = {
+    "run": block_run,
+    "targets": block_targets,
+    "codec": block_codec,
+    "latency": block_latency,
+    "query": block_query,
+    "query-profile": block_query_profile,
+    "resources": block_resources,
+    "threads-idle": block_threads_idle,
+    "threads-100hz": block_threads_100hz,
+    "sweep": block_sweep,
+    "loss-free": block_loss_free,
+    "fanout": block_fanout,
+    "fleet": block_fleet,
+    "fleet-model": block_fleet_model,
+    "readme": block_readme,
+}
+
+_BLOCK = re.compile(r"(<!-- report:([\w-]+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
+
+
+def render_text(text: str, res: dict) -> str:
+    """`text` with every report block filled from `res`. Unknown block
+    names raise KeyError: a typo must not leave a stale table in place."""
+
+    def fill(m: re.Match) -> str:
+        name = m.group(2)
+        if name not in BLOCKS:
+            raise KeyError(f"unknown report block {name!r} (known: {', '.join(BLOCKS)})")
+        return m.group(1) + BLOCKS[name](res).rstrip("\n") + "\n" + m.group(4)
+
+    return _BLOCK.sub(fill, text)
+
+
+def blocks_in(text: str) -> list[str]:
+    return [m.group(2) for m in _BLOCK.finditer(text)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("results", nargs="?", default=str(DEFAULT_RESULTS))
+    ap.add_argument("--check", action="store_true", help="exit 1 (with a diff) if a file is not what the results give")
+    args = ap.parse_args(argv)
+    res = json.loads(Path(args.results).read_text())
+    stale = False
+    for label, path in TARGETS.items():
+        old = path.read_text()
+        new = render_text(old, res)
+        if new == old:
+            continue
+        if args.check:
+            stale = True
+            sys.stdout.writelines(difflib.unified_diff(old.splitlines(True), new.splitlines(True), label, label + " (generated)"))
+        else:
+            path.write_text(new)
+            print(f"updated {path.relative_to(ROOT)}")
+    return 1 if stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
