@@ -246,7 +246,11 @@ _checkouts: dict[str, Path] = {}
 def checkout(ref: str) -> Path:
     """A directory holding `mcu_bridge/` as of git `ref` (git archive, once
     per process, removed at exit). `python -m mcu_bridge` started there runs
-    that version: the current directory comes first on sys.path."""
+    that version: the current directory comes first on sys.path. A `ref`
+    that is a directory holding mcu_bridge/ is used as it is (a proposal
+    tried before it is committed)."""
+    if (Path(ref) / "mcu_bridge").is_dir():
+        return Path(ref).resolve()
     if ref not in _checkouts:
         import atexit
         import shutil

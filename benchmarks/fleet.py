@@ -13,7 +13,7 @@ daemon on the machine fails to start: see RESULTS.md).
 Baseline: N `_bare.py pub --connect <router> --key robotK/data --free-run 100`.
 Router: tests/zenoh_router.py. Lost = the gaps in each robot's attachment
 `seq` (the sender's count of its puts) seen by the subscriber over the
-window. Sizes 1, 16 and 64 (quick: 1 and 4); a size that cannot start or
+window. Sizes 1, 16, 32 and 64 (quick: 1 and 4); a size that cannot start or
 lost frames is reported as such, and the next size still runs. Latency = subscriber arrival minus the
 attachment's rx_ns (bridge: the serial read; baseline: the put), both
 CLOCK_REALTIME on this machine. The simulator does not stamp frames, so the
@@ -123,7 +123,7 @@ def fleet(kind: str, n: int, secs: float) -> dict:
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
-    sizes = [1, 4] if quick else [1, 16, 64]
+    sizes = [1, 4] if quick else [1, 16, 32, 64]
     secs = 1.5 if quick else 5.0
     out = {}
     for n in sizes:

@@ -238,13 +238,13 @@ def block_fleet(res: dict) -> str:
         for kind in ("bridge", "bare"):
             x = v[kind]
             if "error" in x:
-                rows.append([f"N={n} {kind}", 100 * int(n), f"failed: {x['error'][:80]}", "", "", "", "", "", ""])
+                rows.append([f"N={n} {kind}", 100 * int(n), "", f"failed: {x['error'][:80]}", "", "", "", "", "", ""])
                 continue
-            rows.append([f"N={n} {kind}", x["expected_fps"], x["received_fps"], x["lost"],
+            rows.append([f"N={n} {kind}", x["expected_fps"], x.get("published_fps"), x["received_fps"], x["lost"],
                          f"{x['per_robot_fps_min']:.0f}–{x['per_robot_fps_max']:.0f}", x["latency"]["p50_us"],
                          x["latency"]["p99_us"], x["senders_cpu_pct"], x["router_cpu_pct"]])
-    return md_table(["fleet", "expected/s", "received/s", "lost", "per robot/s", "p50 µs", "p99 µs", "senders % core",
-                     "router % core"], rows)
+    return md_table(["fleet", "expected/s", "decoded/s (daemons)", "received/s", "lost", "per robot/s", "p50 µs", "p99 µs",
+                     "senders % core", "router % core"], rows)
 
 
 def fleet_model(res: dict) -> dict | None:
@@ -302,6 +302,31 @@ def block_fleet_model(res: dict) -> str:
     return "\n".join(lines)
 
 
+def block_before_after(res: dict) -> str:
+    """The daemon of `run.py --before REF` against the current one, measured
+    in the same run (resources: at once, interleaved; query: one after the other)."""
+    r, q = _ok(res, "resources"), _ok(res, "query")
+    if not r and not q:
+        return MISSING
+    ref = (r or {}).get("before_ref") or (q or {}).get("before_ref")
+    if not ref:
+        return "(this results file has no `--before` run)"
+    rows = []
+    if r and r.get("before_ref"):
+        idle = r["idle_cpu_pct"]
+        rows.append(["CPU idle, % of one core", pct(idle.get("bridge_before")), pct(idle["bridge"]), pct(idle.get("relay"))])
+        for i, x in enumerate(r["runs"], 1):
+            rows.append([f"CPU at 100 Hz, run {i}", pct(x.get("before_cpu_pct")), pct(x["daemon_cpu_pct"]), pct(x["relay_cpu_pct"])])
+    if q and q.get("before_ref"):
+        bb, b, z = q["bridge_before"], q["bridge"], q["bare"]
+        rows.append(["command p50, get → bytes at the pty, µs", fmt(bb["deliver"]["p50_us"]), fmt(b["deliver"]["p50_us"]),
+                     f"bare get → callback: {fmt(z['deliver']['p50_us'])}"])
+        rows.append(["command p50, get → reply, µs", fmt(bb["reply"]["p50_us"]), fmt(b["reply"]["p50_us"]),
+                     f"bare get → reply: {fmt(z['reply']['p50_us'])}"])
+    return f"Before = the daemon of `{ref}`, after = this commit's, same run.\n\n" + md_table(
+        ["figure", "before", "after", "baseline (same run)"], rows, "lrrl")
+
+
 def block_readme(res: dict) -> str:
     rows = []
     c = _ok(res, "codec")
@@ -341,13 +366,14 @@ def block_readme(res: dict) -> str:
                      f"bare get → queryable: {fmt(q['bare']['deliver']['p50_us'])} / {fmt(q['bare']['reply']['p50_us'])} µs"])
     fl = _ok(res, "fleet")
     if fl:
-        sizes = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
-        if sizes:
-            n = max(sizes, key=int)
+        ran = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
+        clean = [n for n in ran if fl[n]["bridge"]["lost"] == 0]
+        for n in sorted({max(clean, key=int, default=None), max(ran, key=int, default=None)} - {None}, key=int):
             b, z = fl[n]["bridge"], fl[n]["bare"]
             zs = f"{fmt(z['received_fps'])} received, {z['lost']} lost" if "error" not in z else "failed"
-            rows.append([f"{n} bridges behind one router", f"{fmt(b['received_fps'])} of {b['expected_fps']:,} frames/s received, "
-                         f"{b['lost']} lost", f"{n} bare publishers: {zs}"])
+            rows.append([f"{n} bridges behind one router" + (" (largest fleet without loss)" if n in clean else ""),
+                         f"{fmt(b['received_fps'])} of {b['expected_fps']:,} frames/s received, {b['lost']} lost",
+                         f"{n} bare publishers: {zs}"])
     if not rows:
         return MISSING
     m = res["meta"]
@@ -370,6 +396,7 @@ BLOCKS = {
     "fanout": block_fanout,
     "fleet": block_fleet,
     "fleet-model": block_fleet_model,
+    "before-after": block_before_after,
     "readme": block_readme,
 }
 

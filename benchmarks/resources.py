@@ -91,8 +91,10 @@ def render(r: dict) -> str:
         rows.append([f"100 Hz, run {i}", x["daemon_cpu_pct"], x["relay_cpu_pct"], x["bare_cpu_pct"], x["vs_relay"], x["vs_bare"],
                      x.get("before_cpu_pct")])
     rows.append(["peak RSS MB", r["daemon_peak_rss_mb"], r["relay_peak_rss_mb"], r["bare_peak_rss_mb"], None, r["rss_ratio"], None])
-    t = table(f"4. CPU (% of one core) and memory, {r['repeats']} x {r['seconds']} s at 100 Hz",
-              ["what", "daemon", "relay", "bare", "daemon/relay", "daemon/bare", f"daemon of {r['before_ref']}"], rows)
+    header = ["what", "daemon", "relay", "bare", "daemon/relay", "daemon/bare", f"daemon of {r['before_ref']}"]
+    if not r["before_ref"]:
+        header, rows = header[:-1], [row[:-1] for row in rows]
+    t = table(f"4. CPU (% of one core) and memory, {r['repeats']} x {r['seconds']} s at 100 Hz", header, rows)
     rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["daemon_idle_threads"]]
     t += "\n" + table(f"4b. daemon threads idle ({r['idle_seconds']} s)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
     rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["runs"][0]["daemon_threads"]]
