@@ -11,6 +11,7 @@ it, whatever happened.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import select
@@ -20,6 +21,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import termios
 import time
 import tty
 from pathlib import Path
@@ -296,6 +298,11 @@ def seq_of(payload: bytes) -> int:
     return json.loads(payload)["response_time"]
 
 
+#: The dropping writer drops a frame while this many bytes wait unread
+#: (the tty's read buffer: FIONREAD on the slave counts up to 4095).
+DROP_ABOVE = 4095
+
+
 class Pty:
     """The MCU side of a pty: the benchmark writes frames to the master and
     reads the bridge's commands from it. The slave stays open here too, so
@@ -378,10 +385,12 @@ class Pty:
         The default writer blocks until the pty takes every byte: it waits
         for the daemon, so nothing can be lost before the daemon's read.
         `drop=True` behaves like the firmware, which drops a frame when USB
-        is busy: a frame the pty has no room for is not written (and not in
-        the result; `frames_dropped` counts it). A frame the pty took only
-        part of is completed first, as the wire never carries half a frame
-        followed by another."""
+        is busy, i.e. when the host has not read what it was sent: a frame
+        is not written (and not in the result; `frames_dropped` counts it)
+        while more than DROP_ABOVE bytes wait unread in the pty. The pty
+        itself would take about 19 KB before refusing; the tty's 4 KiB read
+        buffer is the limit used, which is stricter than a real USB link
+        (the host's cdc-acm buffers more)."""
         sent: dict[int, int] = {}
         for i, due in paced(count, rate, start):
             stamp = time.monotonic_ns()
@@ -399,12 +408,21 @@ class Pty:
                 sent[s] = stamp
         return sent
 
+    def unread(self) -> int:
+        """Bytes written to the pty and not yet read by the daemon, as the
+        tty's read buffer counts them (it holds 4095 at most; more waits
+        behind it)."""
+        return struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0"))[0]
+
     def _write_or_drop(self, frame: bytes) -> bool:
-        """One frame without waiting for room: True if it went in (whole,
-        or partly with the rest completed here), False if the pty was full."""
+        """One frame if the reader has kept up: True if it went in whole,
+        False if it was dropped because more than DROP_ABOVE bytes (less
+        one frame) were still unread, or the pty took nothing. A frame the
+        pty took only part of is completed (a wire never carries half a frame)."""
         if self._pending:
-            # The tail of a frame the pty took only part of: it must go first, whatever it takes.
             self._write_all(b"")
+        if self.unread() > DROP_ABOVE - len(frame):
+            return False
         try:
             n = os.write(self.master, frame)
         except BlockingIOError:

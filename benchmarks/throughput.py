@@ -16,9 +16,11 @@ Two pty writers, labelled in the results:
   for the reader. Nothing can be lost before the reader's read: this
   measures "the daemon never loses what it read" (decoded = published =
   written), and loss downstream of its put.
-- `dropping`: like the firmware, which drops a frame when USB is busy, a
-  frame the pty has no room for is not sent (`dropped`: what the reader
-  missed because it did not read in time). Loss = dropped + lost
+- `dropping`: like the firmware, which drops a frame when USB is busy
+  (the host has not read what it was sent), a frame is not sent while
+  more than 4 KiB wait unread in the pty (the tty's read buffer; see
+  _common.Pty.write_paced): `dropped` is what the reader missed because it
+  did not read in time. Loss = dropped + lost
   downstream. No flat-out step (it would only measure the pty).
 
 Lost = written (or put) but never received by the subscriber. A step that

@@ -47,3 +47,26 @@ def test_latency_scenario_json_line():
             assert x["received"] > 0, x
         assert "p50_ratio" in v and "p99_ratio" in v
     assert "targets" in r
+
+
+def test_json_file_holds_the_run_and_renders(tmp_path):
+    """--json FILE writes every figure with the date, machine and versions,
+    and report.py renders tables from that file (the measure not run shows
+    as missing rather than as someone else's figures)."""
+    out = tmp_path / "results.json"
+    printed = run_bench("--only", "codec", "--frames", "5000", "--json", str(out), timeout=60)
+    saved = json.loads(out.read_text())
+    assert saved == printed
+    meta = saved["meta"]
+    assert meta["date"] and meta["quick"] is True and meta["measures"] == ["codec"]
+    assert meta["machine"]["cpus"] >= 1 and meta["machine"]["load_avg_end"]
+    assert meta["versions"]["eclipse-zenoh"] and meta["versions"]["msgspec"]
+    sizes = saved["codec"]["payload_bytes"]
+    assert 0 < sizes["min"] <= sizes["mean"] <= sizes["max"]
+    sys.path.insert(0, str(RUN.parent))
+    import report
+
+    text = "<!-- report:codec -->\n<!-- /report:codec -->\n<!-- report:latency -->\n<!-- /report:latency -->\n"
+    rendered = report.render_text(text, saved)
+    assert f"{saved['codec']['decode_fps']:,}" in rendered
+    assert report.MISSING in rendered  # latency was not run
