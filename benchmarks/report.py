@@ -174,6 +174,20 @@ def block_resources(res: dict) -> str:
     return md_table(["what", "daemon", "relay", "bare publisher", "daemon/relay", "daemon/bare"], rows)
 
 
+def block_cpu_split(res: dict) -> str:
+    """Where the daemon's CPU over a bare publisher goes, per run: each
+    step is the difference between two pipelines measured at once."""
+    r = _ok(res, "resources")
+    if not r or "pty_floor_cpu_pct" not in r["runs"][0]:
+        return MISSING
+    rows = []
+    for i, x in enumerate(r["runs"], 1):
+        bare, floor, relay, daemon = x["bare_cpu_pct"], x["pty_floor_cpu_pct"], x["relay_cpu_pct"], x["daemon_cpu_pct"]
+        rows.append([f"run {i}", pct(bare), f"{floor - bare:+.2f}", f"{relay - floor:+.2f}", f"{daemon - relay:+.2f}", pct(daemon)])
+    return md_table(["100 Hz", "bare publisher (a put per frame)", "+ a pty read per frame (pty_floor − bare)",
+                     "+ decode and JSON (relay − pty_floor)", "+ what the daemon adds (daemon − relay)", "= daemon"], rows)
+
+
 def _threads(rows: list[dict]) -> str:
     return md_table(["thread", "wake-ups/s", "% of a core", "µs per wake-up"],
                     [[x["thread"], x["wakeups_per_s"], fmt(x["cpu_pct"], 3), x["us_per_wakeup"]] for x in rows])
@@ -389,6 +403,7 @@ BLOCKS = {
     "query": block_query,
     "query-profile": block_query_profile,
     "resources": block_resources,
+    "cpu-split": block_cpu_split,
     "threads-idle": block_threads_idle,
     "threads-100hz": block_threads_100hz,
     "sweep": block_sweep,

@@ -1,11 +1,15 @@
 """CPU and memory of the daemon at 100 Hz, against its like-for-like
 baseline (`relay`: the shortest honest bridge, reading its own pty,
-decoding with struct, encoding the same JSON, one put per frame) and a bare
-Zenoh publisher of the same stream (`bare`: no pty, no decoding).
+decoding with struct, encoding the same JSON, one put per frame), a bare
+Zenoh publisher of the same stream (`bare`: no pty, no decoding), and
+between the two `pty_floor` (a pty read and a put of a precomputed
+payload, no decoding), so the daemon/bare difference splits into the pty
+read (pty_floor - bare), decoding and JSON (relay - pty_floor) and what
+the daemon adds to the shortest bridge (daemon - relay).
 
     python benchmarks/resources.py [--quick]
 
-The three run at once, interleaved (see _pubsub.pubsub_pair), one
+The four run at once, interleaved (see _pubsub.pubsub_pair), one
 subscriber each, and the 100 Hz stream is repeated (`runs`) on the same
 processes so the spread between runs is in the results. CPU is the sum of
 every live thread's /proc/<pid>/task/*/schedstat run time (ns resolution)
@@ -38,7 +42,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     repeats = 2 if quick else 3
     before = _common.BEFORE_REF
     r = pubsub_pair(100, count, resources=True, idle=2 if quick else 10,
-                    baselines=("relay", "bridge_before") if before else ("relay",), repeats=repeats)
+                    baselines=("relay", "pty_floor", "bridge_before") if before else ("relay", "pty_floor"), repeats=repeats)
     runs = []
     for run in r["runs"]:
         b, rl, z = run["bridge"], run["relay"], run["bare"]
@@ -46,6 +50,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
             "daemon_cpu_pct": b["cpu_pct"],
             "relay_cpu_pct": rl["cpu_pct"],
             "bare_cpu_pct": z["cpu_pct"],
+            "pty_floor_cpu_pct": run["pty_floor"]["cpu_pct"],
             "vs_relay": ratio(b["cpu_pct"], rl["cpu_pct"]),
             "vs_bare": ratio(b["cpu_pct"], z["cpu_pct"]),
             "lost": {k: run[k]["lost"] for k in ("bridge", "relay", "bare")},
