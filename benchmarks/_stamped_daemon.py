@@ -14,6 +14,8 @@ comparable with the querier's stamps) when a command passes them:
   write    the serial transport's write() starts (the writer task has it)
   written  write() returned (the bytes are in the pty)
   reply    Bridge._reply starts (the write drained, the router returned)
+  reply_thread  the reply starts on a reply thread (where replies go
+           through a thread pool: bridge._send_reply)
   replied  query.reply returned
 
 A stage whose function is not found (the code moved) is left out. The
@@ -32,7 +34,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+# MCU_BENCH_ROOT: profile another checkout of the bridge (run.py --before).
+sys.path.insert(0, os.environ.get("MCU_BENCH_ROOT") or str(Path(__file__).resolve().parent.parent))
 
 STAMPS: list = []
 _mono = time.monotonic_ns
@@ -93,7 +96,11 @@ def install() -> None:
     _wrap(B, "_serve", before="task")
     _wrap(serial_link.SerialLink, "send", before="send")
     _wrap(serial_link._SerialTransport, "write", before="write", after="written")
-    _wrap(B, "_reply", before="reply", after="replied")
+    if hasattr(bridge, "_send_reply"):  # replies sent from a thread pool
+        _wrap(B, "_reply", before="reply")
+        _wrap(bridge, "_send_reply", before="reply_thread", after="replied")
+    else:
+        _wrap(B, "_reply", before="reply", after="replied")
 
 
 def main() -> int:

@@ -84,7 +84,8 @@ SPANS = [
     ("os.write to the pty", "write", "written"),
     ("pty hop: written -> bytes read by the benchmark", "written", "deliver"),
     ("drain + router returns -> reply starts", "written", "reply"),
-    ("query.reply", "reply", "replied"),
+    ("hand-off to a reply thread (if the bridge has one)", "reply", "reply_thread"),
+    ("query.reply", "reply_thread|reply", "replied"),
     ("reply's way back to the querier", "replied", "reply_rx"),
     ("total: get -> bytes at the pty", "t0", "deliver"),
     ("total: get -> reply", "t0", "reply_rx"),
@@ -110,8 +111,9 @@ def profile(raw: list, stamps: list, warm: int) -> list[dict]:
             if i < warm:
                 continue
             st = {**st, "t0": t0, "deliver": t_del, "reply_rx": t_rep}
-            if a in st and b in st:
-                vals.append(st[b] - st[a])
+            a1 = next((x for x in a.split("|") if x in st), None)  # "x|y": x if stamped, else y
+            if a1 is not None and b in st:
+                vals.append(st[b] - st[a1])
         v = sorted(vals)
         rows.append({"span": label, "n": len(v), "p50_us": round(percentile(v, 50) / 1e3, 1) if v else None,
                      "p90_us": round(percentile(v, 90) / 1e3, 1) if v else None})
@@ -120,11 +122,13 @@ def profile(raw: list, stamps: list, warm: int) -> list[dict]:
 
 def bridge(n: int, warm: int, *, stamps_file: str | None = None, before: str | None = None) -> dict:
     with Pty() as pty, Procs() as procs:  # the daemon ends before its pty closes
-        if before:
+        if stamps_file:
+            env = {"MCU_BENCH_STAMPS": stamps_file}
+            if before:
+                env["MCU_BENCH_ROOT"] = str(_common.checkout(before))
+            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
+        elif before:
             src = BridgeSource(procs, pty, before=before)
-        elif stamps_file:
-            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),),
-                               env={"MCU_BENCH_STAMPS": stamps_file})
         else:
             src = BridgeSource(procs, pty)
         try:
@@ -170,14 +174,14 @@ def bare(n: int, warm: int) -> dict:
             session.close()
 
 
-def stamped(n: int, warm: int) -> dict:
+def stamped(n: int, warm: int, before: str | None = None) -> dict:
     import os
     import tempfile
 
     fd, path = tempfile.mkstemp(prefix="mcub-stamps-", suffix=".json")
     os.close(fd)
     try:
-        r = bridge(n, warm, stamps_file=path)  # the daemon has exited (and written its stamps) on return
+        r = bridge(n, warm, stamps_file=path, before=before)  # the daemon has exited (and written its stamps) on return
         stamps = json.loads(Path(path).read_text() or "[]")
     finally:
         os.unlink(path)
@@ -196,6 +200,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     if _common.BEFORE_REF:
         bb = bridge(n, warm, before=_common.BEFORE_REF)
         out = {"before_ref": _common.BEFORE_REF, "bridge_before": bb,
+               "stamped_before": stamped(min(n, 300), warm, before=_common.BEFORE_REF),
                "before_deliver_p50_ratio": ratio(bb["deliver"]["p50_us"], z["deliver"]["p50_us"]),
                "before_reply_p50_ratio": ratio(bb["reply"]["p50_us"], z["reply"]["p50_us"])}
     return {
@@ -219,8 +224,10 @@ def render(r: dict) -> str:
     rows.append(["bridge/bare: delivery", None, None, r["deliver_p50_ratio"], r["deliver_p99_ratio"], None])
     rows.append(["bridge/bare: reply", None, None, r["reply_p50_ratio"], r["reply_p99_ratio"], None])
     t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
-    rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"]] for x in r["stamped"]["profile"]]
-    return t + "\n" + table("3b. where a command's time goes (stamped daemon, us)", ["span", "queries", "p50", "p90"], rows)
+    before = {x["span"]: x for x in r["stamped_before"]["profile"]} if "stamped_before" in r else {}
+    rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")] for x in r["stamped"]["profile"]]
+    return t + "\n" + table("3b. where a command's time goes (stamped daemon, us)",
+                             ["span", "queries", "p50", "p90", f"p50 of {r.get('before_ref')}"], rows)
 
 
 def main() -> None:
