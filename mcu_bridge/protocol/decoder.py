@@ -181,6 +181,22 @@ class FrameDecoder:
         """Add bytes; return the frames they completed, in stream order. Never raises
         for any bytes-like input."""
         buf = self._buf
+        if not buf:
+            # The usual read: exactly one whole McuData frame and nothing held
+            # back. The same checks as _try() makes, in the same order, minus
+            # the loop and the copy into the buffer: at 100 Hz each frame is
+            # decoded cold, and the general path costs several times this.
+            n = len(data)
+            if (
+                n == _D116 or (n == _D188 and self._data_len == _D188)
+            ) and data[0] == HEADER0 and data[1] == HEADER1 and data[2] == TYPE_DATA and _bools_ok(data, 0) and (
+                data[n - 2] == TRAILER0 and data[n - 1] == TRAILER1
+            ) and (n == _D188 or self._data_len != _D188):
+                frame = unpack_data(data, 3, n == _D188)
+                self.frames["D"] += 1
+                self._data_len = n
+                self._in_sync = True
+                return [frame]
         buf += data
         n = len(buf)
         out = []
