@@ -28,8 +28,9 @@ SIGTERM.
 `relay` is the like-for-like baseline of the daemon: the shortest honest
 serial -> Zenoh bridge in Python. A blocking os.read on the same kind of
 pty, each whole McuData frame checked (header, type, trailer) and decoded
-with `struct`, its JSON built with the standard library (byte for byte the
-bridge's payload: `relay_payload`, checked by a test), one put per frame
+with `struct` into a plain dict, encoded with msgspec's JSON encoder (the
+daemon's; byte for byte the bridge's payload: `relay_payload`, checked by
+a test), one put per frame
 with the bridge's attachment. No asyncio, no decoder object, no status.
 Runs until SIGTERM.
 
@@ -179,6 +180,15 @@ def cmd_ptypub(args) -> int:
     return 0
 
 
+def _json_encoder():
+    # The fastest JSON encoder the daemon has, so the baseline is not slowed
+    # by its JSON (the standard library's json.dumps costs 20x more here).
+    import msgspec
+
+    return msgspec.json.Encoder().encode
+
+
+_encode = _json_encoder()
 _DATA = struct.Struct("<I3f3f4f4f4f4I2f2f???")  # McuData 2025-11 body (PROTOCOL.md)
 _DATA_LEN = 3 + _DATA.size + 2
 
@@ -191,7 +201,7 @@ def relay_payload(buf, off: int) -> bytes | None:
     if buf[off + _DATA_LEN - 2] != 0xA5 or buf[off + _DATA_LEN - 1] != 0x5A:
         return None
     v = _DATA.unpack_from(buf, off + 3)
-    return json.dumps({
+    return _encode({
         "response_time": v[0],
         "transform": {"x": v[1], "y": v[2], "rotation": v[3]},
         "forward_kinematic": {"x": v[4], "y": v[5], "rotation": v[6]},
@@ -205,7 +215,7 @@ def relay_payload(buf, off: int) -> bytes | None:
         "hardware_emergency_stop_enabled": v[28],
         "battery_low_emergency_stop_enabled": v[29],
         "imu": None,
-    }, separators=(",", ":")).encode()
+    })
 
 
 def cmd_relay(args) -> int:

@@ -155,6 +155,11 @@ def block_query_profile(res: dict) -> str:
     q = _ok(res, "query")
     if not q or "stamped" not in q:
         return MISSING
+    if "stamped_before" in q:
+        before = {x["span"]: x for x in q["stamped_before"]["profile"]}
+        rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")]
+                for x in q["stamped"]["profile"]]
+        return md_table(["span", "queries", "p50 µs", "p90 µs", f"p50 µs, daemon of `{q['before_ref']}`"], rows)
     rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"]] for x in q["stamped"]["profile"]]
     return md_table(["span", "queries", "p50 µs", "p90 µs"], rows)
 
