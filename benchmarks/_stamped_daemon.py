@@ -20,7 +20,16 @@ comparable with the querier's stamps) when a command passes them:
 
 A stage whose function is not found (the code moved) is left out. The
 stamps are written to FILE as JSON, [[stage, ns], ...] in order, when the
-daemon exits. The wrappers cost a few µs each: the profile says where the
+daemon exits.
+
+    MCU_BENCH_FRAME_STAMPS=FILE python benchmarks/_stamped_daemon.py run ARGS...
+
+stamps each frame's way through the event-loop thread instead, in that
+thread's CPU time (time.thread_time_ns: what each stage costs, not how
+long it waited): the selector's select() in and out, the transport's read
+callback in and out, FrameDecoder.feed in and out, Bridge._on_frames in and
+out, and the put (Bridge._put) in and out. `frame_profile` turns them into
+per-stage medians. The wrappers cost a few µs each: the profile says where the
 time goes, the plain daemon (query.py) says how long it takes.
 """
 
@@ -45,7 +54,16 @@ def _note(stage: str) -> None:
     STAMPS.append((stage, _mono()))
 
 
-def _wrap(owner, name: str, before: str | None = None, after: str | None = None) -> None:
+FRAME_STAMPS: list = []
+_cpu = time.thread_time_ns
+
+
+def _note_cpu(stage: str) -> None:
+    FRAME_STAMPS.append((stage, _cpu()))
+
+
+def _wrap(owner, name: str, before: str | None = None, after: str | None = None, note=None) -> None:
+    _note = note or globals()["_note"]
     fn = getattr(owner, name, None)
     if fn is None:
         return
@@ -103,10 +121,76 @@ def install() -> None:
         _wrap(B, "_reply", before="reply", after="replied")
 
 
+def install_frames() -> None:
+    import selectors
+
+    from mcu_bridge import bridge, serial_link
+    from mcu_bridge.protocol import decoder
+
+    n = _note_cpu
+    _wrap(selectors.EpollSelector, "select", before="select_in", after="select_out", note=n)
+    _wrap(serial_link._SerialTransport, "_read_ready", before="read_in", after="read_out", note=n)
+    _wrap(decoder.FrameDecoder, "feed", before="feed_in", after="feed_out", note=n)
+    _wrap(bridge.Bridge, "_on_frames", before="frames_in", after="frames_out", note=n)
+    _wrap(bridge.Bridge, "_put", before="put_in", after="put_out", note=n)
+
+
+# (label, from, to): one frame's way through the event-loop thread.
+FRAME_SPANS = [
+    ("select(): epoll_wait and the wake-up", "select_in", "select_out"),
+    ("asyncio: events -> the transport's read callback", "select_out", "read_in"),
+    ("os.read and the hand-over to the decoder", "read_in", "feed_in"),
+    ("FrameDecoder.feed", "feed_in", "feed_out"),
+    ("decoder -> Bridge._on_frames", "feed_out", "frames_in"),
+    ("JSON encode, sequence, attachment", "frames_in", "put_in"),
+    ("Zenoh put", "put_in", "put_out"),
+    ("after the put, back out of the read callback", "put_out", "read_out"),
+    ("asyncio: back to the next select()", "read_out", "select_in"),
+]
+
+
+def frame_profile(stamps: list, skip: int = 50) -> list[dict]:
+    """Per-stage CPU medians (us) over the frames that went the whole way
+    (a read callback holding exactly one put), after the first `skip`."""
+    import statistics
+
+    frames = []
+    cur: dict = {}
+    prev_select: tuple | None = None
+    for stage, ns in stamps:
+        if stage == "select_in":
+            if cur.get("read_out") is not None and cur.get("puts") == 1:
+                cur["select_in"] = ns
+                frames.append(cur)
+            cur = {}
+            prev_select = (stage, ns)
+            continue
+        if stage == "select_out" and prev_select is not None:
+            cur = {"select_in0": prev_select[1], "select_out": ns, "puts": 0}
+            continue
+        if stage == "put_in":
+            cur["puts"] = cur.get("puts", 0) + 1
+        cur.setdefault(stage, ns)
+    frames = frames[skip:]
+    rows = []
+    for label, a, b in FRAME_SPANS:
+        a = "select_in0" if a == "select_in" else a
+        v = [f[b] - f[a] for f in frames if a in f and b in f]
+        rows.append({"span": label, "n": len(v), "p50_us": round(statistics.median(v) / 1e3, 1) if v else None})
+    totals = [f["select_in"] - f["select_in0"] for f in frames]
+    rows.append({"span": "total per frame on the event-loop thread", "n": len(totals),
+                 "p50_us": round(statistics.median(totals) / 1e3, 1) if totals else None})
+    return rows
+
+
 def main() -> int:
     out = os.environ.get("MCU_BENCH_STAMPS")
     if out:
         atexit.register(lambda: Path(out).write_text(json.dumps(STAMPS)))
+    frames_out = os.environ.get("MCU_BENCH_FRAME_STAMPS")
+    if frames_out:
+        atexit.register(lambda: Path(frames_out).write_text(json.dumps(FRAME_STAMPS[-50000:])))
+        install_frames()
     install()
     from mcu_bridge.cli import main as cli_main
 

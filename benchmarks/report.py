@@ -198,6 +198,18 @@ def _threads(rows: list[dict]) -> str:
                     [[x["thread"], x["wakeups_per_s"], fmt(x["cpu_pct"], 3), x["us_per_wakeup"]] for x in rows])
 
 
+def block_frame_costs(res: dict) -> str:
+    r = _ok(res, "resources")
+    if not r or not r.get("frame_costs"):
+        return MISSING
+    if r.get("frame_costs_before"):
+        before = {x["span"]: x["p50_us"] for x in r["frame_costs_before"]}
+        rows = [[x["span"], x["n"], x["p50_us"], before.get(x["span"])] for x in r["frame_costs"]]
+        return md_table(["stage", "frames", "p50 µs of CPU", f"p50 µs, daemon of `{r['before_ref']}`"], rows)
+    rows = [[x["span"], x["n"], x["p50_us"]] for x in r["frame_costs"]]
+    return md_table(["stage", "frames", "p50 µs of CPU"], rows)
+
+
 def block_threads_idle(res: dict) -> str:
     r = _ok(res, "resources")
     return _threads(r["daemon_idle_threads"]) if r else MISSING
@@ -409,6 +421,7 @@ BLOCKS = {
     "query-profile": block_query_profile,
     "resources": block_resources,
     "cpu-split": block_cpu_split,
+    "frame-costs": block_frame_costs,
     "threads-idle": block_threads_idle,
     "threads-100hz": block_threads_100hz,
     "sweep": block_sweep,

@@ -16,7 +16,9 @@ every live thread's /proc/<pid>/task/*/schedstat run time (ns resolution)
 over the run, as % of one core; memory is VmRSS at the end and VmHWM (peak
 RSS). Before the stream, every process is measured idle (connected, one
 subscriber, no frames), with the daemon's per-thread wake-ups: which
-threads wake, how often, and what each wake-up costs. With run.py --before REF, the daemon of git REF runs beside them too
+threads wake, how often, and what each wake-up costs. Last, one frame's
+CPU on the event-loop thread, stage by stage (thread CPU time, from the
+stamped daemon, _stamped_daemon.py), in a run of its own. With run.py --before REF, the daemon of git REF runs beside them too
 (`bridge_before`): a before/after comparison in the same run. Both the relay and
 the bare publisher import the same libraries (msgspec, mcu_bridge.protocol
 for the payloads) as the daemon.
@@ -34,6 +36,39 @@ TARGET_CPU_PCT = 3.0
 TARGET_RSS_MB = 80.0
 TARGET_IDLE_PCT = 0.3
 TARGET_VS_RELAY = 1.0
+
+
+def frame_costs(count: int, before: str | None = None) -> list[dict]:
+    """One frame's CPU on the daemon's event-loop thread, by stage, at 100 Hz
+    (the stamped daemon: _stamped_daemon.frame_profile). `before`: of the
+    daemon of that git ref."""
+    import json
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from _common import HERE, Procs, Pty, checkout
+    from _pubsub import BridgeSource, Subscribers
+    from _stamped_daemon import frame_profile
+
+    fd, path = tempfile.mkstemp(prefix="mcub-frames-", suffix=".json")
+    os.close(fd)
+    env = {"MCU_BENCH_FRAME_STAMPS": path}
+    if before:
+        env["MCU_BENCH_ROOT"] = str(checkout(before))
+    try:
+        with Pty() as pty, Procs() as procs:
+            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
+            try:
+                subs = Subscribers(procs, src, 1)
+                subs.warm_up(src)
+                src.run(0, count, 100)
+                subs.settle()
+            finally:
+                src.close()
+        return frame_profile(json.loads(Path(path).read_text() or "[]"))
+    finally:
+        os.unlink(path)
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
@@ -61,7 +96,11 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
             runs[-1]["vs_before"] = ratio(b["cpu_pct"], run["bridge_before"]["cpu_pct"])
     last = r["runs"][-1]
     vs_relay = [x["vs_relay"] for x in runs]
+    costs = frame_costs(frames or (200 if quick else 1000))
+    costs_before = frame_costs(frames or (200 if quick else 1000), before) if before else None
     return {
+        "frame_costs": costs,
+        "frame_costs_before": costs_before,
         "before_ref": before,
         "seconds": round(count / 100, 1),
         "repeats": repeats,
@@ -104,6 +143,10 @@ def render(r: dict) -> str:
     t += "\n" + table(f"4b. daemon threads idle ({r['idle_seconds']} s)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
     rows = [[x["thread"], x["wakeups_per_s"], x["cpu_pct"], x["us_per_wakeup"]] for x in r["runs"][0]["daemon_threads"]]
     t += "\n" + table("4c. daemon threads at 100 Hz (run 1)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
+    before = {x["span"]: x["p50_us"] for x in r["frame_costs_before"] or []}
+    rows = [[x["span"], x["n"], x["p50_us"], before.get(x["span"])] for x in r["frame_costs"]]
+    t += "\n" + table("4d. one frame's CPU on the event-loop thread (stamped daemon, us)",
+                       ["stage", "frames", "p50", f"p50, {r['before_ref']}"], rows)
     return t
 
 
