@@ -180,7 +180,8 @@ def main(argv=None) -> int:
 
     started = time.monotonic()
     results: dict = {"meta": {**machine_facts(), "quick": args.quick, "frames": args.frames, "measures": names,
-                              "before_ref": args.before}}
+                              "before_ref": args.before,
+                              "before_commit": _git("rev-parse", args.before) if args.before else None}}
     failed = False
     for name in names:
         fn, render = MEASURES[name]
