@@ -10,7 +10,10 @@ CommandDecoder, matched by x = the query number); `reply` = the
 `{"ok": true}` reply callback (the bridge replies after the write drained).
 Baseline: the same get to a `_bare.py queryable` process; `deliver` = its
 CLOCK_MONOTONIC at the query callback (carried back in the reply), `reply`
-= the reply callback here. The queries go one at a time.
+= the reply callback here. The queries go one at a time, interleaved:
+query i goes to the bridge, then to the baseline (then, with run.py
+--before REF, to the daemon of REF), before query i + 1 goes to any, so
+noise on the machine hits every target alike.
 
 Profile (`profile`): a third run on `_stamped_daemon.py`, the same daemon
 with CLOCK_MONOTONIC stamps at each stage of the command path (see that
@@ -39,37 +42,58 @@ from _pubsub import BridgeSource, unique_prefix
 from mcu_bridge.protocol import InverseKinematics
 
 
-def _run_gets(session, selector: str, n: int, warm: int, deliver, keep: bool = False) -> dict:
-    """`deliver(i, t0)` blocks until query i reached its target; returns its ns."""
-    got = threading.Event()
-    box: dict = {}
+class _Target:
+    """One queryable under test: a client session to it, the selector, and
+    `deliver(i, box, got)`, which blocks until query i reached its target
+    and returns that moment (CLOCK_MONOTONIC ns), or None."""
 
-    def on_reply(reply) -> None:
-        box["t"] = time.monotonic_ns()
-        box["reply"] = reply.ok.payload.to_bytes() if reply.ok is not None else None
-        got.set()
+    def __init__(self, session, selector: str, deliver, status=lambda: None) -> None:
+        self.session, self.selector, self.deliver, self.status = session, selector, deliver, status
+        self.got = threading.Event()
+        self.box: dict = {}
+        self.d_lat: list[int] = []
+        self.r_lat: list[int] = []
+        self.raw: list = []  # (i, t0, t_deliver, t_reply) of every query, for the profile
+        self.errors = 0
 
-    d_lat, r_lat, errors = [], [], 0
-    raw = []  # (i, t0, t_deliver, t_reply) of every query, for the profile
-    for i in range(warm + n):
-        got.clear()
-        box.clear()
+    def on_reply(self, reply) -> None:
+        self.box["t"] = time.monotonic_ns()
+        self.box["reply"] = reply.ok.payload.to_bytes() if reply.ok is not None else None
+        self.got.set()
+
+    def one(self, i: int, warm: int) -> None:
+        self.got.clear()
+        self.box.clear()
         payload = b'{"x":%d.0,"y":0.0,"rotation":0.0}' % i
         t0 = time.monotonic_ns()
-        session.get(selector, on_reply, payload=payload, timeout=5.0)
-        t_del = deliver(i, t0, box, got)
-        if not got.wait(5.0) or box.get("reply") is None or t_del is None:
-            errors += 1
-            continue
-        raw.append((i, t0, t_del, box["t"]))
+        self.session.get(self.selector, self.on_reply, payload=payload, timeout=5.0)
+        t_del = self.deliver(i, self.box, self.got)
+        if not self.got.wait(5.0) or self.box.get("reply") is None or t_del is None:
+            self.errors += 1
+            return
+        self.raw.append((i, t0, t_del, self.box["t"]))
         if i >= warm:
-            d_lat.append(t_del - t0)
-            r_lat.append(box["t"] - t0)
-        time.sleep(0.002)
-    out = {"queries": n, "errors": errors, "deliver": lat_stats(d_lat), "reply": lat_stats(r_lat)}
-    if keep:
-        out["raw"] = raw
-    return out
+            self.d_lat.append(t_del - t0)
+            self.r_lat.append(self.box["t"] - t0)
+
+    def result(self, n: int, keep: bool = False) -> dict:
+        out = {"queries": n, "errors": self.errors, "deliver": lat_stats(self.d_lat), "reply": lat_stats(self.r_lat)}
+        st = self.status()
+        if st is not None:
+            out["daemon_commands_ok"] = (st.get("commands_ok") or {}).get("inverse_kinematics")
+        if keep:
+            out["raw"] = self.raw
+        return out
+
+
+def _run_gets(targets: list[_Target], n: int, warm: int) -> None:
+    """Query i goes to every target in turn before query i + 1 goes to any:
+    the targets are measured interleaved, so noise on the machine hits all
+    of them alike."""
+    for i in range(warm + n):
+        for t in targets:
+            t.one(i, warm)
+            time.sleep(0.002)
 
 
 STAGES = ["thread", "loop", "parsed", "task", "send", "write", "written", "reply", "replied"]
@@ -120,58 +144,62 @@ def profile(raw: list, stamps: list, warm: int) -> list[dict]:
     return rows
 
 
+def bridge_target(ptys, sessions, procs: Procs, *, stamps_file: str | None = None, before: str | None = None) -> _Target:
+    """`ptys`, `sessions`: ExitStacks, the first outside `procs` (a pty
+    closes after its daemon ended), the second inside (sessions close first)."""
+    pty = ptys.enter_context(Pty())
+    if stamps_file:
+        env = {"MCU_BENCH_STAMPS": stamps_file}
+        if before:
+            env["MCU_BENCH_ROOT"] = str(_common.checkout(before))
+        src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
+    elif before:
+        src = BridgeSource(procs, pty, before=before)
+    else:
+        src = BridgeSource(procs, pty)
+    sessions.callback(src.close)
+
+    def deliver(i, box, got):
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            for cmd in pty.drain():
+                if isinstance(cmd, InverseKinematics) and cmd.x == float(i):
+                    return time.monotonic_ns()
+            select.select([pty.master], [], [], 0.5)
+        return None
+
+    return _Target(src.session, f"{src.prefix}/cmd/inverse_kinematics", deliver, src.status)
+
+
+def bare_target(sessions, procs: Procs) -> _Target:
+    zport = free_port()
+    key = f"{unique_prefix('q')}/cmd/inverse_kinematics"
+    q = procs.start("bare-queryable", script("_bare.py", "queryable", "--listen", str(zport), "--key", key))
+    assert q.readline() == "ready"
+    session = open_client(zport)
+    sessions.callback(session.close)
+    # Wait until the queryable is known to this session.
+    deadline = time.monotonic() + 15
+    while not list(session.get(key, timeout=1.0)):
+        if time.monotonic() > deadline:
+            raise TimeoutError("bare queryable not reachable")
+
+    def deliver(i, box, got):
+        if not got.wait(5.0) or box.get("reply") is None:
+            return None
+        return json.loads(box["reply"])["t"]
+
+    return _Target(session, key, deliver)
+
+
 def bridge(n: int, warm: int, *, stamps_file: str | None = None, before: str | None = None) -> dict:
-    with Pty() as pty, Procs() as procs:  # the daemon ends before its pty closes
-        if stamps_file:
-            env = {"MCU_BENCH_STAMPS": stamps_file}
-            if before:
-                env["MCU_BENCH_ROOT"] = str(_common.checkout(before))
-            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
-        elif before:
-            src = BridgeSource(procs, pty, before=before)
-        else:
-            src = BridgeSource(procs, pty)
-        try:
+    """One daemon alone (the stamped profile)."""
+    import contextlib
 
-            def deliver(i, t0, box, got):
-                deadline = time.monotonic() + 5.0
-                while time.monotonic() < deadline:
-                    for cmd in pty.drain():
-                        if isinstance(cmd, InverseKinematics) and cmd.x == float(i):
-                            return time.monotonic_ns()
-                    select.select([pty.master], [], [], 0.5)
-                return None
-
-            r = _run_gets(src.session, f"{src.prefix}/cmd/inverse_kinematics", n, warm, deliver, keep=bool(stamps_file))
-            st = src.status() or {}
-            r["daemon_commands_ok"] = (st.get("commands_ok") or {}).get("inverse_kinematics")
-            return r
-        finally:
-            src.close()
-
-
-def bare(n: int, warm: int) -> dict:
-    with Procs() as procs:
-        zport = free_port()
-        key = f"{unique_prefix('q')}/cmd/inverse_kinematics"
-        q = procs.start("bare-queryable", script("_bare.py", "queryable", "--listen", str(zport), "--key", key))
-        assert q.readline() == "ready"
-        session = open_client(zport)
-        try:
-            # Wait until the queryable is known to this session.
-            deadline = time.monotonic() + 15
-            while not list(session.get(key, timeout=1.0)):
-                if time.monotonic() > deadline:
-                    raise TimeoutError("bare queryable not reachable")
-
-            def deliver(i, t0, box, got):
-                if not got.wait(5.0) or box.get("reply") is None:
-                    return None
-                return json.loads(box["reply"])["t"]
-
-            return _run_gets(session, key, n, warm, deliver)
-        finally:
-            session.close()
+    with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
+        t = bridge_target(ptys, sessions, procs, stamps_file=stamps_file, before=before)
+        _run_gets([t], n, warm)
+        return t.result(n, keep=bool(stamps_file))
 
 
 def stamped(n: int, warm: int, before: str | None = None) -> dict:
@@ -191,20 +219,29 @@ def stamped(n: int, warm: int, before: str | None = None) -> dict:
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
+    import contextlib
+
     n = frames or (200 if quick else 1000)
     warm = 20
-    b = bridge(n, warm)
-    z = bare(n, warm)
+    before = _common.BEFORE_REF
+    with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
+        targets = {"bridge": bridge_target(ptys, sessions, procs), "bare": bare_target(sessions, procs)}
+        if before:
+            targets["bridge_before"] = bridge_target(ptys, sessions, procs, before=before)
+        _run_gets(list(targets.values()), n, warm)
+        res = {k: t.result(n) for k, t in targets.items()}
+    b, z = res["bridge"], res["bare"]
     p = stamped(min(n, 300), warm)
     out = {}
-    if _common.BEFORE_REF:
-        bb = bridge(n, warm, before=_common.BEFORE_REF)
-        out = {"before_ref": _common.BEFORE_REF, "bridge_before": bb,
-               "stamped_before": stamped(min(n, 300), warm, before=_common.BEFORE_REF),
+    if before:
+        bb = res["bridge_before"]
+        out = {"before_ref": before, "bridge_before": bb,
+               "stamped_before": stamped(min(n, 300), warm, before=before),
                "before_deliver_p50_ratio": ratio(bb["deliver"]["p50_us"], z["deliver"]["p50_us"]),
                "before_reply_p50_ratio": ratio(bb["reply"]["p50_us"], z["reply"]["p50_us"])}
     return {
         **out,
+        "interleaved": True,
         "stamped": p,
         "bridge": b,
         "bare": z,
