@@ -365,6 +365,29 @@ def block_before_after(res: dict) -> str:
         ["figure", "before", "after", "baseline (same run)"], rows, "lrrl")
 
 
+def block_ros2(res: dict) -> str:
+    r = _ok(res, "ros2")
+    if not r:
+        return MISSING
+    rows = []
+    for tag, x0 in (("2025-11", r), ("2026-02 +tf", r.get("imu_tf"))):
+        if not x0:
+            continue
+        rows.append([tag, pct(x0["plain"].get("cpu_pct")), pct(x0["ros2_native"].get("cpu_pct")), fmt(x0["cpu_ratio"]),
+                     fmt(x0["plain"]["latency"]["p50_us"]), fmt(x0["ros2_native"]["latency"]["p50_us"]),
+                     fmt(x0["ros2_odom"]["latency"]["p50_us"]), fmt(x0["odom_vs_native_p50"])])
+    t = md_table(["scenario", "CPU `run`", "CPU `run --ros2`", "ratio (target ≤ 2)", "p50 µs `run` data",
+                  "p50 µs `--ros2` data", "p50 µs odom", "odom / same daemon's data (target ≤ 1.5)"], rows)
+    c = r.get("cdr_cost")
+    if c:
+        t += "\n\n" + md_table(["per-frame conversion cost", "µs per frame"], [
+            ["odom + joint_states + system, templates + reused buffers", c["ours_us"]],
+            ["the same with rosbags serialize_cdr (fresh buffers)", c["serialize_cdr_us"]],
+            ["native path: msgspec JSON encode of the McuData", c["json_us"]],
+        ])
+    return t
+
+
 def block_readme(res: dict) -> str:
     rows = []
     c = _ok(res, "codec")
@@ -437,6 +460,7 @@ BLOCKS = {
     "fleet": block_fleet,
     "fleet-model": block_fleet_model,
     "before-after": block_before_after,
+    "ros2": block_ros2,
     "readme": block_readme,
 }
 

@@ -31,6 +31,11 @@ log = logging.getLogger(__name__)
 USB_IDS = ((0x0483, 0x5740), (0x1209, 0x7689))
 
 
+#: The 2026-02 firmware sends no telemetry for about 6 s after USB comes up
+#: (IMU calibration): a silence timeout does not count that window.
+BOOT_GRACE = 7.0
+
+
 class NotConnected(Exception):
     """The serial link is down: nothing is queued."""
 
@@ -60,16 +65,18 @@ def _settle(fut: asyncio.Future, exc: BaseException | None = None) -> None:
 
 
 class _Item:
-    """One queued command: its bytes, the caller's future, and whether it
-    moves the robot (only those are dropped on shutdown or when stale)."""
+    """One queued command: its bytes, the caller's future, whether it moves
+    the robot (only those are dropped on shutdown or when stale), and
+    whether it is written even when its caller stopped waiting (a stop)."""
 
-    __slots__ = ("data", "fut", "moves", "deadline")
+    __slots__ = ("data", "fut", "moves", "deadline", "must")
 
-    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None) -> None:
+    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None, must: bool = False) -> None:
         self.data = data
         self.fut = fut
         self.moves = moves
         self.deadline = deadline
+        self.must = must
 
 
 def find_mcu_port() -> str | None:
@@ -185,6 +192,8 @@ class SerialLink:
         self.last_error: str | None = None
         self.last_frame_time: float | None = None  # monotonic
         self.connected_since: float | None = None
+        self._silence_hold_until = 0.0  # monotonic; see hold_silence()
+        self._data_at_connect = 0
         self._transport = None
         self._protocol: _Protocol | None = None
         self._queue: collections.deque[_Item] = collections.deque()
@@ -205,7 +214,7 @@ class SerialLink:
 
     # --- writing ----------------------------------------------------------
 
-    async def send(self, data: bytes, *, moves: bool = False, deadline: float | None = None) -> None:
+    async def send(self, data: bytes, *, moves: bool = False, deadline: float | None = None, must: bool = False) -> None:
         """Write one command and wait until it has drained to the device.
 
         Raises NotConnected at once when the link is down (commands are
@@ -213,13 +222,14 @@ class SerialLink:
         command was written. Raises WriteTimeout if it does not drain.
         A command that `moves` the robot raises MotionRefused instead of
         being written once motion is closed, or when its turn comes after
-        `deadline` (monotonic): a backlog must not replay old velocities."""
+        `deadline` (monotonic): a backlog must not replay old velocities.
+        A `must` command (a stop) is written even if the caller gave up."""
         if not self.connected:
             raise NotConnected("serial link is down")
         if moves and self._motion_closed:
             raise MotionRefused("closing", "the bridge is shutting down")
         fut = asyncio.get_running_loop().create_future()
-        self._queue.append(_Item(data, fut, moves, deadline))
+        self._queue.append(_Item(data, fut, moves, deadline, must))
         self._queued.set()
         return await fut
 
@@ -248,11 +258,11 @@ class SerialLink:
             # must not leave the wheels at the last velocity they were given.
             fut = asyncio.get_running_loop().create_future()
             fut.add_done_callback(lambda f: f.cancelled() or f.exception())  # nobody awaits it
-            self._queue.appendleft(_Item(self.connect_command, fut, False, None))
+            self._queue.appendleft(_Item(self.connect_command, fut, False, None, True))
         while True:
             item = await self._next()
             fut = item.fut
-            if fut.done():  # the caller gave up (cancelled)
+            if fut.done() and not item.must:  # the caller gave up (cancelled)
                 continue
             if item.moves:
                 if self._motion_closed:
@@ -341,6 +351,7 @@ class SerialLink:
         if self.connects > 1:
             self.reconnects += 1
         frames_before = sum(self.decoder.frames.values())
+        self._data_at_connect = self.decoder.frames["D"]
         self.connected = True
         self.connected_since = time.monotonic()
         self.last_frame_time = None
@@ -379,14 +390,29 @@ class SerialLink:
             self.on_state(False)
         return sum(self.decoder.frames.values()) > frames_before
 
+    @property
+    def telemetry_since_connect(self) -> bool:
+        """Whether a McuData frame came since the port opened (the 2026-02
+        firmware is still booting until one does)."""
+        return self.connected and self.decoder.frames["D"] > self._data_at_connect
+
+    def hold_silence(self, seconds: float) -> None:
+        """The MCU is known to go quiet now (a flash write stops its loop):
+        the silence timeout does not count the next `seconds`."""
+        self._silence_hold_until = max(self._silence_hold_until, time.monotonic() + seconds)
+
     async def _silence_watch(self, transport) -> None:
         if self.silence_timeout <= 0:
             return
         period = min(self.silence_timeout / 4, 0.25)
         while True:
             await asyncio.sleep(period)
-            last = self.last_frame_time or self.connected_since or time.monotonic()
-            if time.monotonic() - last > self.silence_timeout:
+            now = time.monotonic()
+            if not self.telemetry_since_connect:  # no McuData yet: the MCU may be booting (it answers gets meanwhile)
+                last, limit = self.connected_since or now, max(self.silence_timeout, BOOT_GRACE)
+            else:
+                last, limit = max(self.last_frame_time, self._silence_hold_until), self.silence_timeout
+            if now - last > limit:
                 self.last_error = f"no frame for {self.silence_timeout} s"
                 log.warning("serial link silent for %.1f s: reopening %s", self.silence_timeout, self.device)
                 transport.abort()
