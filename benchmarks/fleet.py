@@ -5,11 +5,10 @@ against N bare Zenoh publishers at 100 Hz in the same topology.
     python benchmarks/fleet.py [--quick]
 
 Bridges: `python -m mcu_bridge run --simulate --mode client --connect
-tcp/127.0.0.1:<router> --listen tcp/127.0.0.1:<free port> --prefix robotK`:
+tcp/127.0.0.1:<router> --prefix robotK`:
 the virtual MCU runs inside each daemon process (so each daemon's CPU also
-pays for its simulator's 100 Hz frames). The explicit --listen keeps each
-daemon off the default tcp/127.0.0.1:7447 (without it a second client-mode
-daemon on the machine fails to start: see RESULTS.md).
+pays for its simulator's 100 Hz frames). In client mode a daemon listens
+on nothing by default, so any number of them share the machine.
 Baseline: N `_bare.py pub --connect <router> --key robotK/data --free-run 100`.
 Router: tests/zenoh_router.py. Lost = the gaps in each robot's attachment
 `seq` (the sender's count of its puts) seen by the subscriber over the
@@ -55,7 +54,9 @@ def fleet(kind: str, n: int, secs: float) -> dict:
             t_start = time.monotonic()
             for k in range(n):
                 if kind == "bridge":
-                    args = daemon_args(None, f"robot{k}", connect=rport, extra=("--simulate", "--listen", endpoint(free_port())))
+                    # No --listen: a client-mode bridge listens on nothing by default (a
+                    # free port picked for each of 64 daemons can be taken before it binds).
+                    args = daemon_args(None, f"robot{k}", connect=rport, extra=("--simulate",))
                 else:
                     args = script("_bare.py", "pub", "--connect", str(rport), "--key", f"robot{k}/data", "--free-run", "100")
                 senders.append(procs.start(f"{kind}{k}", args))
