@@ -11,6 +11,7 @@ it, whatever happened.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import select
@@ -20,6 +21,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import termios
 import time
 import tty
 from pathlib import Path
@@ -124,13 +126,13 @@ def wait_status(session, prefix: str, procs: list, *, state: str | None = None, 
 class Child:
     """One child process: stdin/stdout pipes for line commands, stderr to a file."""
 
-    def __init__(self, name: str, args: list[str]) -> None:
+    def __init__(self, name: str, args: list[str], env: dict[str, str] | None = None, cwd: Path | None = None) -> None:
         self.name = name
         self.args = args
         self._err = tempfile.TemporaryFile()
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(
-            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env, cwd=str(ROOT)
+            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env, cwd=str(cwd or ROOT)
         )
         self.pid = self.proc.pid
         self._buf = b""
@@ -198,8 +200,8 @@ class Procs:
     def __init__(self) -> None:
         self.children: list[Child] = []
 
-    def start(self, name: str, args: list[str]) -> Child:
-        c = Child(name, args)
+    def start(self, name: str, args: list[str], env: dict[str, str] | None = None, cwd: Path | None = None) -> Child:
+        c = Child(name, args, env, cwd)
         self.children.append(c)
         return c
 
@@ -224,9 +226,10 @@ class Procs:
 
 
 def daemon_args(port_path: str | None, prefix: str, *, listen: int | None = None, connect: int | None = None,
-                extra: tuple[str, ...] = (), wrap: tuple[str, ...] = ()) -> list[str]:
-    """`python -m mcu_bridge run ...`; `wrap` prefixes it (a profiler)."""
-    args = [*wrap, PY, "-m", "mcu_bridge", "run", "--prefix", prefix, "--motion-timeout", "0", "--log-level", "warning"]
+                extra: tuple[str, ...] = (), wrap: tuple[str, ...] = (), entry: tuple[str, ...] = ()) -> list[str]:
+    """`python -m mcu_bridge run ...`; `wrap` prefixes it (a profiler);
+    `entry` replaces `-m mcu_bridge` (a script that runs the same CLI)."""
+    args = [*wrap, PY, *(entry or ("-m", "mcu_bridge")), "run", "--prefix", prefix, "--motion-timeout", "0", "--log-level", "warning"]
     if port_path is not None:
         args += ["--port", port_path]
     if listen is not None:
@@ -234,6 +237,32 @@ def daemon_args(port_path: str | None, prefix: str, *, listen: int | None = None
     if connect is not None:
         args += ["--mode", "client", "--connect", endpoint(connect)]
     return args + list(extra)
+
+
+#: A git ref whose daemon runs beside the current one ("bridge_before"), set
+#: by run.py --before REF: a before/after comparison in the same run.
+BEFORE_REF: str | None = os.environ.get("MCU_BENCH_BEFORE") or None
+_checkouts: dict[str, Path] = {}
+
+
+def checkout(ref: str) -> Path:
+    """A directory holding `mcu_bridge/` as of git `ref` (git archive, once
+    per process, removed at exit). `python -m mcu_bridge` started there runs
+    that version: the current directory comes first on sys.path. A `ref`
+    that is a directory holding mcu_bridge/ is used as it is (a proposal
+    tried before it is committed)."""
+    if (Path(ref) / "mcu_bridge").is_dir():
+        return Path(ref).resolve()
+    if ref not in _checkouts:
+        import atexit
+        import shutil
+
+        d = Path(tempfile.mkdtemp(prefix="mcub-before-"))
+        atexit.register(shutil.rmtree, d, True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "mcu_bridge"], capture_output=True, check=True)
+        subprocess.run(["tar", "-x", "-C", str(d)], input=archive.stdout, check=True)
+        _checkouts[ref] = d
+    return _checkouts[ref]
 
 
 def script(name: str, *args: str) -> list[str]:
@@ -269,6 +298,11 @@ def seq_of(payload: bytes) -> int:
     return json.loads(payload)["response_time"]
 
 
+#: The dropping writer drops a frame while this many bytes wait unread
+#: (the tty's read buffer: FIONREAD on the slave counts up to 4095).
+DROP_ABOVE = 4095
+
+
 class Pty:
     """The MCU side of a pty: the benchmark writes frames to the master and
     reads the bridge's commands from it. The slave stays open here too, so
@@ -283,6 +317,7 @@ class Pty:
         self.cmd = CommandDecoder()
         self._pending = b""  # bytes accepted by nobody yet (a short write)
         self.bytes_written = 0
+        self.frames_dropped = 0  # by the dropping writer (write_paced(drop=True))
 
     def close(self) -> None:
         for fd in (self.master, self.slave):
@@ -340,19 +375,63 @@ class Pty:
     def write_frames(self, first_seq: int, count: int) -> None:
         self._write_all(b"".join(self.frame(s) for s in range(first_seq, first_seq + count)))
 
-    def write_paced(self, first_seq: int, count: int, rate: float, start: float | None = None) -> dict[int, int]:
+    def write_paced(self, first_seq: int, count: int, rate: float, start: float | None = None,
+                    *, drop: bool = False) -> dict[int, int]:
         """Write `count` frames at `rate` frames/s against absolute deadlines
         (frame i at `start` + i / rate, CLOCK_MONOTONIC seconds); each frame
         due by the time of a write goes out in that write. Returns
-        {seq: monotonic_ns at write}."""
+        {seq: monotonic_ns at write} of the frames written.
+
+        The default writer blocks until the pty takes every byte: it waits
+        for the daemon, so nothing can be lost before the daemon's read.
+        `drop=True` behaves like the firmware, which drops a frame when USB
+        is busy, i.e. when the host has not read what it was sent: a frame
+        is not written (and not in the result; `frames_dropped` counts it)
+        while more than DROP_ABOVE bytes wait unread in the pty. The pty
+        itself would take about 19 KB before refusing; the tty's 4 KiB read
+        buffer is the limit used, which is stricter than a real USB link
+        (the host's cdc-acm buffers more)."""
         sent: dict[int, int] = {}
         for i, due in paced(count, rate, start):
             stamp = time.monotonic_ns()
             seqs = range(first_seq + i, first_seq + due)
+            if drop:
+                for s in seqs:
+                    if self._write_or_drop(self.frame(s)):
+                        sent[s] = stamp
+                    else:
+                        self.frames_dropped += 1
+                self.drain()
+                continue
             self._write_all(b"".join(self.frame(s) for s in seqs))
             for s in seqs:
                 sent[s] = stamp
         return sent
+
+    def unread(self) -> int:
+        """Bytes written to the pty and not yet read by the daemon, as the
+        tty's read buffer counts them (it holds 4095 at most; more waits
+        behind it)."""
+        return struct.unpack("i", fcntl.ioctl(self.slave, termios.FIONREAD, b"\0\0\0\0"))[0]
+
+    def _write_or_drop(self, frame: bytes) -> bool:
+        """One frame if the reader has kept up: True if it went in whole,
+        False if it was dropped because more than DROP_ABOVE bytes (less
+        one frame) were still unread, or the pty took nothing. A frame the
+        pty took only part of is completed (a wire never carries half a frame)."""
+        if self._pending:
+            self._write_all(b"")
+        if self.unread() > DROP_ABOVE - len(frame):
+            return False
+        try:
+            n = os.write(self.master, frame)
+        except BlockingIOError:
+            return False
+        self.bytes_written += n
+        if n < len(frame):
+            self._pending = frame[n:]
+            self._write_all(b"")
+        return True
 
     def write_flat_out(self, first_seq: int, seconds: float, batch: int = 64) -> int:
         """Write frames as fast as the pty takes them for `seconds`; returns
@@ -395,6 +474,56 @@ def cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def cpu_ns(pid: int) -> int:
+    """CPU time of a process's live threads, ns, from /proc/<pid>/task/*/schedstat
+    (the scheduler's own accounting: ns resolution, where utime/stime count
+    10 ms ticks). Threads that exited are not in it: use on steady processes."""
+    total = 0
+    for run_ns, _slices in thread_stats(pid).values():
+        total += run_ns
+    return total
+
+
+def thread_stats(pid: int) -> dict[str, tuple[int, int]]:
+    """{"<tid> <name>": (cpu ns, times scheduled in)} of every live thread:
+    how often each thread woke up, and what it cost."""
+    out = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                run_ns, _wait_ns, slices = map(int, f.read().split())
+        except (OSError, ValueError):
+            continue  # the thread ended meanwhile
+        out[f"{tid} {name}"] = (run_ns, slices)
+    return out
+
+
+def thread_profile(before: dict, after: dict, seconds: float) -> list[dict]:
+    """Per-thread wake-ups/s, % of a core and us per wake-up between two
+    thread_stats() snapshots; threads that did not run are left out,
+    threads of the same name are summed (Zenoh's rx-0, rx-1 ... stay apart)."""
+    by_name: dict[str, list[int]] = {}
+    for key, (run1, sl1) in after.items():
+        run0, sl0 = before.get(key, (0, 0))
+        name = key.split(" ", 1)[1]
+        acc = by_name.setdefault(name, [0, 0])
+        acc[0] += run1 - run0
+        acc[1] += sl1 - sl0
+    rows = []
+    for name, (run, sl) in sorted(by_name.items(), key=lambda kv: -kv[1][0]):
+        if sl <= 0:
+            continue
+        rows.append({
+            "thread": name,
+            "wakeups_per_s": round(sl / seconds, 1),
+            "cpu_pct": round(100 * run / 1e9 / seconds, 3),
+            "us_per_wakeup": round(run / 1e3 / sl, 1),
+        })
+    return rows
 
 
 def mem_kb(pid: int) -> dict[str, int]:

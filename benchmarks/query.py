@@ -10,7 +10,20 @@ CommandDecoder, matched by x = the query number); `reply` = the
 `{"ok": true}` reply callback (the bridge replies after the write drained).
 Baseline: the same get to a `_bare.py queryable` process; `deliver` = its
 CLOCK_MONOTONIC at the query callback (carried back in the reply), `reply`
-= the reply callback here. The queries go one at a time.
+= the reply callback here. The queries go one at a time, interleaved:
+query i goes to the bridge, then to the baseline (then, with run.py
+--before REF, to the daemon of REF), before query i + 1 goes to any, so
+noise on the machine hits every target alike.
+
+Profile (`profile`): a third run on `_stamped_daemon.py`, the same daemon
+with CLOCK_MONOTONIC stamps at each stage of the command path (see that
+file), so each query's time splits into: get -> queryable callback (Zenoh,
+client to daemon), the hand-off to the loop, parsing and validation, the
+task start, the router, the writer task, the write, the pty hop to the
+bytes read here, the drain and reply, and the reply's way back. Medians of
+each stage over the queries (with run.py --before REF, the daemon of
+git REF is measured too, `bridge_before`); the stamps cost a little, so the stamped
+run's total is a bit above the plain run's.
 """
 
 from __future__ import annotations
@@ -21,91 +34,215 @@ import sys
 import threading
 import time
 
-from _common import Procs, Pty, free_port, lat_stats, module_main, open_client, ratio, script, table
+from pathlib import Path
+
+import _common
+from _common import HERE, Procs, Pty, free_port, lat_stats, module_main, open_client, percentile, ratio, script, table
 from _pubsub import BridgeSource, unique_prefix
 from mcu_bridge.protocol import InverseKinematics
 
 
-def _run_gets(session, selector: str, n: int, warm: int, deliver) -> dict:
-    """`deliver(i, t0)` blocks until query i reached its target; returns its ns."""
-    got = threading.Event()
-    box: dict = {}
+class _Target:
+    """One queryable under test: a client session to it, the selector, and
+    `deliver(i, box, got)`, which blocks until query i reached its target
+    and returns that moment (CLOCK_MONOTONIC ns), or None."""
 
-    def on_reply(reply) -> None:
-        box["t"] = time.monotonic_ns()
-        box["reply"] = reply.ok.payload.to_bytes() if reply.ok is not None else None
-        got.set()
+    def __init__(self, session, selector: str, deliver, status=lambda: None) -> None:
+        self.session, self.selector, self.deliver, self.status = session, selector, deliver, status
+        self.got = threading.Event()
+        self.box: dict = {}
+        self.d_lat: list[int] = []
+        self.r_lat: list[int] = []
+        self.raw: list = []  # (i, t0, t_deliver, t_reply) of every query, for the profile
+        self.errors = 0
 
-    d_lat, r_lat, errors = [], [], 0
-    for i in range(warm + n):
-        got.clear()
-        box.clear()
+    def on_reply(self, reply) -> None:
+        self.box["t"] = time.monotonic_ns()
+        self.box["reply"] = reply.ok.payload.to_bytes() if reply.ok is not None else None
+        self.got.set()
+
+    def one(self, i: int, warm: int) -> None:
+        self.got.clear()
+        self.box.clear()
         payload = b'{"x":%d.0,"y":0.0,"rotation":0.0}' % i
         t0 = time.monotonic_ns()
-        session.get(selector, on_reply, payload=payload, timeout=5.0)
-        t_del = deliver(i, t0, box, got)
-        if not got.wait(5.0) or box.get("reply") is None or t_del is None:
-            errors += 1
-            continue
+        self.session.get(self.selector, self.on_reply, payload=payload, timeout=5.0)
+        t_del = self.deliver(i, self.box, self.got)
+        if not self.got.wait(5.0) or self.box.get("reply") is None or t_del is None:
+            self.errors += 1
+            return
+        self.raw.append((i, t0, t_del, self.box["t"]))
         if i >= warm:
-            d_lat.append(t_del - t0)
-            r_lat.append(box["t"] - t0)
-        time.sleep(0.002)
-    return {"queries": n, "errors": errors, "deliver": lat_stats(d_lat), "reply": lat_stats(r_lat)}
+            self.d_lat.append(t_del - t0)
+            self.r_lat.append(self.box["t"] - t0)
+
+    def result(self, n: int, keep: bool = False) -> dict:
+        out = {"queries": n, "errors": self.errors, "deliver": lat_stats(self.d_lat), "reply": lat_stats(self.r_lat)}
+        st = self.status()
+        if st is not None:
+            out["daemon_commands_ok"] = (st.get("commands_ok") or {}).get("inverse_kinematics")
+        if keep:
+            out["raw"] = self.raw
+        return out
 
 
-def bridge(n: int, warm: int) -> dict:
-    with Pty() as pty, Procs() as procs:  # the daemon ends before its pty closes
+def _run_gets(targets: list[_Target], n: int, warm: int) -> None:
+    """Query i goes to every target in turn before query i + 1 goes to any:
+    the targets are measured interleaved, so noise on the machine hits all
+    of them alike."""
+    for i in range(warm + n):
+        for t in targets:
+            t.one(i, warm)
+            time.sleep(0.002)
+
+
+STAGES = ["thread", "loop", "parsed", "task", "send", "write", "written", "reply", "replied"]
+# (label, from, to): the stages of one command, in the order they happen.
+SPANS = [
+    ("get -> queryable callback (Zenoh, client to daemon)", "t0", "thread"),
+    ("hand-off: Zenoh thread -> event loop", "thread", "loop"),
+    ("parse + validate the JSON", "loop", "parsed"),
+    ("query task starts", "parsed", "task"),
+    ("router (checks, counters)", "task", "send"),
+    ("writer task takes the command", "send", "write"),
+    ("os.write to the pty", "write", "written"),
+    ("pty hop: written -> bytes read by the benchmark", "written", "deliver"),
+    ("drain + router returns -> reply starts", "written", "reply"),
+    ("hand-off to a reply thread (if the bridge has one)", "reply", "reply_thread"),
+    ("query.reply", "reply_thread|reply", "replied"),
+    ("reply's way back to the querier", "replied", "reply_rx"),
+    ("total: get -> bytes at the pty", "t0", "deliver"),
+    ("total: get -> reply", "t0", "reply_rx"),
+]
+
+
+def profile(raw: list, stamps: list, warm: int) -> list[dict]:
+    """Median and p90 (us) of each span over the queries after the warm-up.
+    Query k's stamps are the k-th run of stamps that starts at "thread"
+    (one query at a time, so they cannot interleave)."""
+    per_query: list[dict] = []
+    for stage, ns in stamps:
+        if stage == "thread":
+            per_query.append({})
+        if per_query and stage not in per_query[-1]:
+            per_query[-1][stage] = ns
+    if len(per_query) != len(raw):
+        return [{"span": f"stamps of {len(per_query)} queries for {len(raw)} sent: not matched", "p50_us": None, "p90_us": None, "n": 0}]
+    rows = []
+    for label, a, b in SPANS:
+        vals = []
+        for (i, t0, t_del, t_rep), st in zip(raw, per_query):
+            if i < warm:
+                continue
+            st = {**st, "t0": t0, "deliver": t_del, "reply_rx": t_rep}
+            a1 = next((x for x in a.split("|") if x in st), None)  # "x|y": x if stamped, else y
+            if a1 is not None and b in st:
+                vals.append(st[b] - st[a1])
+        v = sorted(vals)
+        rows.append({"span": label, "n": len(v), "p50_us": round(percentile(v, 50) / 1e3, 1) if v else None,
+                     "p90_us": round(percentile(v, 90) / 1e3, 1) if v else None})
+    return rows
+
+
+def bridge_target(ptys, sessions, procs: Procs, *, stamps_file: str | None = None, before: str | None = None) -> _Target:
+    """`ptys`, `sessions`: ExitStacks, the first outside `procs` (a pty
+    closes after its daemon ended), the second inside (sessions close first)."""
+    pty = ptys.enter_context(Pty())
+    if stamps_file:
+        env = {"MCU_BENCH_STAMPS": stamps_file}
+        if before:
+            env["MCU_BENCH_ROOT"] = str(_common.checkout(before))
+        src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
+    elif before:
+        src = BridgeSource(procs, pty, before=before)
+    else:
         src = BridgeSource(procs, pty)
-        try:
+    sessions.callback(src.close)
 
-            def deliver(i, t0, box, got):
-                deadline = time.monotonic() + 5.0
-                while time.monotonic() < deadline:
-                    for cmd in pty.drain():
-                        if isinstance(cmd, InverseKinematics) and cmd.x == float(i):
-                            return time.monotonic_ns()
-                    select.select([pty.master], [], [], 0.5)
-                return None
+    def deliver(i, box, got):
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            for cmd in pty.drain():
+                if isinstance(cmd, InverseKinematics) and cmd.x == float(i):
+                    return time.monotonic_ns()
+            select.select([pty.master], [], [], 0.5)
+        return None
 
-            r = _run_gets(src.session, f"{src.prefix}/cmd/inverse_kinematics", n, warm, deliver)
-            st = src.status() or {}
-            r["daemon_commands_ok"] = (st.get("commands_ok") or {}).get("inverse_kinematics")
-            return r
-        finally:
-            src.close()
+    return _Target(src.session, f"{src.prefix}/cmd/inverse_kinematics", deliver, src.status)
 
 
-def bare(n: int, warm: int) -> dict:
-    with Procs() as procs:
-        zport = free_port()
-        key = f"{unique_prefix('q')}/cmd/inverse_kinematics"
-        q = procs.start("bare-queryable", script("_bare.py", "queryable", "--listen", str(zport), "--key", key))
-        assert q.readline() == "ready"
-        session = open_client(zport)
-        try:
-            # Wait until the queryable is known to this session.
-            deadline = time.monotonic() + 15
-            while not list(session.get(key, timeout=1.0)):
-                if time.monotonic() > deadline:
-                    raise TimeoutError("bare queryable not reachable")
+def bare_target(sessions, procs: Procs) -> _Target:
+    zport = free_port()
+    key = f"{unique_prefix('q')}/cmd/inverse_kinematics"
+    q = procs.start("bare-queryable", script("_bare.py", "queryable", "--listen", str(zport), "--key", key))
+    assert q.readline() == "ready"
+    session = open_client(zport)
+    sessions.callback(session.close)
+    # Wait until the queryable is known to this session.
+    deadline = time.monotonic() + 15
+    while not list(session.get(key, timeout=1.0)):
+        if time.monotonic() > deadline:
+            raise TimeoutError("bare queryable not reachable")
 
-            def deliver(i, t0, box, got):
-                if not got.wait(5.0) or box.get("reply") is None:
-                    return None
-                return json.loads(box["reply"])["t"]
+    def deliver(i, box, got):
+        if not got.wait(5.0) or box.get("reply") is None:
+            return None
+        return json.loads(box["reply"])["t"]
 
-            return _run_gets(session, key, n, warm, deliver)
-        finally:
-            session.close()
+    return _Target(session, key, deliver)
+
+
+def bridge(n: int, warm: int, *, stamps_file: str | None = None, before: str | None = None) -> dict:
+    """One daemon alone (the stamped profile)."""
+    import contextlib
+
+    with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
+        t = bridge_target(ptys, sessions, procs, stamps_file=stamps_file, before=before)
+        _run_gets([t], n, warm)
+        return t.result(n, keep=bool(stamps_file))
+
+
+def stamped(n: int, warm: int, before: str | None = None) -> dict:
+    import os
+    import tempfile
+
+    fd, path = tempfile.mkstemp(prefix="mcub-stamps-", suffix=".json")
+    os.close(fd)
+    try:
+        r = bridge(n, warm, stamps_file=path, before=before)  # the daemon has exited (and written its stamps) on return
+        stamps = json.loads(Path(path).read_text() or "[]")
+    finally:
+        os.unlink(path)
+    raw = r.pop("raw")
+    r["profile"] = profile(raw, stamps, warm)
+    return r
 
 
 def measure(quick: bool = False, frames: int | None = None) -> dict:
+    import contextlib
+
     n = frames or (200 if quick else 1000)
     warm = 20
-    b = bridge(n, warm)
-    z = bare(n, warm)
+    before = _common.BEFORE_REF
+    with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
+        targets = {"bridge": bridge_target(ptys, sessions, procs), "bare": bare_target(sessions, procs)}
+        if before:
+            targets["bridge_before"] = bridge_target(ptys, sessions, procs, before=before)
+        _run_gets(list(targets.values()), n, warm)
+        res = {k: t.result(n) for k, t in targets.items()}
+    b, z = res["bridge"], res["bare"]
+    p = stamped(min(n, 300), warm)
+    out = {}
+    if before:
+        bb = res["bridge_before"]
+        out = {"before_ref": before, "bridge_before": bb,
+               "stamped_before": stamped(min(n, 300), warm, before=before),
+               "before_deliver_p50_ratio": ratio(bb["deliver"]["p50_us"], z["deliver"]["p50_us"]),
+               "before_reply_p50_ratio": ratio(bb["reply"]["p50_us"], z["reply"]["p50_us"])}
     return {
+        **out,
+        "interleaved": True,
+        "stamped": p,
         "bridge": b,
         "bare": z,
         "deliver_p50_ratio": ratio(b["deliver"]["p50_us"], z["deliver"]["p50_us"]),
@@ -123,7 +260,11 @@ def render(r: dict) -> str:
         rows.append([f"{kind}: get -> reply", None, None, x["reply"]["p50_us"], x["reply"]["p99_us"], x["reply"]["max_us"]])
     rows.append(["bridge/bare: delivery", None, None, r["deliver_p50_ratio"], r["deliver_p99_ratio"], None])
     rows.append(["bridge/bare: reply", None, None, r["reply_p50_ratio"], r["reply_p99_ratio"], None])
-    return table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
+    t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
+    before = {x["span"]: x for x in r["stamped_before"]["profile"]} if "stamped_before" in r else {}
+    rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")] for x in r["stamped"]["profile"]]
+    return t + "\n" + table("3b. where a command's time goes (stamped daemon, us)",
+                             ["span", "queries", "p50", "p90", f"p50 of {r.get('before_ref')}"], rows)
 
 
 def main() -> None:
