@@ -12,6 +12,8 @@ import json
 
 import zenoh
 
+from .zenoh_async import get_replies
+
 #: Seconds to wait for one McuData frame of each connected bridge.
 DATA_WAIT = 0.5
 
@@ -80,33 +82,7 @@ def format_rows(rows: list[dict], *, header: bool = True) -> list[str]:
 async def _get_all(session: zenoh.Session, selector: str, timeout: float, *, liveliness: bool = False) -> list:
     """Every reply (no consolidation: replies of several bridges to one
     wildcard query may share a key expression)."""
-    loop = asyncio.get_running_loop()
-    replies: list = []
-    done = loop.create_future()
-
-    def on_reply(reply) -> None:
-        try:
-            loop.call_soon_threadsafe(replies.append, reply)
-        except RuntimeError:
-            pass
-
-    def on_done() -> None:
-        def finish() -> None:
-            if not done.done():
-                done.set_result(None)
-
-        try:
-            loop.call_soon_threadsafe(finish)
-        except RuntimeError:
-            pass
-
-    handler = zenoh.handlers.Callback(on_reply, on_done)
-    if liveliness:
-        session.liveliness().get(selector, handler, timeout=timeout)
-    else:
-        session.get(selector, handler, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
-    await asyncio.wait_for(done, timeout + 2.0)
-    return replies
+    return await get_replies(session, selector, timeout=timeout, liveliness=liveliness, every_reply=not liveliness)
 
 
 def prefix_of(key: str, suffix: str) -> str:
