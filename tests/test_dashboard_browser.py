@@ -414,7 +414,7 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
 
 
 async def test_screenshot_of_the_page(stack: Stack, tmp_path):
-    """The README's screenshot, made here (MCU_BRIDGE_SCREENSHOT=docs/dashboard.png
+    """The README's screenshot, made here (MCUB_SCREENSHOT=docs/dashboard.png
     writes it into the repo): the robot moving, a finished step test."""
     page = await stack.open()
     await page.set_viewport_size({"width": 1500, "height": 2050})  # the whole page, header on top
@@ -427,7 +427,7 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     await expect(page.get_by_test_id("step-result")).to_contain_text("rise time", timeout=30_000)
     await hold_and_wait_moving(stack, page, "Drive forward")
     await expect(page.locator('[data-value="wa0"]')).not_to_have_text("0.00")
-    out = Path(os.environ.get("MCU_BRIDGE_SCREENSHOT") or tmp_path / "dashboard.png")
+    out = Path(os.environ.get("MCUB_SCREENSHOT") or tmp_path / "dashboard.png")
     await page.evaluate("window.scrollTo(0, 0)")
     await page.screenshot(path=str(out))
     await page.mouse.up()
