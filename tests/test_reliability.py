@@ -5,6 +5,7 @@ them) and summarised in docs/RELIABILITY.md."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import random
@@ -285,8 +286,12 @@ async def test_query_flood_every_query_answered_commands_in_order(monkeypatch):
             t0 = time.monotonic()
             await asyncio.wait_for(asyncio.gather(*(lane(k) for k in range(lanes))), 120)
             elapsed = time.monotonic() - t0
-            await asyncio.sleep(0.1)  # the last frames sent are still in flight
             sent = mcu.frames_sent - sent0
+            # The last frames sent may still be in the pty or in flight (the
+            # MCU, the bridge and this client share one busy event loop):
+            # wait for them rather than guess how long that takes.
+            with contextlib.suppress(AssertionError):
+                await until(lambda: len(data._items) >= sent, 3)
             during = 0
             while True:
                 try:
