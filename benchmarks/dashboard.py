@@ -1,7 +1,7 @@
 """The dashboard's cost: CPU of the `mcu-bridge dashboard` process at 100 Hz
 with one browser attached, and the page's frame rate in headless Chromium.
 
-    python benchmarks/dashboard.py [--quick] [--seconds N]
+    python benchmarks/dashboard.py [--quick] [--seconds N] [--json FILE]
 
 A real bridge (`mcu-bridge run --simulate --simulate-revision 2026-02`:
 100 Hz telemetry from the built-in virtual MCU) and a real dashboard
@@ -16,7 +16,8 @@ window, as % of one core; Chromium's is the sum over its processes. Frame rate i
 second in the page; plot redraws are the `rendered` events of one wheel
 chart per second (the page redraws every chart 10 times a second).
 Prints a table and a JSON line; writes the JSON to
-benchmarks/dashboard-results.json. Needs the test extra and Debian's
+benchmarks/dashboard-results.json (or --json FILE), which
+`benchmarks/report.py` renders into the README. Needs the test extra and Debian's
 chromium (as the tests: `pip install -e '.[test]'`, `apt-get install chromium`).
 """
 
@@ -147,6 +148,7 @@ async def measure(seconds: float) -> dict:
         "blank_browser_cpu_pct": blank_rates["browser_cpu_pct"],
         "plot_note": note,
         "requests_outside_loopback": outside,
+        "cpu_target_pct": TARGET_CPU_PCT,
         "cpu_target_met": attached <= TARGET_CPU_PCT,
     }
 
@@ -174,10 +176,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description="mcu-bridge benchmark: the dashboard")
     ap.add_argument("--quick", action="store_true", help="5 s windows instead of 20 s")
     ap.add_argument("--seconds", type=float, help="length of each measuring window")
+    ap.add_argument("--json", metavar="FILE", default=str(RESULTS),
+                    help="where to write the results (default: the committed benchmarks/dashboard-results.json)")
     a = ap.parse_args()
     r = asyncio.run(measure(a.seconds or (5.0 if a.quick else 20.0)))
     print(render(r))
-    RESULTS.write_text(json.dumps(r, indent=2) + "\n")
+    Path(a.json).write_text(json.dumps(r, indent=2) + "\n")
     print(json.dumps({"dashboard": r}))
     return 0
 

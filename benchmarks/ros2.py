@@ -43,6 +43,10 @@ from _pubsub import BridgeSource
 
 RATE = 100.0
 FIRST = 1000
+# Issue 11's targets; recorded with each result so the report states the
+# threshold a figure was held to instead of typing it in.
+TARGET_CPU_RATIO = 2.0
+TARGET_P50_RATIO = 1.5
 
 
 def _cdr_cost(n: int) -> dict:
@@ -191,6 +195,7 @@ def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
     ros_lat, unmatched, mismatch = _match_ros(sent["ros2"], rec[ros2.key], rec[odom_key])
     out = {
         "frames": count,
+        "rate_hz": RATE,
         "seconds": round(elapsed, 1),
         "plain": {"cpu_pct": cpu["plain"], "latency": lat_stats(native_lat("plain", plain.key))},
         "ros2_native": {"cpu_pct": cpu["ros2"], "latency": lat_stats(native_lat("ros2", ros2.key))},
@@ -200,8 +205,10 @@ def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
     out["cpu_ratio"] = ratio(cpu["ros2"], cpu["plain"])
     out["odom_vs_native_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["ros2_native"]["latency"]["p50_us"])
     out["odom_vs_plain_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["plain"]["latency"]["p50_us"])
-    out["cpu_target_met"] = out["cpu_ratio"] is not None and out["cpu_ratio"] <= 2.0
-    out["latency_target_met"] = out["odom_vs_native_p50"] is not None and out["odom_vs_native_p50"] <= 1.5
+    out["cpu_ratio_target"] = TARGET_CPU_RATIO
+    out["latency_ratio_target"] = TARGET_P50_RATIO
+    out["cpu_target_met"] = out["cpu_ratio"] is not None and out["cpu_ratio"] <= TARGET_CPU_RATIO
+    out["latency_target_met"] = out["odom_vs_native_p50"] is not None and out["odom_vs_native_p50"] <= TARGET_P50_RATIO
     return out
 
 
