@@ -1,14 +1,18 @@
-"""RESULTS.md's tables and the README's benchmark table, rendered from a
-results file written by `run.py --json`: no figure is typed in by hand.
+"""RESULTS.md's tables and the README's benchmark figures, rendered from a
+results file written by `run.py --json` and from the dashboard's results
+file written by `dashboard.py`: no figure is typed in by hand.
 
-    python benchmarks/report.py [RESULTS_JSON]          # rewrite the blocks
-    python benchmarks/report.py [RESULTS_JSON] --check  # exit 1 if a block is stale
+    python benchmarks/report.py [RESULTS_JSON] [--dashboard FILE]          # rewrite the blocks
+    python benchmarks/report.py [RESULTS_JSON] [--dashboard FILE] --check  # exit 1 if a block is stale
 
-RESULTS_JSON defaults to benchmarks/results.json (the committed full run).
-Each generated block sits between `<!-- report:NAME -->` and
-`<!-- /report:NAME -->` in benchmarks/RESULTS.md or README.md; the prose
-around the blocks is written by hand and carries no figure. A measure
-missing from the results renders as "(not in this results file)".
+RESULTS_JSON defaults to benchmarks/results.json (the committed full run),
+--dashboard to benchmarks/dashboard-results.json (the committed dashboard
+run; its figures are read under the key "dashboard"). Each generated block
+sits between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in
+benchmarks/RESULTS.md or README.md (indented markers, e.g. inside a list
+item, get their block indented alike); the prose around the blocks is
+written by hand and carries no figure. A measure missing from the results
+renders as "(not in this results file)".
 tests/test_benchmarks_report.py checks that the committed files match the
 committed results file.
 """
@@ -20,11 +24,13 @@ import difflib
 import json
 import re
 import sys
+import textwrap
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 DEFAULT_RESULTS = HERE / "results.json"
+DEFAULT_DASHBOARD = HERE / "dashboard-results.json"
 TARGETS = {"RESULTS.md": HERE / "RESULTS.md", "README.md": ROOT / "README.md"}
 MISSING = "(not in this results file)"
 
@@ -365,27 +371,166 @@ def block_before_after(res: dict) -> str:
         ["figure", "before", "after", "baseline (same run)"], rows, "lrrl")
 
 
+def _ros2_scenarios(r: dict) -> list[tuple[str, dict]]:
+    """(name, figures) of each firmware scenario `ros2.py` ran: 2025-11
+    frames at the top level, 2026-02 frames with publish_tf under imu_tf."""
+    out = [("2025-11", r)]
+    if isinstance(r.get("imu_tf"), dict):
+        out.append(("2026-02 +tf", r["imu_tf"]))
+    return out
+
+
+def _topics(x: dict) -> str:
+    published = (x.get("ros2_odom") or {}).get("published")
+    return fmt(len(published)) if published else "–"
+
+
+def _met(met) -> str:
+    return "–" if met is None else ("met" if met else "**missed**")
+
+
+def _target(x: dict, target_key: str, met_key: str, unit: str = "x") -> str:
+    """"at most 2x: met" when the run recorded its threshold, else just
+    whether it was met (older results files hold only the flag)."""
+    t = x.get(target_key)
+    return (f"at most {t:g}{unit}: " if t is not None else "") + _met(x.get(met_key))
+
+
+def _lat(x: dict, path: str, q: str = "p50_us"):
+    return ((x.get(path) or {}).get("latency") or {}).get(q)
+
+
+def _cpu(x: dict, path: str):
+    return (x.get(path) or {}).get("cpu_pct")
+
+
+def _ros2_run(r: dict) -> str:
+    rate = f"at {fmt(r['rate_hz'], 0)} Hz, " if r.get("rate_hz") else ""
+    return f"{rate}{fmt(r.get('frames'))} frames over {fmt(r.get('seconds'))} s per scenario, one run each"
+
+
+def ros2_cpu_split(r: dict) -> dict | None:
+    """What `--ros2` adds to the daemon's CPU with 2025-11 frames, and how
+    much of it the in-process conversion cost accounts for at the frame
+    rate of the run (µs per frame x frames/s = µs of CPU per second)."""
+    c = r.get("cdr_cost") or {}
+    plain, ros2 = _cpu(r, "plain"), _cpu(r, "ros2_native")
+    if None in (plain, ros2, c.get("ours_us")) or not r.get("seconds") or not r.get("frames"):
+        return None
+    added = ros2 - plain
+    fps = r["frames"] / r["seconds"]
+    conversion = c["ours_us"] * fps / 1e4  # % of one core
+    return {"added_pct": added, "conversion_pct": conversion, "share": conversion / added if added > 0 else None}
+
+
 def block_ros2(res: dict) -> str:
     r = _ok(res, "ros2")
     if not r:
         return MISSING
-    rows = []
-    for tag, x0 in (("2025-11", r), ("2026-02 +tf", r.get("imu_tf"))):
-        if not x0:
-            continue
-        rows.append([tag, pct(x0["plain"].get("cpu_pct")), pct(x0["ros2_native"].get("cpu_pct")), fmt(x0["cpu_ratio"]),
-                     fmt(x0["plain"]["latency"]["p50_us"]), fmt(x0["ros2_native"]["latency"]["p50_us"]),
-                     fmt(x0["ros2_odom"]["latency"]["p50_us"]), fmt(x0["odom_vs_native_p50"])])
-    t = md_table(["scenario", "CPU `run`", "CPU `run --ros2`", "ratio (target ≤ 2)", "p50 µs `run` data",
-                  "p50 µs `--ros2` data", "p50 µs odom", "odom / same daemon's data (target ≤ 1.5)"], rows)
+    cpu, lat = [], []
+    for tag, x in _ros2_scenarios(r):
+        cpu.append([tag, _topics(x), pct(_cpu(x, "plain")), pct(_cpu(x, "ros2_native")), fmt(x.get("cpu_ratio")),
+                    _target(x, "cpu_ratio_target", "cpu_target_met")])
+        odom = x.get("ros2_odom") or {}
+        lat.append([tag, *(f"{fmt(_lat(x, p))} / {fmt(_lat(x, p, 'p99_us'))}" for p in ("plain", "ros2_native", "ros2_odom")),
+                    fmt(x.get("odom_vs_native_p50")), _target(x, "latency_ratio_target", "latency_target_met"),
+                    f"{fmt(odom.get('unmatched'))} / {fmt(odom.get('stamp_mismatch'))}"])
+    parts = [f"Daemon CPU, {_ros2_run(r)}:", "",
+             md_table(["scenario", "ROS topics", "CPU `run`", "CPU `run --ros2`", "`--ros2` / `run`", "target"], cpu,
+                      "lrrrrl"),
+             "", "Serial → subscriber latency, µs:", "",
+             md_table(["scenario", "p50 / p99 `run` data", "p50 / p99 `--ros2` data", "p50 / p99 odom",
+                       "odom / same daemon's data, p50", "target", "odom samples unmatched / stamp mismatches"], lat,
+                      "lrrrrll")]
     c = r.get("cdr_cost")
     if c:
-        t += "\n\n" + md_table(["per-frame conversion cost", "µs per frame"], [
-            ["odom + joint_states + system, templates + reused buffers", c["ours_us"]],
-            ["the same with rosbags serialize_cdr (fresh buffers)", c["serialize_cdr_us"]],
-            ["native path: msgspec JSON encode of the McuData", c["json_us"]],
-        ])
-    return t
+        parts += ["", md_table([f"per-frame conversion cost, {fmt(c.get('frames'))} frames in-process", "µs per frame"], [
+            ["odom + joint_states + system, templates + reused buffers", fmt(c.get("ours_us"))],
+            ["the same with rosbags serialize_cdr (fresh buffers)", fmt(c.get("serialize_cdr_us"))],
+            ["native path: msgspec JSON encode of the McuData", fmt(c.get("json_us"))],
+        ])]
+    split = ros2_cpu_split(r)
+    if split:
+        share = f" ({100 * split['share']:.0f} % of it)" if split["share"] is not None else ""
+        parts += ["", f"With 2025-11 frames `--ros2` adds {split['added_pct']:.2f} points of a core; the conversion, "
+                  f"at its in-process cost per frame and this run's frame rate, accounts for "
+                  f"{split['conversion_pct']:.2f} points{share}; the rest is the other work of the ROS path "
+                  "(the extra samples' puts and their transmission)."]
+    return "\n".join(parts)
+
+
+def block_readme_ros2(res: dict) -> str:
+    """The README's ROS 2 table: what `run --ros2` costs against `run`
+    beside it, per scenario, with the targets it was held to."""
+    r = _ok(res, "ros2")
+    if not r:
+        return MISSING
+    sc = _ros2_scenarios(r)
+    names = {"2025-11": "2025-11 frames", "2026-02 +tf": "2026-02 frames and `publish_tf`"}
+
+    def each(render) -> str:
+        return "; ".join(f"{render(x)} with {names[tag]} ({_topics(x)} ROS topics)" for tag, x in sc)
+
+    def targets(target_key: str, met_key: str) -> str:
+        t = next((x.get(target_key) for _, x in sc if x.get(target_key) is not None), None)
+        return (f"at most {t:g}x — " if t is not None else "") + "; ".join(f"{tag}: {_met(x.get(met_key))}" for tag, x in sc)
+
+    def times(v) -> str:
+        return "–" if v is None else f"{fmt(v)}x"
+
+    rows = [
+        ["daemon CPU, against `run` beside it",
+         each(lambda x: f"{times(x.get('cpu_ratio'))} ({pct(_cpu(x, 'ros2_native'))} vs {pct(_cpu(x, 'plain'))} of a core)"),
+         targets("cpu_ratio_target", "cpu_target_met")],
+        ["serial → subscriber p50 of `agent/odom`, against the same daemon's `<p>/data`",
+         each(lambda x: f"{times(x.get('odom_vs_native_p50'))} ({fmt(_lat(x, 'ros2_odom'))} vs {fmt(_lat(x, 'ros2_native'))} µs; "
+                        f"`run` beside it: {fmt(_lat(x, 'plain'))} µs)"),
+         targets("latency_ratio_target", "latency_target_met")],
+    ]
+    c = r.get("cdr_cost")
+    if c:
+        rows.append(["conversion + CDR per frame (odom, joint_states, system)",
+                     f"{fmt(c.get('ours_us'))} µs (rosbags' `serialize_cdr` with fresh buffers: {fmt(c.get('serialize_cdr_us'))} µs; "
+                     f"the native JSON encode: {fmt(c.get('json_us'))} µs)", ""])
+    return md_table([_ros2_run(r), "`run --ros2`", "target"], rows, "lll") + (
+        f"\n\n(Generated by `benchmarks/report.py` from `benchmarks/results.json`: the run of {res['meta']['date']}.)")
+
+
+# The figures of dashboard-results.json the README block shows (a test runs
+# dashboard.py and checks it writes every one of them).
+DASHBOARD_KEYS = ("date", "seconds", "cpus", "load_avg", "dashboard_cpu_pct_browser", "dashboard_cpu_pct_no_browser",
+                  "page_fps", "blank_page_fps", "plot_redraws_per_s", "browser_cpu_pct", "blank_browser_cpu_pct",
+                  "plot_note", "requests_outside_loopback", "cpu_target_pct", "cpu_target_met")
+
+
+def block_readme_dashboard(res: dict) -> str:
+    """The README's dashboard cost, from benchmarks/dashboard-results.json
+    (written by benchmarks/dashboard.py), as the sentences it stands in."""
+    d = _ok(res, "dashboard")
+    if not d:
+        return MISSING
+
+    def g(key: str, unit: str = "") -> str:  # as recorded: dashboard.py already rounds each figure
+        x = d.get(key)
+        return "–" if x is None else f"{x}{unit}"
+
+    load = d.get("load_avg") or [None]
+    t = d.get("cpu_target_pct")
+    target = (f"target at most {t:g} %: " if t is not None else "target: ") + _met(d.get("cpu_target_met"))
+    outside = d.get("requests_outside_loopback")
+    text = (
+        f"In its run of {g('date')} ({g('seconds')} s windows, {g('cpus')} CPUs, 1-minute load average "
+        f"{fmt(load[0], 2)} at the end (15-minute: {fmt(load[-1], 2)}), so read the ratios): the dashboard process used "
+        f"**{g('dashboard_cpu_pct_browser', ' %')} of one core** with one browser attached "
+        f"({g('dashboard_cpu_pct_no_browser', ' %')} with none: the subscription and plot buffers alone; {target}); "
+        f"the page redrew its plots **{g('plot_redraws_per_s')} times a second** and ran at "
+        f"**{g('page_fps')} frames/s**, against {g('blank_page_fps')} for a blank page in the same browser; "
+        f"Chromium spent {g('browser_cpu_pct', ' %')} of a core on the page ({g('blank_browser_cpu_pct', ' %')} on the "
+        f"blank page). At the end the page showed “{g('plot_note')}”; requests outside loopback: "
+        f"{fmt(len(outside)) if outside is not None else '–'}. (Generated by `benchmarks/report.py` from "
+        "[`benchmarks/dashboard-results.json`](benchmarks/dashboard-results.json).)"
+    )
+    return textwrap.fill(text, 76, break_long_words=False, break_on_hyphens=False)
 
 
 def block_readme(res: dict) -> str:
@@ -462,9 +607,13 @@ BLOCKS = {
     "before-after": block_before_after,
     "ros2": block_ros2,
     "readme": block_readme,
+    "readme-ros2": block_readme_ros2,
+    "readme-dashboard": block_readme_dashboard,
 }
+# Blocks of the README only; every other block is in RESULTS.md.
+README_BLOCKS = ("readme", "readme-ros2", "readme-dashboard")
 
-_BLOCK = re.compile(r"(<!-- report:([\w-]+) -->\n)(.*?)(<!-- /report:\2 -->)", re.S)
+_BLOCK = re.compile(r"^([ \t]*)(<!-- report:([\w-]+) -->\n)(.*?)^\1(<!-- /report:\3 -->)", re.S | re.M)
 
 
 def render_text(text: str, res: dict) -> str:
@@ -472,24 +621,37 @@ def render_text(text: str, res: dict) -> str:
     names raise KeyError: a typo must not leave a stale table in place."""
 
     def fill(m: re.Match) -> str:
-        name = m.group(2)
+        indent, name = m.group(1), m.group(3)
         if name not in BLOCKS:
             raise KeyError(f"unknown report block {name!r} (known: {', '.join(BLOCKS)})")
-        return m.group(1) + BLOCKS[name](res).rstrip("\n") + "\n" + m.group(4)
+        body = "".join(indent + line if line.strip() else line for line in BLOCKS[name](res).rstrip("\n").splitlines(True))
+        return indent + m.group(2) + body + "\n" + indent + m.group(5)
 
     return _BLOCK.sub(fill, text)
 
 
 def blocks_in(text: str) -> list[str]:
-    return [m.group(2) for m in _BLOCK.finditer(text)]
+    return [m.group(3) for m in _BLOCK.finditer(text)]
+
+
+def load(results: str | Path = DEFAULT_RESULTS, dashboard: str | Path | None = DEFAULT_DASHBOARD) -> dict:
+    """The results file, with the dashboard's own results file under
+    "dashboard" (it is measured apart: a browser, not run.py). A dashboard
+    file that does not exist leaves that block missing."""
+    res = json.loads(Path(results).read_text())
+    if dashboard is not None and Path(dashboard).exists():
+        res["dashboard"] = json.loads(Path(dashboard).read_text())
+    return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", nargs="?", default=str(DEFAULT_RESULTS))
+    ap.add_argument("--dashboard", metavar="FILE", default=str(DEFAULT_DASHBOARD),
+                    help="the dashboard's results file (benchmarks/dashboard.py writes it)")
     ap.add_argument("--check", action="store_true", help="exit 1 (with a diff) if a file is not what the results give")
     args = ap.parse_args(argv)
-    res = json.loads(Path(args.results).read_text())
+    res = load(args.results, args.dashboard)
     stale = False
     for label, path in TARGETS.items():
         old = path.read_text()

@@ -1,5 +1,6 @@
 """benchmarks/report.py: the committed RESULTS.md and README tables are what
-the committed results file gives, and the generator puts each figure of a
+the committed results files give (benchmarks/results.json and
+benchmarks/dashboard-results.json), and the generator puts each figure of a
 results file where it belongs (no timing is asserted anywhere)."""
 
 from __future__ import annotations
@@ -18,12 +19,13 @@ sys.path.insert(0, str(BENCH))
 
 import report  # noqa: E402
 
-RESULTS = json.loads((BENCH / "results.json").read_text())
+RESULTS = report.load()  # results.json, with dashboard-results.json under "dashboard"
 
 
 def test_committed_files_match_the_committed_results():
     proc = subprocess.run([sys.executable, str(BENCH / "report.py"), "--check"], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, "RESULTS.md / README.md differ from benchmarks/results.json; run benchmarks/report.py\n" + proc.stdout[-4000:]
+    assert proc.returncode == 0, ("RESULTS.md / README.md differ from benchmarks/results.json and "
+                                  "benchmarks/dashboard-results.json; run benchmarks/report.py\n" + proc.stdout[-4000:])
 
 
 def test_results_file_says_when_where_and_with_what():
@@ -44,9 +46,9 @@ def test_every_block_in_the_docs_is_known_and_filled():
         assert names, path
         for name in names:
             assert name in report.BLOCKS, name
-    assert "readme" in report.blocks_in((ROOT / "README.md").read_text())
+    assert set(report.README_BLOCKS) <= set(report.blocks_in((ROOT / "README.md").read_text()))
     results_blocks = set(report.blocks_in((BENCH / "RESULTS.md").read_text()))
-    assert set(report.BLOCKS) - {"readme"} <= results_blocks
+    assert set(report.BLOCKS) - set(report.README_BLOCKS) <= results_blocks
 
 
 def test_a_changed_figure_changes_the_rendered_tables():
@@ -79,6 +81,89 @@ def test_each_block_renders_from_its_own_figures():
     assert report.pct(idle) in report.block_resources(res)
 
 
+def test_readme_ros2_block_follows_the_results():
+    res = copy.deepcopy(RESULTS)
+    r = res["ros2"]
+    r["cpu_ratio"] = 1.23
+    r["imu_tf"]["ros2_odom"]["latency"]["p50_us"] = 987.6
+    r["cdr_cost"]["ours_us"] = 12.3
+    r["imu_tf"]["latency_target_met"] = False
+    res["meta"]["date"] = "2099-01-02T03:04:05+00:00"
+    out = report.block_readme_ros2(res)
+    for figure in ("1.23x", "987.6 vs", "12.3 µs", "2026-02 +tf: **missed**", "2099-01-02T03:04:05+00:00"):
+        assert figure in out, figure
+    assert out != report.block_readme_ros2(RESULTS)
+    # The README's ROS 2 table is the RESULTS.md table's figures, not others.
+    base = RESULTS["ros2"]
+    for figure in (report.fmt(base["cpu_ratio"]), report.fmt(base["ros2_odom"]["latency"]["p50_us"]),
+                   report.fmt(base["cdr_cost"]["serialize_cdr_us"])):
+        assert figure in report.block_readme_ros2(RESULTS) and figure in report.block_ros2(RESULTS), figure
+
+
+def test_ros2_targets_show_the_threshold_the_run_recorded():
+    res = copy.deepcopy(RESULTS)
+    for x in (res["ros2"], res["ros2"]["imu_tf"]):
+        x["cpu_ratio_target"], x["latency_ratio_target"] = 2.5, 1.75
+    out = report.block_readme_ros2(res)
+    assert "at most 2.5x — " in out and "at most 1.75x — " in out
+    assert "at most 1.75x: " in report.block_ros2(res)
+    # A file without the thresholds (written before ros2.py recorded them)
+    # states whether each was met and names no threshold of its own.
+    for x in (res["ros2"], res["ros2"]["imu_tf"]):
+        del x["cpu_ratio_target"], x["latency_ratio_target"]
+    assert "at most" not in report.block_readme_ros2(res)
+
+
+def test_ros2_cpu_split_is_the_conversion_cost_at_the_runs_frame_rate():
+    r = copy.deepcopy(RESULTS["ros2"])
+    r.update(frames=1000, seconds=10.0)
+    r["plain"]["cpu_pct"], r["ros2_native"]["cpu_pct"], r["cdr_cost"]["ours_us"] = 2.0, 3.0, 25.0
+    split = report.ros2_cpu_split(r)
+    # 25 µs x 100 frames/s = 2.5 ms of CPU a second = 0.25 % of one core.
+    assert split["added_pct"] == pytest.approx(1.0) and split["conversion_pct"] == pytest.approx(0.25)
+    assert split["share"] == pytest.approx(0.25)
+    r["cdr_cost"]["ours_us"] = None
+    assert report.ros2_cpu_split(r) is None
+
+
+def test_readme_dashboard_block_shows_every_figure_it_reads():
+    # Distinct figures per key: each must come out where the block puts it.
+    d = {k: 100 + i + 0.25 for i, k in enumerate(report.DASHBOARD_KEYS)}
+    d.update(date="2099-01-02T03:04:05+00:00", load_avg=[7.77, 8.88, 9.99], plot_note="buffer note 4242",
+             requests_outside_loopback=["http://x/", "http://y/"], cpu_target_met=False)
+    out = " ".join(report.block_readme_dashboard({"dashboard": d}).split())  # unwrapped
+    for k in report.DASHBOARD_KEYS:
+        if isinstance(d[k], float):
+            assert str(d[k]) in out, k
+    for figure in ("2099-01-02T03:04:05+00:00", "7.77", "9.99", "buffer note 4242", "requests outside loopback: 2",
+                   f"target at most {d['cpu_target_pct']:g} %: **missed**"):
+        assert figure in out, figure
+    assert report.block_readme_dashboard(RESULTS) != report.block_readme_dashboard({"dashboard": d})
+
+
+def test_dashboard_results_are_read_from_their_own_file(tmp_path):
+    d = copy.deepcopy(RESULTS["dashboard"])
+    d["page_fps"] = 43.21
+    f = tmp_path / "dash.json"
+    f.write_text(json.dumps(d))
+    res = report.load(BENCH / "results.json", f)
+    assert "43.21 frames/s" in " ".join(report.block_readme_dashboard(res).split())
+    assert report.block_readme_dashboard(report.load(BENCH / "results.json", tmp_path / "none.json")) == report.MISSING
+
+
+def test_indented_blocks_keep_their_indent():
+    """A block inside a list item (the README's dashboard bullet) stays
+    inside it: every line of the block, and its end marker, are indented
+    like its start marker, and rendering again changes nothing."""
+    text = "- item\n  <!-- report:readme-dashboard -->\n  old\n  <!-- /report:readme-dashboard -->\n- next\n"
+    out = report.render_text(text, RESULTS)
+    lines = out.splitlines()
+    i, j = lines.index("  <!-- report:readme-dashboard -->"), lines.index("  <!-- /report:readme-dashboard -->")
+    assert j > i + 1 and all(x.startswith("  ") for x in lines[i:j + 1] if x), out
+    assert "old" not in out and out.endswith("- next\n")
+    assert report.render_text(out, RESULTS) == out
+
+
 def test_missing_measures_render_as_missing_not_as_old_figures():
     res = {"meta": RESULTS["meta"], "codec": {"error": "RuntimeError: boom"}}
     for name, fn in report.BLOCKS.items():
@@ -86,6 +171,15 @@ def test_missing_measures_render_as_missing_not_as_old_figures():
             continue
         assert fn(res) == report.MISSING, name
     assert report.block_readme(res) == report.MISSING
+    # Parts of a measure missing (an older or partial file): the block
+    # renders, with "–" where a figure is not in the file.
+    partial = {"meta": RESULTS["meta"], "ros2": {k: v for k, v in RESULTS["ros2"].items() if k not in ("imu_tf", "cdr_cost")},
+               "dashboard": {"date": RESULTS["dashboard"]["date"]}}
+    partial["ros2"]["plain"] = {}
+    out = report.block_readme_ros2(partial)
+    assert "2026-02" not in out and "conversion" not in out and "vs – of a core" in out
+    assert "2026-02" not in report.block_ros2(partial)
+    assert "**– of one core**" in " ".join(report.block_readme_dashboard(partial).split())
 
 
 def test_unknown_block_is_an_error():
@@ -112,3 +206,21 @@ def test_span_and_formatting():
     assert report.span([None]) == "–"
     assert report.fmt(1234567) == "1,234,567"
     assert report.fmt(None) == "–"
+
+
+@pytest.mark.timeout(150)
+def test_dashboard_benchmark_writes_what_the_readme_block_reads(tmp_path):
+    """benchmarks/dashboard.py (real bridge, dashboard, Chromium; one-second
+    windows) writes every figure the README block reads, to --json FILE
+    rather than over the committed file, and the block renders from it."""
+    out = tmp_path / "dashboard.json"
+    committed = (BENCH / "dashboard-results.json").read_bytes()
+    proc = subprocess.run([sys.executable, str(BENCH / "dashboard.py"), "--seconds", "1", "--json", str(out)],
+                          capture_output=True, text=True, timeout=140)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert (BENCH / "dashboard-results.json").read_bytes() == committed
+    d = json.loads(out.read_text())
+    assert set(report.DASHBOARD_KEYS) <= set(d), set(report.DASHBOARD_KEYS) - set(d)
+    assert d["requests_outside_loopback"] == []
+    text = " ".join(report.block_readme_dashboard(report.load(BENCH / "results.json", out)).split())
+    assert f"**{d['page_fps']} frames/s**" in text and f"target at most {d['cpu_target_pct']:g} %" in text
