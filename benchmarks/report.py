@@ -389,11 +389,11 @@ def _met(met) -> str:
     return "–" if met is None else ("met" if met else "**missed**")
 
 
-def _target(x: dict, target_key: str, met_key: str, unit: str = "x") -> str:
+def _target(x: dict, target_key: str, met_key: str) -> str:
     """"at most 2x: met" when the run recorded its threshold, else just
     whether it was met (older results files hold only the flag)."""
     t = x.get(target_key)
-    return (f"at most {t:g}{unit}: " if t is not None else "") + _met(x.get(met_key))
+    return (f"at most {t:g}x: " if t is not None else "") + _met(x.get(met_key))
 
 
 def _lat(x: dict, path: str, q: str = "p50_us"):
