@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import functools
 import logging
 import os
 import time
@@ -217,6 +218,7 @@ class Bridge:
         )
         self.router = CommandRouter(
             self.link.send,
+            submit=self.link.submit,
             close_motion=self.link.close_motion,
             motion_timeout=cfg.motion_timeout,
             get_attempts=cfg.get_attempts,
@@ -557,24 +559,37 @@ class Bridge:
             self.queries_busy += 1
             self._reply_err(query, RequestError("busy", f"{name}: {MAX_QUERIES_IN_FLIGHT} commands already in flight; retry later"))
             return
-        task = asyncio.create_task(self._serve(query, cmd), name=f"query-{name}")
-        self._queries.add(task)
-        task.add_done_callback(self._queries.discard)
-
-    async def _serve(self, query: zenoh.Query, cmd) -> None:
         try:
-            result = await self.router.execute(cmd)
+            # Most commands are written right here (the writer idle): no task
+            # and no extra loop iteration before the bytes leave.
+            fut = self.router.start(cmd)
         except RequestError as err:
             self._reply_err(query, err)
-        except asyncio.CancelledError:
-            self._reply_err(query, RequestError("shutting_down", f"{cmd.name}: the bridge is shutting down"))
-            raise
+            return
         except Exception as e:
-            log.exception("%s failed", cmd.name)
-            self._reply_err(query, RequestError("internal", f"{cmd.name}: {type(e).__name__}: {e}"))
+            log.exception("%s failed", name)
+            self._reply_err(query, RequestError("internal", f"{name}: {type(e).__name__}: {e}"))
+            return
+        if fut is None:
+            self._reply(query, OK_JSON)
+            return
+        self._queries.add(fut)
+        fut.add_done_callback(functools.partial(self._query_done, query, cmd))
+
+    def _query_done(self, query: zenoh.Query, cmd, fut: asyncio.Future) -> None:
+        self._queries.discard(fut)
+        if fut.cancelled():  # the shutdown cancels what is still in flight
+            self._reply_err(query, RequestError("shutting_down", f"{cmd.name}: the bridge is shutting down"))
+            return
+        err = fut.exception()
+        if err is None:
+            result = fut.result()
+            self._reply(query, OK_JSON if result is None else self._encoder.encode(result))
+        elif isinstance(err, RequestError):
+            self._reply_err(query, err)
         else:
-            payload = OK_JSON if result is None else self._encoder.encode(result)
-            self._reply(query, payload)
+            log.error("%s failed", cmd.name, exc_info=err)
+            self._reply_err(query, RequestError("internal", f"{cmd.name}: {type(err).__name__}: {err}"))
 
     def _reply(self, query: zenoh.Query, payload: bytes) -> None:
         self._submit_reply(_send_reply, query, payload)
@@ -709,25 +724,42 @@ class Bridge:
             self._status_dirty.set()
 
     async def _status_loop(self) -> None:
-        """Publish on change, and at least every `status_interval` seconds."""
+        """Publish on change, and at least every `status_interval` seconds.
+
+        It sleeps until the next moment something can change without an
+        event telling it (the periodic publication, the link counting as
+        stalled, a Zenoh link to poll), not on a fixed tick: idle, a bridge
+        with no Zenoh links to watch wakes once per interval."""
         interval = self.cfg.status_interval
-        tick = min(0.25, interval)
+        # Zenoh links come and go without an event in the Python API: poll them.
+        poll = min(0.25, interval) if self._expects_links() else None
+        dirty = self._status_dirty
         last_pub = 0.0
         while True:
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._status_dirty.wait(), tick)
             now = time.monotonic()
+            wake = last_pub + interval
+            if poll is not None:
+                wake = min(wake, now + poll)
             link = self.link
+            if link is not None and link.connected and not self.stalled:
+                last = link.last_frame_time or link.connected_since
+                if last is not None:
+                    wake = min(wake, last + STALL_AFTER + 0.01)  # just past it: no early, empty wake-up
+            if not dirty.is_set() and wake > now:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(wake - now):
+                        await dirty.wait()
+            now = time.monotonic()
             if link is not None:
                 self._rate.sample(now, link.decoder.frames["D"])
                 last = link.last_frame_time or link.connected_since
                 stalled = bool(link.connected and last is not None and now - last > STALL_AFTER)
                 if stalled != self.stalled:
                     self.stalled = stalled
-                    self._status_dirty.set()
+                    dirty.set()
             self._watch_zenoh_links()
-            if self._status_dirty.is_set() or now - last_pub >= interval:
-                self._status_dirty.clear()
+            if dirty.is_set() or now - last_pub >= interval:
+                dirty.clear()
                 last_pub = now
                 pub = self._publishers.get("status")
                 if pub is not None:

@@ -55,6 +55,7 @@ class CommandRouter:
         self,
         send: Callable,  # async (bytes, *, moves, deadline) -> None, raising NotConnected / WriteTimeout / MotionRefused
         *,
+        submit: Callable | None = None,  # send without the await: (bytes, *, moves, deadline) -> Future | None (done)
         close_motion: Callable[[], None] = lambda: None,
         motion_timeout: float = 0.5,
         get_attempts: int = 3,
@@ -66,6 +67,7 @@ class CommandRouter:
         on_flash_write: Callable[[float], None] = lambda seconds: None,
     ) -> None:
         self._send = send
+        self._submit = submit
         self._close_motion = close_motion
         self.closing = False
         self.motion_timeout = motion_timeout
@@ -106,23 +108,12 @@ class CommandRouter:
         gets. Raises RequestError with the contract's codes."""
         name = cmd.name
         try:
-            if self.closing:
-                self.motion_refused += cmd.kind == "motion"
-                raise RequestError("shutting_down", f"{name} refused: the bridge is shutting down")
-            if self.read_only and not allowed_read_only(cmd):
-                raise RequestError("read_only", f"{name} refused: the bridge runs in read-only mode")
-            if not self._is_connected():
-                raise RequestError("not_connected", f"{name}: serial link to the MCU is down")
-            if isinstance(cmd, SavePid):
-                self._check_save_pid()
+            self._admit(cmd)
             if cmd.reply is not None:
                 result = await self._get(cmd)
             else:
                 await self._write(cmd)
-                if isinstance(cmd, SavePid):
-                    self._flash_busy_until = time.monotonic() + FLASH_WRITE_HOLD
-                    self._on_flash_write(FLASH_WRITE_HOLD)
-                self._after_motion(cmd)
+                self._written(cmd)
                 result = None
         except RequestError:
             self.commands_failed[name] = self.commands_failed.get(name, 0) + 1
@@ -130,9 +121,66 @@ class CommandRouter:
         self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
         return result
 
-    async def _write(self, cmd: Command) -> None:
-        if self.closing:  # a get's retry, or a command that raced the shutdown
-            raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
+    def start(self, cmd: Command) -> asyncio.Future | None:
+        """`execute` without a task where it can be: for a plain command the
+        checks, the validation and the hand-over to the link happen now, and
+        when the link wrote it at once (its writer idle: the usual case) the
+        command is done here. Returns None then; otherwise a future of what
+        `execute` returns (a get, or a command waiting for the port).
+        Raises RequestError at once for a command refused before the wire.
+        The rules are `execute`'s, in the same order."""
+        if cmd.reply is not None or self._submit is None:
+            return asyncio.ensure_future(self.execute(cmd))
+        name = cmd.name
+        try:
+            self._admit(cmd)
+            data, mv, deadline = self._encode(cmd)
+            try:
+                fut = self._submit(data, moves=mv, deadline=deadline)
+            except (NotConnected, WriteTimeout, MotionRefused) as e:
+                raise self._refusal(cmd, e) from None
+        except RequestError:
+            self.commands_failed[name] = self.commands_failed.get(name, 0) + 1
+            raise
+        if fut is not None:
+            return asyncio.ensure_future(self._complete(cmd, fut))
+        self._written(cmd)
+        self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
+        return None
+
+    async def _complete(self, cmd: Command, fut: asyncio.Future) -> None:
+        name = cmd.name
+        try:
+            try:
+                await fut
+            except (NotConnected, WriteTimeout, MotionRefused) as e:
+                raise self._refusal(cmd, e) from None
+        except RequestError:
+            self.commands_failed[name] = self.commands_failed.get(name, 0) + 1
+            raise
+        self._written(cmd)
+        self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
+
+    def _admit(self, cmd: Command) -> None:
+        name = cmd.name
+        if self.closing:
+            self.motion_refused += cmd.kind == "motion"
+            raise RequestError("shutting_down", f"{name} refused: the bridge is shutting down")
+        if self.read_only and not allowed_read_only(cmd):
+            raise RequestError("read_only", f"{name} refused: the bridge runs in read-only mode")
+        if not self._is_connected():
+            raise RequestError("not_connected", f"{name}: serial link to the MCU is down")
+        if isinstance(cmd, SavePid):
+            self._check_save_pid()
+
+    def _written(self, cmd: Command) -> None:
+        """A plain command reached the wire: what follows from it."""
+        if isinstance(cmd, SavePid):
+            self._flash_busy_until = time.monotonic() + FLASH_WRITE_HOLD
+            self._on_flash_write(FLASH_WRITE_HOLD)
+        self._after_motion(cmd)
+
+    def _encode(self, cmd: Command) -> tuple[bytes, bool, float | None]:
         try:
             data = cmd.encode()  # validates: the only way a command becomes bytes
         except CommandError as e:
@@ -141,19 +189,29 @@ class CommandRouter:
         # A moving command that waits longer than the watchdog's timeout in
         # the queue would be a stale velocity: it is dropped unwritten.
         deadline = time.monotonic() + self.motion_timeout if mv and self.motion_timeout > 0 else None
+        return data, mv, deadline
+
+    def _refusal(self, cmd: Command, e: Exception) -> RequestError:
+        """The contract's error for what the link raised."""
+        if isinstance(e, NotConnected):
+            return RequestError("not_connected", f"{cmd.name}: {e}")
+        if isinstance(e, WriteTimeout):
+            return RequestError("timeout", f"{cmd.name}: {e}")
+        self.motion_refused += 1
+        if e.reason == "closing":
+            return RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
+        return RequestError(
+            "timeout", f"{cmd.name}: not written within motion_timeout ({self.motion_timeout:g} s); dropped as stale"
+        )
+
+    async def _write(self, cmd: Command) -> None:
+        if self.closing:  # a get's retry, or a command that raced the shutdown
+            raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
+        data, mv, deadline = self._encode(cmd)
         try:
             await self._send(data, moves=mv, deadline=deadline)
-        except NotConnected as e:
-            raise RequestError("not_connected", f"{cmd.name}: {e}") from None
-        except WriteTimeout as e:
-            raise RequestError("timeout", f"{cmd.name}: {e}") from None
-        except MotionRefused as e:
-            self.motion_refused += 1
-            if e.reason == "closing":
-                raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down") from None
-            raise RequestError(
-                "timeout", f"{cmd.name}: not written within motion_timeout ({self.motion_timeout:g} s); dropped as stale"
-            ) from None
+        except (NotConnected, WriteTimeout, MotionRefused) as e:
+            raise self._refusal(cmd, e) from None
 
     def _check_save_pid(self) -> None:
         # While the flash is written the control loop stops: the wheels keep

@@ -68,11 +68,12 @@ def _settle(fut: asyncio.Future, exc: BaseException | None = None) -> None:
 class _Item:
     """One queued command: its bytes, the caller's future, whether it moves
     the robot (only those are dropped on shutdown or when stale), and
-    whether it is written even when its caller stopped waiting (a stop)."""
+    whether it is written even when its caller stopped waiting (a stop).
+    `data` None: submit() already wrote it; the writer waits for its drain."""
 
     __slots__ = ("data", "fut", "moves", "deadline", "must")
 
-    def __init__(self, data: bytes, fut: asyncio.Future, moves: bool, deadline: float | None, must: bool = False) -> None:
+    def __init__(self, data: bytes | None, fut: asyncio.Future, moves: bool, deadline: float | None, must: bool = False) -> None:
         self.data = data
         self.fut = fut
         self.moves = moves
@@ -199,6 +200,9 @@ class SerialLink:
         self._protocol: _Protocol | None = None
         self._queue: collections.deque[_Item] = collections.deque()
         self._queued = asyncio.Event()
+        #: The writer task waits for work with nothing queued: submit() may write itself.
+        self._writer_idle = False
+        self._fault: BaseException | None = None  # what broke submit()'s write: the writer raises it
         self._closing = False
         self._motion_closed = False
         self.motion_dropped = 0  # moving commands dropped unwritten (closing or stale)
@@ -225,14 +229,46 @@ class SerialLink:
         being written once motion is closed, or when its turn comes after
         `deadline` (monotonic): a backlog must not replay old velocities.
         A `must` command (a stop) is written even if the caller gave up."""
+        fut = self.submit(data, moves=moves, deadline=deadline, must=must)
+        if fut is not None:
+            await fut
+
+    def submit(self, data: bytes, *, moves: bool = False, deadline: float | None = None, must: bool = False) -> asyncio.Future | None:
+        """`send` without the await: None when the command was written and
+        drained at once, else the future `send` would wait for. Raises
+        NotConnected and MotionRefused at once, as `send` does.
+
+        The writer task is the only other writer, and it is idle with
+        nothing queued: writing here keeps one command per write and a
+        drain between commands, and saves the caller two loop iterations
+        (its own task and the writer's wake-up) on the usual, idle path."""
         if not self.connected:
             raise NotConnected("serial link is down")
         if moves and self._motion_closed:
             raise MotionRefused("closing", "the bridge is shutting down")
+        protocol, transport = self._protocol, self._transport
         fut = asyncio.get_running_loop().create_future()
-        self._queue.append(_Item(data, fut, moves, deadline, must))
+        if self._writer_idle and not self._queue and protocol.drained.is_set() and not transport.is_closing():
+            try:
+                transport.write(data)
+            except Exception as e:
+                # A bug, not an I/O error (those close the transport): it must
+                # end the link as it would in the writer task, not just this command.
+                self._fault = e
+                self._queued.set()
+                raise NotConnected(f"serial link failed: {type(e).__name__}: {e}") from e
+            if transport.is_closing():  # the write failed, which closes the transport
+                raise NotConnected("serial link closed during write")
+            if protocol.drained.is_set():
+                self.commands_written += 1
+                return None
+            # Part of it waits in the transport's buffer: the writer waits
+            # for that drain before it writes anything else, and settles us.
+            self._queue.append(_Item(None, fut, False, None, must))
+        else:
+            self._queue.append(_Item(data, fut, moves, deadline, must))
         self._queued.set()
-        return await fut
+        return fut
 
     def close_motion(self) -> None:
         """From now on refuse every command that moves the robot, and drop
@@ -249,8 +285,16 @@ class SerialLink:
 
     async def _next(self) -> _Item:
         while not self._queue:
+            if self._fault is not None:
+                raise self._fault
             self._queued.clear()
-            await self._queued.wait()
+            self._writer_idle = True
+            try:
+                await self._queued.wait()
+            finally:
+                self._writer_idle = False
+        if self._fault is not None:
+            raise self._fault
         return self._queue.popleft()
 
     async def _writer(self, transport, protocol: _Protocol) -> None:
@@ -263,19 +307,23 @@ class SerialLink:
         while True:
             item = await self._next()
             fut = item.fut
-            if fut.done() and not item.must:  # the caller gave up (cancelled)
-                continue
-            if item.moves:
-                if self._motion_closed:
-                    self.motion_dropped += 1
-                    _settle(fut, MotionRefused("closing", "the bridge is shutting down"))
+            if item.data is not None:  # (None: submit() wrote it; only its drain is left)
+                if fut.done() and not item.must:  # the caller gave up (cancelled)
                     continue
-                if item.deadline is not None and time.monotonic() > item.deadline:
-                    self.motion_dropped += 1
-                    _settle(fut, MotionRefused("stale", "waited too long for the serial port; dropped unwritten"))
-                    continue
-            try:
+                if item.moves:
+                    if self._motion_closed:
+                        self.motion_dropped += 1
+                        _settle(fut, MotionRefused("closing", "the bridge is shutting down"))
+                        continue
+                    if item.deadline is not None and time.monotonic() > item.deadline:
+                        self.motion_dropped += 1
+                        _settle(fut, MotionRefused("stale", "waited too long for the serial port; dropped unwritten"))
+                        continue
+                if transport.is_closing():
+                    _settle(fut, NotConnected("serial link closed during write"))
+                    return
                 transport.write(item.data)
+            try:
                 if not protocol.drained.is_set():
                     await asyncio.wait_for(protocol.drained.wait(), self.write_timeout)
             except asyncio.TimeoutError:
@@ -286,7 +334,7 @@ class SerialLink:
             except asyncio.CancelledError:
                 _settle(fut, NotConnected("serial link closed during write"))
                 raise
-            if protocol.lost.done():  # connection_lost also sets `drained`
+            if protocol.lost.done() or transport.is_closing():  # a failed write closes the transport
                 _settle(fut, NotConnected("serial link closed during write"))
                 return
             self.commands_written += 1

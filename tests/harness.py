@@ -7,8 +7,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import socket
 import time
+import tty
 import uuid
 
 import msgspec
@@ -124,3 +126,29 @@ class RunningBridge:
                 await asyncio.wait_for(self.task, 10)
         if self.session is not None:
             await asyncio.to_thread(self.session.close)
+
+
+async def fill_pty(fd: int) -> None:
+    """Fill a pty from its slave side until not one more byte fits, so the
+    next write to it cannot drain until the master is read. The kernel moves
+    bytes between its pty buffers a moment after a write, so fill again
+    until a round 50 ms later takes nothing."""
+    os.set_blocking(fd, False)
+    while True:
+        wrote, size = 0, 4096
+        while size:
+            try:
+                wrote += os.write(fd, b"\0" * size)
+            except BlockingIOError:
+                size //= 2
+        if not wrote:
+            return
+        await asyncio.sleep(0.05)
+
+
+def raw_pty() -> tuple[int, int, str]:
+    """A raw pty: (master, slave, the slave's path), the master non-blocking."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    return master, slave, os.ttyname(slave)

@@ -16,11 +16,10 @@ import os
 import random
 import signal
 import time
-import tty
 
 import msgspec
 import pytest
-from harness import RunningBridge, endpoint, free_port, open_session, query, unique_prefix, until
+from harness import RunningBridge, endpoint, fill_pty, free_port, open_session, query, raw_pty, unique_prefix, until
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.client import McuClient, McuError
@@ -358,7 +357,7 @@ async def test_nan_telemetry_reaches_clients_and_watch_without_killing_them():
         f.battery1.voltage = math.nan
         f.transform.x = math.inf
         frames.append(f)
-    master, slave, path = _raw_pty()
+    master, slave, path = raw_pty()
     stop = asyncio.Event()
     feeder = asyncio.create_task(_feed_frames(master, frames, stop))
     try:
@@ -404,33 +403,8 @@ async def _watch_survives_nan(rb) -> None:
 # --- 7. the serial writer must not wedge ------------------------------------------------
 
 
-async def _fill(fd: int) -> None:
-    """Fill a pty from its slave side until not one more byte fits, so the
-    next write to it cannot drain until the master is read. The kernel moves
-    bytes between its pty buffers a moment after a write, so fill again
-    until a round 50 ms later takes nothing."""
-    os.set_blocking(fd, False)
-    while True:
-        wrote, size = 0, 4096
-        while size:
-            try:
-                wrote += os.write(fd, b"\0" * size)
-            except BlockingIOError:
-                size //= 2
-        if not wrote:
-            return
-        await asyncio.sleep(0.05)
-
-
-def _raw_pty():
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    os.set_blocking(master, False)
-    return master, slave, os.ttyname(slave)
-
-
 async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer():
-    master, slave, path = _raw_pty()
+    master, slave, path = raw_pty()
     link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.5, min_backoff=0.01)
     task = asyncio.create_task(link.run())
     try:
@@ -462,7 +436,7 @@ async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer(
         assert b"hello" in got
         # A caller cancelled while its command is being written (the write
         # waits for the pty to drain): the writer finishes it and goes on.
-        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+        await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         waiting = asyncio.create_task(link.send(b"x" * 100))
         await until(lambda: not link._queue, 2, "the writer took it")
         waiting.cancel()
@@ -527,7 +501,7 @@ async def test_closing_state_refuses_every_command_and_the_stop_is_the_last_writ
 
 
 async def test_a_motion_flood_against_a_stalled_port_drops_stale_commands(tmp_path):
-    master, slave, path = _raw_pty()
+    master, slave, path = raw_pty()
     try:
         zport = free_port()
         # A long write timeout: the writer waits for the stalled port instead
@@ -536,7 +510,7 @@ async def test_a_motion_flood_against_a_stalled_port_drops_stale_commands(tmp_pa
             await d.connect()
             # Fill the pty (as a wedged USB endpoint would be) so the bridge's
             # next write blocks: nobody reads the master until later.
-            await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+            await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
             sent_at: dict[int, float] = {}
             outcome: dict[int, tuple[str, float]] = {}  # n -> (reply code, reply time)
             errors: dict[str, int] = {}
@@ -620,9 +594,9 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
 async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
     from mcu_bridge.bridge import MAX_QUERIES_IN_FLIGHT
 
-    master, slave, path = _raw_pty()
+    master, slave, path = raw_pty()
     try:
-        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+        await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         async with RunningBridge(path, write_timeout=30.0, motion_timeout=0) as rb:
             await until(lambda: rb.bridge.link.connected, 5)
             n = MAX_QUERIES_IN_FLIGHT + 60
@@ -686,7 +660,9 @@ async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatc
             monkeypatch.setattr(serial_link._SerialTransport, "write", write)
             ok, err = await rb.call("motor", {"motor": 1, "velocity": 1.0})
             assert not ok
-            await asyncio.wait({rb.task}, timeout=10)
+            # By itself, not by the shutdown's stop when the test ends.
+            done, _ = await asyncio.wait({rb.task}, timeout=10)
+            assert done
         with pytest.raises(RuntimeError, match="a bug in the transport"):
             rb.task.result()
 
@@ -704,8 +680,8 @@ async def test_save_pid_is_refused_while_moving_and_gets_after_it_wait_for_the_f
         assert not ok and err["error"] == "invalid_request" and "moves" in err["message"]
         assert not any(c.name == "save_pid" for _, c in mcu.commands[n:])
         ok, _ = await rb.call("motor", {"motor": 0, "velocity": 0.0})
-        ok, _ = await rb.call("save_pid")
-        assert ok
+        ok, err = await rb.call("save_pid")
+        assert ok, err
         # The MCU is writing flash for ~1 s: a get right now still gets its
         # answer (it waits for the write instead of spending its 3 attempts).
         ok, pid = await rb.call("get_pid")
@@ -734,7 +710,7 @@ async def test_save_pid_is_refused_while_the_2026_02_firmware_boots(tmp_path):
 
 
 async def test_the_shutdown_stop_is_written_even_after_its_wait_gave_up():
-    master, slave, path = _raw_pty()
+    master, slave, path = raw_pty()
     try:
         os.set_blocking(slave, False)
         link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=30.0)
@@ -742,7 +718,7 @@ async def test_the_shutdown_stop_is_written_even_after_its_wait_gave_up():
                                is_connected=lambda: link.connected)
         task = asyncio.create_task(link.run())
         await until(lambda: link.connected, 5)
-        await _fill(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+        await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         moving = [asyncio.create_task(router.execute(Motor(motor=1, velocity=float(v)))) for v in (1, 2, 3)]
         await asyncio.sleep(0.1)
         with pytest.raises(asyncio.TimeoutError):
