@@ -2,7 +2,7 @@
 
     python benchmarks/_bare.py pub --listen PORT --key KEY         (peer, line commands)
     python benchmarks/_bare.py pub --connect PORT --key KEY --free-run HZ   (client, until SIGTERM)
-    python benchmarks/_bare.py queryable --listen PORT --key KEY
+    python benchmarks/_bare.py queryable --listen PORT --key KEY [--pty PATH]
     python benchmarks/_bare.py ptypub --listen PORT --key KEY --pty PATH
     python benchmarks/_bare.py relay --listen PORT --key KEY --pty PATH
 
@@ -36,6 +36,15 @@ Runs until SIGTERM.
 
 `queryable` answers every query with {"ok": true, "t": <monotonic ns at
 the callback>}: a trivial queryable, the baseline of a bridge command.
+With `--pty PATH` it is the command relay, the like-for-like baseline of
+the daemon's command path: the shortest honest Zenoh -> serial bridge for
+`inverse_kinematics` in Python. In the query callback (no asyncio, no
+hand-off, no queue) it decodes the JSON payload with msgspec, checks that
+x, y and rotation are there and finite float32 values, packs the 15 bytes
+with `struct` (byte for byte the bridge's), writes them to the pty in one
+os.write, then replies. No read-only mode, watchdog, closing state,
+stale-command rule or in-flight bound: what the daemon adds for safety
+is the difference.
 """
 
 from __future__ import annotations
@@ -261,15 +270,43 @@ def cmd_relay(args) -> int:
 
 
 def cmd_queryable(args) -> int:
+    import math
+    import os
+
+    import msgspec
     import zenoh
 
     session = open_session(args)
     json_enc = zenoh.Encoding.APPLICATION_JSON
     mono = time.monotonic_ns
+    fd = os.open(args.pty, os.O_RDWR | os.O_NOCTTY) if args.pty else None
+    if fd is not None:
+        import termios
+        import tty
+
+        tty.setraw(fd, termios.TCSANOW)
+    decode = msgspec.json.Decoder().decode
+    ik = struct.Struct("<3f")
+    f32_max = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+
+    def valid(v) -> bool:
+        return type(v) in (int, float) and math.isfinite(v) and abs(v) <= f32_max
 
     def on_query(query) -> None:
         t = mono()
         try:
+            if fd is not None:
+                # The shortest honest command path: parse, check, pack, one write.
+                try:
+                    a = decode(query.payload.to_bytes())
+                    xyr = (a["x"], a["y"], a["rotation"])
+                    ok = len(a) == 3 and all(valid(v) for v in xyr)
+                except (msgspec.DecodeError, KeyError, TypeError):
+                    ok = False
+                if not ok:
+                    query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
+                    return
+                os.write(fd, b"\xaa\x55I" + ik.pack(*xyr))
             query.reply(query.key_expr, b'{"ok":true,"t":%d}' % t, encoding=json_enc)
         finally:
             query.drop()
@@ -286,6 +323,8 @@ def cmd_queryable(args) -> int:
     finally:
         q.undeclare()
         session.close()
+        if fd is not None:
+            os.close(fd)
     return 0
 
 
@@ -297,7 +336,7 @@ def main() -> int:
     g.add_argument("--connect", type=int)
     ap.add_argument("--key", required=True)
     ap.add_argument("--free-run", type=float, default=0.0, metavar="HZ")
-    ap.add_argument("--pty", help="ptypub, relay: the pty slave to read")
+    ap.add_argument("--pty", help="ptypub, relay: the pty slave to read; queryable: the pty slave to write commands to")
     args = ap.parse_args()
     return {"pub": cmd_pub, "queryable": cmd_queryable, "ptypub": cmd_ptypub, "relay": cmd_relay}[args.what](args)
 

@@ -9,9 +9,10 @@ comparable with the querier's stamps) when a command passes them:
   thread   the queryable callback starts, on a Zenoh thread
   loop     Bridge._on_query starts on the event loop (the hand-off is done)
   parsed   parse_request returned (JSON parsed and validated)
-  task     the query's task starts (Bridge._serve)
-  send     SerialLink.send is called (the router has checked the command)
-  write    the serial transport's write() starts (the writer task has it)
+  task     the router gets the command: the query's task starts
+           (Bridge._serve, older daemons) or CommandRouter.start is called
+  send     SerialLink.submit (or .send) is called (the router has checked it)
+  write    the serial transport's write() starts (submit() or the writer task has it)
   written  write() returned (the bytes are in the pty)
   reply    Bridge._reply starts (the write drained, the router returned)
   reply_thread  the reply starts on a reply thread (where replies go
@@ -92,7 +93,7 @@ def _wrap(owner, name: str, before: str | None = None, after: str | None = None,
 
 
 def install() -> None:
-    from mcu_bridge import bridge, serial_link
+    from mcu_bridge import bridge, router, serial_link
 
     B = bridge.Bridge
     orig_cb = B._zenoh_callback
@@ -111,8 +112,10 @@ def install() -> None:
     B._zenoh_callback = _zenoh_callback
     _wrap(B, "_on_query", before="loop")
     _wrap(bridge, "parse_request", after="parsed")
-    _wrap(B, "_serve", before="task")
-    _wrap(serial_link.SerialLink, "send", before="send")
+    _wrap(B, "_serve", before="task")  # daemons that start a task per query
+    _wrap(router.CommandRouter, "start", before="task")  # daemons that start the command in _on_query
+    _wrap(serial_link.SerialLink, "submit", before="send")
+    _wrap(serial_link.SerialLink, "send", before="send")  # (first stamp wins where send calls submit)
     _wrap(serial_link._SerialTransport, "write", before="write", after="written")
     if hasattr(bridge, "_send_reply"):  # replies sent from a thread pool
         _wrap(B, "_reply", before="reply")

@@ -10,8 +10,15 @@ CommandDecoder, matched by x = the query number); `reply` = the
 `{"ok": true}` reply callback (the bridge replies after the write drained).
 Baseline: the same get to a `_bare.py queryable` process; `deliver` = its
 CLOCK_MONOTONIC at the query callback (carried back in the reply), `reply`
-= the reply callback here. The queries go one at a time, interleaved:
-query i goes to the bridge, then to the baseline (then, with run.py
+= the reply callback here. Like-for-like baseline, the command relay
+(`_bare.py queryable --pty`: in its query callback it parses, checks,
+packs and writes the 15 bytes to a pty, then replies), measured as the
+bridge is: `deliver` = the bytes read back from its pty master. The
+bridge/bare ratio is the issue's target; bridge/relay says what the
+daemon's own design costs over the shortest honest command path, and
+relay/bare what any Python bridge pays for the serial hop. The queries go
+one at a time, interleaved: query i goes to the bridge, then to the
+baselines (then, with run.py
 --before REF, to the daemon of REF), before query i + 1 goes to any, so
 noise on the machine hits every target alike.
 
@@ -102,9 +109,9 @@ SPANS = [
     ("get -> queryable callback (Zenoh, client to daemon)", "t0", "thread"),
     ("hand-off: Zenoh thread -> event loop", "thread", "loop"),
     ("parse + validate the JSON", "loop", "parsed"),
-    ("query task starts", "parsed", "task"),
+    ("router gets it (older daemons: a task starts)", "parsed", "task"),
     ("router (checks, counters)", "task", "send"),
-    ("writer task takes the command", "send", "write"),
+    ("link writes it (idle writer) or its writer task takes it", "send", "write"),
     ("os.write to the pty", "write", "written"),
     ("pty hop: written -> bytes read by the benchmark", "written", "deliver"),
     ("drain + router returns -> reply starts", "written", "reply"),
@@ -159,6 +166,13 @@ def bridge_target(ptys, sessions, procs: Procs, *, stamps_file: str | None = Non
         src = BridgeSource(procs, pty)
     sessions.callback(src.close)
 
+    return _Target(src.session, f"{src.prefix}/cmd/inverse_kinematics", _pty_deliver(pty), src.status)
+
+
+def _pty_deliver(pty: Pty):
+    """`deliver` for a target that writes the command to `pty`: the moment
+    its bytes are read back from the master, decoded, with x == i."""
+
     def deliver(i, box, got):
         deadline = time.monotonic() + 5.0
         while time.monotonic() < deadline:
@@ -168,21 +182,35 @@ def bridge_target(ptys, sessions, procs: Procs, *, stamps_file: str | None = Non
             select.select([pty.master], [], [], 0.5)
         return None
 
-    return _Target(src.session, f"{src.prefix}/cmd/inverse_kinematics", deliver, src.status)
+    return deliver
 
 
-def bare_target(sessions, procs: Procs) -> _Target:
+def _bare_queryable(sessions, procs: Procs, name: str, *extra: str) -> tuple:
     zport = free_port()
     key = f"{unique_prefix('q')}/cmd/inverse_kinematics"
-    q = procs.start("bare-queryable", script("_bare.py", "queryable", "--listen", str(zport), "--key", key))
+    q = procs.start(name, script("_bare.py", "queryable", "--listen", str(zport), "--key", key, *extra))
     assert q.readline() == "ready"
     session = open_client(zport)
     sessions.callback(session.close)
     # Wait until the queryable is known to this session.
     deadline = time.monotonic() + 15
-    while not list(session.get(key, timeout=1.0)):
+    while not list(session.get(key, payload=b'{"x":-1.0,"y":0.0,"rotation":0.0}', timeout=1.0)):
         if time.monotonic() > deadline:
-            raise TimeoutError("bare queryable not reachable")
+            raise TimeoutError(f"{name} not reachable")
+    return session, key
+
+
+def relay_target(ptys, sessions, procs: Procs) -> _Target:
+    """The command relay (`_bare.py queryable --pty`): the like-for-like
+    baseline, measured exactly as the bridge is (bytes read back from a pty)."""
+    pty = ptys.enter_context(Pty())
+    session, key = _bare_queryable(sessions, procs, "command-relay", "--pty", pty.path)
+    pty.drain()  # the reachability probes
+    return _Target(session, key, _pty_deliver(pty))
+
+
+def bare_target(sessions, procs: Procs) -> _Target:
+    session, key = _bare_queryable(sessions, procs, "bare-queryable")
 
     def deliver(i, box, got):
         if not got.wait(5.0) or box.get("reply") is None:
@@ -225,12 +253,13 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     warm = 20
     before = _common.BEFORE_REF
     with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
-        targets = {"bridge": bridge_target(ptys, sessions, procs), "bare": bare_target(sessions, procs)}
+        targets = {"bridge": bridge_target(ptys, sessions, procs), "bare": bare_target(sessions, procs),
+                   "relay": relay_target(ptys, sessions, procs)}
         if before:
             targets["bridge_before"] = bridge_target(ptys, sessions, procs, before=before)
         _run_gets(list(targets.values()), n, warm)
         res = {k: t.result(n) for k, t in targets.items()}
-    b, z = res["bridge"], res["bare"]
+    b, z, rl = res["bridge"], res["bare"], res["relay"]
     p = stamped(min(n, 300), warm)
     out = {}
     if before:
@@ -245,6 +274,10 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         "stamped": p,
         "bridge": b,
         "bare": z,
+        "relay": rl,
+        "vs_relay_deliver_p50_ratio": ratio(b["deliver"]["p50_us"], rl["deliver"]["p50_us"]),
+        "vs_relay_reply_p50_ratio": ratio(b["reply"]["p50_us"], rl["reply"]["p50_us"]),
+        "relay_vs_bare_deliver_p50_ratio": ratio(rl["deliver"]["p50_us"], z["deliver"]["p50_us"]),
         "deliver_p50_ratio": ratio(b["deliver"]["p50_us"], z["deliver"]["p50_us"]),
         "deliver_p99_ratio": ratio(b["deliver"]["p99_us"], z["deliver"]["p99_us"]),
         "reply_p50_ratio": ratio(b["reply"]["p50_us"], z["reply"]["p50_us"]),
@@ -254,12 +287,17 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
 
 def render(r: dict) -> str:
     rows = []
-    for kind, what in (("bridge", "get -> bytes at pty master"), ("bare", "get -> queryable callback")):
-        x = r[kind]
+    for kind, what in (("bridge", "get -> bytes at pty master"), ("relay", "get -> bytes at pty master"),
+                       ("bare", "get -> queryable callback")):
+        x = r.get(kind)
+        if x is None:
+            continue
         rows.append([f"{kind}: {what}", x["queries"], x["errors"], x["deliver"]["p50_us"], x["deliver"]["p99_us"], x["deliver"]["max_us"]])
         rows.append([f"{kind}: get -> reply", None, None, x["reply"]["p50_us"], x["reply"]["p99_us"], x["reply"]["max_us"]])
     rows.append(["bridge/bare: delivery", None, None, r["deliver_p50_ratio"], r["deliver_p99_ratio"], None])
     rows.append(["bridge/bare: reply", None, None, r["reply_p50_ratio"], r["reply_p99_ratio"], None])
+    if "relay" in r:
+        rows.append(["bridge/relay: delivery / reply", None, None, r["vs_relay_deliver_p50_ratio"], r["vs_relay_reply_p50_ratio"], None])
     t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
     before = {x["span"]: x for x in r["stamped_before"]["profile"]} if "stamped_before" in r else {}
     rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")] for x in r["stamped"]["profile"]]

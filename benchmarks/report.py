@@ -144,16 +144,29 @@ def block_query(res: dict) -> str:
     q = _ok(res, "query")
     if not q:
         return MISSING
-    b, z = q["bridge"], q["bare"]
+    b, z, rl = q["bridge"], q["bare"], q.get("relay")
     rows = [
         ["bridge: get → bytes at the pty master", b["queries"], b["errors"], b["deliver"]["p50_us"], b["deliver"]["p99_us"]],
         ["bridge: get → reply", "", "", b["reply"]["p50_us"], b["reply"]["p99_us"]],
+    ]
+    if rl:
+        rows += [
+            ["command relay: get → bytes at the pty master", rl["queries"], rl["errors"], rl["deliver"]["p50_us"], rl["deliver"]["p99_us"]],
+            ["command relay: get → reply", "", "", rl["reply"]["p50_us"], rl["reply"]["p99_us"]],
+        ]
+    rows += [
         ["bare: get → queryable callback", z["queries"], z["errors"], z["deliver"]["p50_us"], z["deliver"]["p99_us"]],
         ["bare: get → reply", "", "", z["reply"]["p50_us"], z["reply"]["p99_us"]],
         ["**bridge/bare, delivery / reply**", "", "",
          f"**{fmt(q['deliver_p50_ratio'])} / {fmt(q['reply_p50_ratio'])}**",
          f"{fmt(q['deliver_p99_ratio'])} / {fmt(q['reply_p99_ratio'])}"],
     ]
+    if rl:
+        rows += [
+            ["bridge/command relay, delivery / reply", "", "",
+             f"{fmt(q['vs_relay_deliver_p50_ratio'])} / {fmt(q['vs_relay_reply_p50_ratio'])}", ""],
+            ["command relay/bare, delivery", "", "", fmt(q["relay_vs_bare_deliver_p50_ratio"]), ""],
+        ]
     return md_table(["path", "queries", "errors", "p50", "p99"], rows)
 
 
@@ -569,7 +582,9 @@ def block_readme(res: dict) -> str:
         rows.append(["command p50: get → bytes at the MCU / → reply",
                      f"{fmt(q['bridge']['deliver']['p50_us'])} / {fmt(q['bridge']['reply']['p50_us'])} µs "
                      f"({fmt(q['deliver_p50_ratio'])}x / {fmt(q['reply_p50_ratio'])}x)",
-                     f"bare get → queryable: {fmt(q['bare']['deliver']['p50_us'])} / {fmt(q['bare']['reply']['p50_us'])} µs"])
+                     f"bare get → queryable: {fmt(q['bare']['deliver']['p50_us'])} / {fmt(q['bare']['reply']['p50_us'])} µs"
+                     + (f"; command relay: {fmt(q['relay']['deliver']['p50_us'])} / {fmt(q['relay']['reply']['p50_us'])} µs"
+                        if q.get("relay") else "")])
     fl = _ok(res, "fleet")
     if fl:
         ran = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
