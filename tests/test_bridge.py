@@ -513,3 +513,26 @@ async def test_reset_transform_on_connect(mcu):
         assert "reset_transform" in names
         # Sent before the serial number request, right after the link came up.
         assert names.index("reset_transform") < names.index("get_serial_number")
+
+
+async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
+    """Idle (a listening peer: no Zenoh links to poll; the MCU stalled, so
+    no change to report) it wakes about once per status_interval, not 4
+    times a second; and it still sees a stall end at once."""
+    async with VirtualMcu(seed=41) as mcu, RunningBridge(mcu.path, status_interval=1.0) as rb:
+        await rb.wait_connected()
+        await until(lambda: rb.bridge.link.last_frame_time is not None, 5, "telemetry")
+        mcu.faults.stalled = True
+        await until(lambda: rb.bridge.stalled, 3, "stalled")
+        wakes = []
+        real = rb.bridge._watch_zenoh_links
+
+        def counting() -> None:
+            wakes.append(time.monotonic())
+            real()
+
+        rb.bridge._watch_zenoh_links = counting
+        await asyncio.sleep(3.0)
+        assert 2 <= len(wakes) <= 4, wakes  # 12 with the old 0.25 s tick
+        mcu.faults.stalled = False
+        await until(lambda: not rb.bridge.stalled, 1.0, "the stall's end")
