@@ -27,6 +27,7 @@ import zenoh
 from . import __version__
 from .config import BridgeConfig, ConfigError, bridge_zenoh_config
 from .protocol import COMMANDS, FRAME_KEY, GetSerialNumber, McuData, McuSerialNumber, ResetTransform
+from .reply_sender import ReplySender
 from .requests import OkReply, RequestError, parse_request
 from .router import STOP, CommandRouter
 from .serial_link import SerialLink
@@ -158,9 +159,8 @@ class Bridge:
         self._status_dirty = asyncio.Event()
         # Puts that may block (congestion control "block") run here, never on the loop.
         self._put_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="zenoh-put")
-        # Replies too: a reply blocks while the querier's link is congested
-        # (Zenoh takes a reply's congestion control from its query).
-        self._reply_pool = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="zenoh-reply")
+        # Replies too: a reply blocks while the querier's link is congested.
+        self._replies = ReplySender()
         self.link: SerialLink | None = None
         self.router: CommandRouter | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -176,7 +176,6 @@ class Bridge:
         self._start_window_until = 0.0
         self._had_links = False
         self._bridge_token = None
-        self._replies_pending = 0
         self.replies_dropped = 0
         self.queries_busy = 0
         self._zenoh_summary = ""
@@ -399,9 +398,11 @@ class Bridge:
             await asyncio.wait(self._tasks, timeout=2.0)
         # Off the loop, bounded: a reply stuck on a congested querier must not
         # hold the shutdown (Zenoh closes that link in the end anyway).
-        for pool, cancel in ((self._put_pool, True), (self._reply_pool, False)):
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=cancel), 5.0)
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(asyncio.to_thread(self._put_pool.shutdown, wait=True, cancel_futures=True), 5.0)
+        self._replies.close()
+        if not await asyncio.to_thread(self._replies.join, 5.0):
+            log.warning("a reply is still stuck on a congested querier; closing the session anyway")
         for pub in self._publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()
@@ -549,13 +550,13 @@ class Bridge:
             self.invalid_requests += 1
             self._reply_err(query, err)
             return
-        if self._replies_pending >= MAX_PENDING_REPLIES:
+        if self._replies.pending >= MAX_PENDING_REPLIES:
             # Replies are stuck behind congested queriers: answering this one
             # would only queue more. Dropped unanswered, its querier times out.
             self.replies_dropped += 1
             _finish(query)
             return
-        if len(self._queries) + self._replies_pending >= MAX_QUERIES_IN_FLIGHT:
+        if len(self._queries) + self._replies.pending >= MAX_QUERIES_IN_FLIGHT:
             self.queries_busy += 1
             self._reply_err(query, RequestError("busy", f"{name}: {MAX_QUERIES_IN_FLIGHT} commands already in flight; retry later"))
             return
@@ -600,22 +601,7 @@ class Bridge:
     def _submit_reply(self, fn, query, body: bytes) -> None:
         # Off the loop: a congested querier must not stall the serial side.
         # Counted until sent, so replies stuck behind one count as in flight.
-        self._replies_pending += 1
-        try:
-            self._reply_pool.submit(self._send_pooled, fn, query, body)
-        except RuntimeError:  # the pool is shut down: answer inline, we are closing
-            self._replies_pending -= 1
-            fn(query, body)
-
-    def _send_pooled(self, fn, query, body: bytes) -> None:
-        try:
-            fn(query, body)
-        finally:
-            with contextlib.suppress(RuntimeError):  # the loop is closed
-                self._loop.call_soon_threadsafe(self._reply_sent)
-
-    def _reply_sent(self) -> None:
-        self._replies_pending -= 1
+        self._replies.submit(fn, query, body)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         # On its own key, not a fleet query's `*/status`: the reply says which

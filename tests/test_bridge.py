@@ -153,10 +153,11 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
             n = len(mcu.commands)
             assert (await bridge.call("inverse_kinematics", {"x": 0, "y": 0, "rotation": 0}))[0]
             await until(lambda: len(mcu.commands) > n)
+            await until(lambda: bridge.bridge.link.telemetry_since_connect)  # and not before the first frame
         mcu.reads.clear()
         since = time.monotonic()
-        ok, _ = await bridge.call(vec["name"], vec["args"] or None)
-        assert ok, vec
+        ok, err = await bridge.call(vec["name"], vec["args"] or None)
+        assert ok, (vec, err)
         wanted = bytes.fromhex(vec["hex"])
         await until(lambda: any(c == wanted for c in mcu.reads), 2)
         # One command per write: the chunk the MCU read is exactly this command.

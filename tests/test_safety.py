@@ -673,6 +673,8 @@ async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatc
 async def test_save_pid_is_refused_while_moving_and_gets_after_it_wait_for_the_flash(tmp_path):
     async with VirtualMcu(seed=15, flash=tmp_path / "flash") as mcu, RunningBridge(mcu.path, motion_timeout=0) as rb:
         await rb.wait_connected()
+        # save_pid also needs a telemetry frame since the connect (the boot rule, tested below).
+        await until(lambda: rb.bridge.link.telemetry_since_connect, 5, "telemetry")
         ok, _ = await rb.call("motor", {"motor": 0, "velocity": 2.0})
         assert ok
         n = len(mcu.commands)

@@ -1,0 +1,89 @@
+"""ReplySender: Zenoh query replies sent from threads of their own.
+
+A reply blocks while its querier's link is congested (Zenoh takes a reply's
+congestion control from its query, and a get blocks by default), so the
+event loop never sends one: a slow querier must not stall the serial side
+or the watchdog. Two threads, so one stuck querier does not hold everyone
+else's replies.
+
+Lighter than a ThreadPoolExecutor on the command path: no Future per reply,
+and no call back into the loop when a reply has left. The count of replies
+not yet sent is read from the loop as `pending`: the loop counts what it
+submitted, each thread counts what it sent in its own slot, so no counter
+is written by two threads.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+
+log = logging.getLogger(__name__)
+
+
+class ReplySender:
+    def __init__(self, threads: int = 2, name: str = "zenoh-reply") -> None:
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._submitted = 0  # written by the submitting (loop) thread only
+        self._sent = [0] * threads  # slot i written by thread i only
+        self._closed = False
+        # Started with the first reply: a bridge that never serves has none.
+        self._threads = [
+            threading.Thread(target=self._run, args=(i,), name=f"{name}-{i}", daemon=True) for i in range(threads)
+        ]
+        self._started = False
+
+    @property
+    def pending(self) -> int:
+        """Replies submitted and not sent yet (stuck behind congested queriers, or queued)."""
+        return self._submitted - sum(self._sent)
+
+    def submit(self, send: Callable, *args) -> None:
+        """Run `send(*args)` on a reply thread; after close(), right here
+        (the bridge is closing and answers what is left as it goes)."""
+        if self._closed:
+            send(*args)
+            return
+        if not self._started:
+            self._started = True
+            for t in self._threads:
+                t.start()
+        self._submitted += 1
+        self._queue.put((send, args))
+
+    def _run(self, slot: int) -> None:
+        get, sent = self._queue.get, self._sent
+        while True:
+            item = get()
+            if item is None:
+                return
+            send, args = item
+            try:
+                send(*args)
+            except Exception:  # a reply that fails must not end the thread
+                log.exception("reply failed")
+            finally:
+                sent[slot] += 1
+
+    def close(self) -> None:
+        """From now on reply in the caller; the threads end once the replies
+        queued before this have gone. Call it from the submitting thread, so
+        no reply can be queued behind the threads' end."""
+        if not self._closed:
+            self._closed = True
+            if self._started:
+                for _ in self._threads:
+                    self._queue.put(None)
+
+    def join(self, timeout: float) -> bool:
+        """Wait (blocking: off the loop) for the threads to end; False if one
+        is still stuck on a reply after `timeout` seconds."""
+        if not self._started:
+            return True
+        deadline = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        return not any(t.is_alive() for t in self._threads)
