@@ -47,7 +47,7 @@ def frame_costs(count: int, before: str | None = None) -> list[dict]:
     import tempfile
     from pathlib import Path
 
-    from _common import HERE, Procs, Pty, checkout
+    from _common import HERE, Procs, Pty, checkout, log
     from _pubsub import BridgeSource, Subscribers
     from _stamped_daemon import frame_profile
 
@@ -57,16 +57,24 @@ def frame_costs(count: int, before: str | None = None) -> list[dict]:
     if before:
         env["MCU_BENCH_ROOT"] = str(checkout(before))
     try:
-        with Pty() as pty, Procs() as procs:
-            src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
-            try:
-                subs = Subscribers(procs, src, 1)
-                subs.warm_up(src)
-                src.run(0, count, 100)
-                subs.settle()
-            finally:
-                src.close()
-        return frame_profile(json.loads(Path(path).read_text() or "[]"))
+        for attempt in (1, 2):
+            with Pty() as pty, Procs() as procs:
+                src = BridgeSource(procs, pty, entry=(str(HERE / "_stamped_daemon.py"),), env=env)
+                try:
+                    subs = Subscribers(procs, src, 1)
+                    subs.warm_up(src)
+                    src.run(0, count, 100)
+                    subs.settle()
+                finally:
+                    src.close()
+                rc = procs.stop(src.proc)
+            stamps = json.loads(Path(path).read_text() or "[]")
+            rows = frame_profile(stamps)
+            if rows[-1]["n"] or attempt == 2:
+                return rows
+            # No whole frame in the stamps (seen once in a full run, not
+            # reproduced): say so and measure again rather than report nothing.
+            log(f"frame profile: no frame in {len(stamps)} stamps (daemon exit {rc}); measuring again")
     finally:
         os.unlink(path)
 
