@@ -623,6 +623,7 @@ class Bridge:
             return
         self._others.add(zid)
         self._status_dirty.set()
+        self._watch_zenoh_links()  # a link the status loop has not polled yet still opens the start window
         if time.monotonic() < self._start_window_until and self.zid > zid:
             # Two bridges that started together (or met as soon as their
             # router came up): the larger zid gives way, so exactly one
@@ -717,7 +718,9 @@ class Bridge:
         stalled, a Zenoh link to poll), not on a fixed tick: idle, a bridge
         with no Zenoh links to watch wakes once per interval."""
         interval = self.cfg.status_interval
-        # Zenoh links come and go without an event in the Python API: poll them.
+        # Zenoh links come and go without an event in the Python API: poll
+        # them where links are expected. (The start window that the first
+        # link opens is also checked when another bridge's token arrives.)
         poll = min(0.25, interval) if self._expects_links() else None
         dirty = self._status_dirty
         last_pub = 0.0

@@ -242,7 +242,7 @@ class SerialLink:
         nothing queued: writing here keeps one command per write and a
         drain between commands, and saves the caller two loop iterations
         (its own task and the writer's wake-up) on the usual, idle path."""
-        if not self.connected:
+        if not self.connected or self._fault is not None:
             raise NotConnected("serial link is down")
         if moves and self._motion_closed:
             raise MotionRefused("closing", "the bridge is shutting down")
@@ -255,6 +255,7 @@ class SerialLink:
                 # A bug, not an I/O error (those close the transport): it must
                 # end the link as it would in the writer task, not just this command.
                 self._fault = e
+                self._writer_idle = False  # no one else writes through it before the writer raises
                 self._queued.set()
                 raise NotConnected(f"serial link failed: {type(e).__name__}: {e}") from e
             if transport.is_closing():  # the write failed, which closes the transport
@@ -416,6 +417,8 @@ class SerialLink:
             await asyncio.wait({protocol.lost, writer}, return_when=asyncio.FIRST_COMPLETED)
             if writer.done() and not writer.cancelled() and writer.exception() is not None:
                 raise writer.exception()
+            if self._fault is not None:  # the link was lost before the writer could raise it
+                raise self._fault
             exc = await protocol.lost
             if exc is not None:
                 self.last_error = str(exc) or type(exc).__name__

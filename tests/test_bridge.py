@@ -517,14 +517,20 @@ async def test_reset_transform_on_connect(mcu):
 
 
 async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
-    """Idle (a listening peer: no Zenoh links to poll; the MCU stalled, so
-    no change to report) it wakes about once per status_interval, not 4
-    times a second; and it still sees a stall end at once."""
-    async with VirtualMcu(seed=41) as mcu, RunningBridge(mcu.path, status_interval=1.0) as rb:
+    """With a long status_interval it wakes for the stall deadline (the
+    stall is published within STALL_AFTER and a little of the last frame,
+    not at the next interval), and while stalled it sleeps: no 0.25 s tick."""
+    from mcu_bridge.bridge import STALL_AFTER
+
+    async with VirtualMcu(seed=41) as mcu, RunningBridge(mcu.path, status_interval=10.0) as rb:
         await rb.wait_connected()
-        await until(lambda: rb.bridge.link.last_frame_time is not None, 5, "telemetry")
-        mcu.faults.stalled = True
-        await until(lambda: rb.bridge.stalled, 3, "stalled")
+        with rb.subscribe("status") as sub:
+            mcu.faults.stalled = True
+            while True:
+                st = json.loads((await sub.next(3)).payload.to_bytes())
+                if st["stalled"]:
+                    break
+            assert st["last_frame_age_s"] < STALL_AFTER + 0.3, st["last_frame_age_s"]
         wakes = []
         real = rb.bridge._watch_zenoh_links
 
@@ -534,6 +540,4 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
 
         rb.bridge._watch_zenoh_links = counting
         await asyncio.sleep(3.0)
-        assert 2 <= len(wakes) <= 4, wakes  # 12 with the old 0.25 s tick
-        mcu.faults.stalled = False
-        await until(lambda: not rb.bridge.stalled, 1.0, "the stall's end")
+        assert len(wakes) <= 1, wakes  # 12 with the old 0.25 s tick

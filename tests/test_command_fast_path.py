@@ -75,6 +75,34 @@ async def test_an_idle_link_writes_in_the_caller_after_the_connect_stop():
         assert link.commands_written == 2
 
 
+async def test_a_command_submitted_as_the_link_comes_up_goes_after_the_connect_stop():
+    """The connect stop is queued by the writer task, which has not run yet
+    when on_state(True) fires: a command submitted right then must queue
+    behind the stop, not overtake it."""
+    master, slave, path = raw_pty()
+    link = None
+    cmd = Motor(motor=0, velocity=1.0)
+    results = []
+
+    def on_state(up: bool) -> None:
+        if up:
+            results.append(link.submit(cmd.encode(), moves=True))
+
+    link = SerialLink(path, on_frames=lambda f, t: None, on_state=on_state, connect_command=STOP.encode())
+    task = asyncio.create_task(link.run())
+    try:
+        await until(lambda: link.connected and results, 5, "open")
+        assert results[0] is not None  # queued, not written in the caller
+        await asyncio.wait_for(results[0], 5)
+        assert await _written(master, 2) == [STOP, cmd]
+    finally:
+        await link.close()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(task, 5)
+        os.close(master)
+        os.close(slave)
+
+
 async def test_every_write_holds_one_command_and_order_is_kept_when_the_port_backs_up(monkeypatch):
     """The firmware reads one command per USB packet: a write that carried
     the end of one command and the start of the next would lose the second.
@@ -204,8 +232,8 @@ async def test_start_refuses_before_the_wire_like_execute():
         router.start(Motor(motor=0, velocity=1.0))
     assert e.value.code == "read_only"
     with pytest.raises(RequestError) as e:
-        router.start(Motor(motor=7, velocity=1.0))  # a Struct built by hand is validated too
-    assert e.value.code in ("read_only", "invalid_request")
+        router.start(Motor(motor=7, velocity=1.0))  # execute's order: read-only before validation
+    assert e.value.code == "read_only"
     assert router.commands_failed == {"motor": 2}
     router = _router(link, motion_timeout=0)
     with pytest.raises(RequestError) as e:
