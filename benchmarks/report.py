@@ -297,10 +297,18 @@ def block_fleet(res: dict) -> str:
                      "senders % core", "router % core"], rows)
 
 
+def kept_up(x: dict) -> bool:
+    """A fleet size the bridges carried: nothing lost and (nearly) every
+    frame of the window received. Frames delivered late are not lost, but
+    a fleet that receives less than it should is behind, not fine."""
+    return ("error" not in x and x.get("lost", 1) == 0 and bool(x.get("received_fps"))
+            and x["received_fps"] >= 0.99 * x["expected_fps"])
+
+
 def fleet_model(res: dict) -> dict | None:
     """What one router carries, from the measured fleet: payload size,
     messages/s and bytes/s at 100 Hz x N robots, and the router's CPU per
-    message (from the largest fleet that ran without loss)."""
+    message (from the largest fleet that kept up: `kept_up`)."""
     fl = _ok(res, "fleet")
     if not fl:
         return None
@@ -310,7 +318,7 @@ def fleet_model(res: dict) -> dict | None:
         if not n.isdigit():
             continue
         b = v.get("bridge", {})
-        if "error" in b or b.get("lost", 1) != 0 or not b.get("received_fps"):
+        if not kept_up(b):
             continue
         if best is None or int(n) > best[0]:
             best = (int(n), b)
@@ -588,12 +596,14 @@ def block_readme(res: dict) -> str:
     fl = _ok(res, "fleet")
     if fl:
         ran = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
-        clean = [n for n in ran if fl[n]["bridge"]["lost"] == 0]
+        clean = [n for n in ran if kept_up(fl[n]["bridge"])]
         for n in sorted({max(clean, key=int, default=None), max(ran, key=int, default=None)} - {None}, key=int):
             b, z = fl[n]["bridge"], fl[n]["bare"]
-            zs = f"{fmt(z['received_fps'])} received, {z['lost']} lost" if "error" not in z else "failed"
-            rows.append([f"{n} bridges behind one router" + (" (largest fleet without loss)" if n in clean else ""),
-                         f"{fmt(b['received_fps'])} of {b['expected_fps']:,} frames/s received, {b['lost']} lost",
+            zs = (f"{fmt(z['received_fps'])} received, {z['lost']} lost, p50 {fmt(z['latency']['p50_us'])} µs"
+                  if "error" not in z else "failed")
+            rows.append([f"{n} bridges behind one router" + (" (the largest fleet that kept up)" if n in clean else ""),
+                         f"{fmt(b['received_fps'])} of {b['expected_fps']:,} frames/s received, {b['lost']} lost, "
+                         f"p50 {fmt(b['latency']['p50_us'])} µs",
                          f"{n} bare publishers: {zs}"])
     if not rows:
         return MISSING

@@ -194,6 +194,14 @@ def test_fleet_model_follows_the_measured_router_cost():
     n = str(m["robots"])
     res["fleet"][n]["bridge"]["router_cpu_pct"] *= 2
     assert report.fleet_model(res)["router_us_per_msg"] == pytest.approx(2 * m["router_us_per_msg"])
+    # A fleet that lost nothing but received too little (frames late, or
+    # never produced) did not keep up: neither the model nor the README
+    # calls it fine.
+    behind = copy.deepcopy(res)
+    behind["fleet"][n]["bridge"]["received_fps"] = 0.75 * behind["fleet"][n]["bridge"]["expected_fps"]
+    assert not report.kept_up(behind["fleet"][n]["bridge"])
+    assert (report.fleet_model(behind) or {}).get("robots") != int(n)
+    assert f"{n} bridges behind one router (the largest fleet that kept up)" not in report.block_readme(behind)
     # A fleet that lost frames is not the one the model is built on.
     res["fleet"][n]["bridge"]["lost"] = 5
     m2 = report.fleet_model(res)
