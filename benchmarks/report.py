@@ -92,7 +92,7 @@ def block_run(res: dict) -> str:
     return "\n".join([
         f"- run: `benchmarks/run.py` ({kind}), {m['date']}, {fmt(m.get('seconds'))} s, commit {commit}",
         f"- machine: {mach.get('cpus')} × {mach.get('cpu_model')}, {fmt(mach.get('mem_total_mb'))} MB, Linux {mach.get('kernel')}",
-        f"- load: the machine was shared with other sessions' test suites; 1-minute load average {load}",
+        f"- load: 1-minute load average {load} (the run's own sweeps and fleet load the machine; other work may have shared it)",
         "- versions: " + ", ".join(f"{k} {v}" for k, v in ver.items() if k not in ("git_commit", "git_dirty") and v),
     ])
 
