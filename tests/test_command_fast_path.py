@@ -39,9 +39,15 @@ def _read_all(master: int) -> bytes:
 
 
 @contextlib.asynccontextmanager
-async def _link(**kw):
+async def _link(on_up=None, **kw):
+    """A SerialLink on a raw pty, open; `on_up(link)` runs in its on_state(True)."""
     master, slave, path = raw_pty()
-    link = SerialLink(path, on_frames=lambda f, t: None, connect_command=STOP.encode(), **kw)
+
+    def on_state(up: bool) -> None:
+        if up and on_up is not None:
+            on_up(link)
+
+    link = SerialLink(path, on_frames=lambda f, t: None, on_state=on_state, connect_command=STOP.encode(), **kw)
     task = asyncio.create_task(link.run())
     try:
         await until(lambda: link.connected, 5, "open")
@@ -79,28 +85,13 @@ async def test_a_command_submitted_as_the_link_comes_up_goes_after_the_connect_s
     """The connect stop is queued by the writer task, which has not run yet
     when on_state(True) fires: a command submitted right then must queue
     behind the stop, not overtake it."""
-    master, slave, path = raw_pty()
-    link = None
     cmd = Motor(motor=0, velocity=1.0)
     results = []
-
-    def on_state(up: bool) -> None:
-        if up:
-            results.append(link.submit(cmd.encode(), moves=True))
-
-    link = SerialLink(path, on_frames=lambda f, t: None, on_state=on_state, connect_command=STOP.encode())
-    task = asyncio.create_task(link.run())
-    try:
-        await until(lambda: link.connected and results, 5, "open")
+    async with _link(on_up=lambda link: results.append(link.submit(cmd.encode(), moves=True))) as (link, master, _):
+        await until(lambda: results, 5, "on_state(True)")
         assert results[0] is not None  # queued, not written in the caller
         await asyncio.wait_for(results[0], 5)
         assert await _written(master, 2) == [STOP, cmd]
-    finally:
-        await link.close()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, 5)
-        os.close(master)
-        os.close(slave)
 
 
 async def test_every_write_holds_one_command_and_order_is_kept_when_the_port_backs_up(monkeypatch):
