@@ -84,6 +84,9 @@ class CommandRouter:
         self._waiters: dict[type, list[asyncio.Future]] = {}
         # Watchdog: which wheels were last commanded to move.
         self._moving = [False] * 4
+        # Moving commands handed to the link and not yet written or dropped:
+        # the wheels may be about to move although _moving does not say so yet.
+        self._moving_in_flight = 0
         self._watchdog: asyncio.TimerHandle | None = None
         self.watchdog_stops = 0
         self.motion_refused = 0  # refused or dropped: shutting down, or stale in the queue
@@ -143,10 +146,17 @@ class CommandRouter:
             self.commands_failed[name] = self.commands_failed.get(name, 0) + 1
             raise
         if fut is not None:
-            return asyncio.ensure_future(self._complete(cmd, fut))
+            task = asyncio.ensure_future(self._complete(cmd, fut))
+            if mv:  # counted from now (not from the task's start) until it ends, however it ends
+                self._moving_in_flight += 1
+                task.add_done_callback(self._moving_landed)
+            return task
         self._written(cmd)
         self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
         return None
+
+    def _moving_landed(self, _task) -> None:
+        self._moving_in_flight -= 1
 
     async def _complete(self, cmd: Command, fut: asyncio.Future) -> None:
         name = cmd.name
@@ -208,16 +218,19 @@ class CommandRouter:
         if self.closing:  # a get's retry, or a command that raced the shutdown
             raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
         data, mv, deadline = self._encode(cmd)
+        self._moving_in_flight += mv
         try:
             await self._send(data, moves=mv, deadline=deadline)
         except (NotConnected, WriteTimeout, MotionRefused) as e:
             raise self._refusal(cmd, e) from None
+        finally:
+            self._moving_in_flight -= mv
 
     def _check_save_pid(self) -> None:
         # While the flash is written the control loop stops: the wheels keep
         # their last PWM and no stop (watchdog, e-stop) is taken until it
         # ends. So never while moving.
-        if any(self._moving):
+        if any(self._moving) or self._moving_in_flight:  # moving, or a moving command still on its way
             raise RequestError(
                 "invalid_request",
                 "save_pid refused while the robot moves: the MCU pauses its control loop for about 1 s "

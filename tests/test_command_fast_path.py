@@ -17,7 +17,7 @@ import time
 import pytest
 from harness import RunningBridge, fill_pty, raw_pty, until
 
-from mcu_bridge.protocol import CommandDecoder, GetSerialNumber, InverseKinematics, Motor
+from mcu_bridge.protocol import CommandDecoder, GetSerialNumber, InverseKinematics, Motor, SavePid
 from mcu_bridge.requests import RequestError
 from mcu_bridge.router import STOP, CommandRouter
 from mcu_bridge.serial_link import NotConnected, SerialLink
@@ -295,3 +295,30 @@ async def test_queries_take_the_fast_path_and_the_watchdog_still_stops_the_robot
         n = len(mcu.commands)
         await until(lambda: any(c == STOP for _, c in mcu.commands[n:]), 3, "the watchdog's stop")
         assert rb.bridge.router.watchdog_stops >= 1
+
+
+async def test_save_pid_is_refused_while_a_moving_command_waits_for_the_port():
+    """The MCU stops its control loop while it writes flash, wheels at their
+    last PWM: save_pid must not queue behind a motor command that has not
+    reached the wire yet (the router's record of what moves is only
+    updated once a command is written)."""
+    async with _link(write_timeout=10.0) as (link, master, _):
+        assert await _written(master, 1) == [STOP]
+        await until(lambda: link._writer_idle, 5, "writer idle")
+        router = CommandRouter(link.send, submit=link.submit, is_connected=lambda: link.connected, motion_timeout=0)
+        await fill_pty(link._transport._serial.fd)
+        pending = router.start(Motor(motor=0, velocity=1.0))
+        assert pending is not None and not pending.done()
+        with pytest.raises(RequestError) as e:
+            router.start(SavePid())
+        assert e.value.code == "invalid_request" and "moves" in e.value.message
+        _read_all(master)  # the port drains: the motor command is written
+        await asyncio.wait_for(pending, 5)
+        with pytest.raises(RequestError):
+            router.start(SavePid())  # and now the wheel is known to move
+        stopping = router.start(Motor(motor=0, velocity=0.0))
+        if stopping is not None:
+            await asyncio.wait_for(stopping, 5)
+        saved = router.start(SavePid())  # stopped: allowed
+        if saved is not None:
+            await asyncio.wait_for(saved, 5)
