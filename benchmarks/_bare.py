@@ -76,16 +76,24 @@ def open_session(args):
     return zenoh.open(conf)
 
 
-def cmd_pub(args) -> int:
+def open_publisher(args):
+    """A session and the publisher every baseline puts with: the bridge's
+    encoding and congestion control for McuData."""
     import zenoh
 
-    from _common import paced, template_json
-
-    templates = template_json()
     session = open_session(args)
     pub = session.declare_publisher(
         args.key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
     )
+    return session, pub
+
+
+def cmd_pub(args) -> int:
+
+    from _common import paced, template_json
+
+    templates = template_json()
+    session, pub = open_publisher(args)
     put = pub.put
     mono = time.monotonic_ns
     wall = time.time_ns
@@ -147,15 +155,10 @@ def cmd_ptypub(args) -> int:
     import os
     import struct
 
-    import zenoh
-
     from _common import template_json
 
     templates = template_json()
-    session = open_session(args)
-    pub = session.declare_publisher(
-        args.key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
-    )
+    session, pub = open_publisher(args)
     put = pub.put
     wall = time.time_ns
     seq_at = struct.Struct("<I").unpack_from
@@ -230,12 +233,7 @@ def relay_payload(buf, off: int) -> bytes | None:
 def cmd_relay(args) -> int:
     import os
 
-    import zenoh
-
-    session = open_session(args)
-    pub = session.declare_publisher(
-        args.key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.DROP
-    )
+    session, pub = open_publisher(args)
     put = pub.put
     wall = time.time_ns
     fd = os.open(args.pty, os.O_RDWR | os.O_NOCTTY)
