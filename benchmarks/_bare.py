@@ -89,7 +89,6 @@ def open_publisher(args):
 
 
 def cmd_pub(args) -> int:
-
     from _common import paced, template_json
 
     templates = template_json()
