@@ -66,7 +66,6 @@ def _exit(*_):
 
 def open_session(args):
     import zenoh
-
     from _common import endpoint, zenoh_config
 
     if args.connect:

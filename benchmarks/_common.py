@@ -31,12 +31,17 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 
+import codec  # noqa: E402  (benchmarks/codec.py: the realistic frame stream)
 import msgspec  # noqa: E402
 
-import codec  # noqa: E402  (benchmarks/codec.py: the realistic frame stream)
-from mcu_bridge.config import zenoh_config  # noqa: E402
-from mcu_bridge.protocol import CommandDecoder, GetSerialNumber, McuSerialNumber, encode_frame  # noqa: E402
-from mcu_bridge.protocol import FrameDecoder  # noqa: E402
+from mcu_bridge.common.session import zenoh_config  # noqa: E402
+from mcu_bridge.protocol import (  # noqa: E402
+    CommandDecoder,
+    FrameDecoder,  # noqa: E402
+    GetSerialNumber,
+    McuSerialNumber,
+    encode_frame,
+)
 
 PY = sys.executable
 FRAME_LEN = 116

@@ -45,7 +45,7 @@ def main() -> int:
 
     import zenoh
 
-    from mcu_bridge.config import zenoh_config
+    from mcu_bridge.common.session import zenoh_config
 
     lock = threading.Lock()
     keys = [k for _, k in pairs]

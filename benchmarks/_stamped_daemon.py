@@ -2,7 +2,7 @@
 
     MCU_BENCH_STAMPS=FILE python benchmarks/_stamped_daemon.py run ARGS...
 
-Runs `mcu_bridge.cli.main` unchanged except that a few of the bridge's
+Runs `mcu_bridge.cli.main.main` unchanged except that a few of the bridge's
 functions are wrapped to note CLOCK_MONOTONIC ns (system-wide on Linux, so
 comparable with the querier's stamps) when a command passes them:
 
@@ -93,7 +93,7 @@ def _wrap(owner, name: str, before: str | None = None, after: str | None = None,
 
 
 def install() -> None:
-    from mcu_bridge import bridge, router, serial_link
+    from mcu_bridge.daemon import bridge, router, serial_link
 
     B = bridge.Bridge
     orig_cb = B._zenoh_callback
@@ -127,7 +127,7 @@ def install() -> None:
 def install_frames() -> None:
     import selectors
 
-    from mcu_bridge import bridge, serial_link
+    from mcu_bridge.daemon import bridge, serial_link
     from mcu_bridge.protocol import decoder
 
     n = _note_cpu
@@ -195,7 +195,7 @@ def main() -> int:
         atexit.register(lambda: Path(frames_out).write_text(json.dumps(FRAME_STAMPS[-50000:])))
         install_frames()
     install()
-    from mcu_bridge.cli import main as cli_main
+    from mcu_bridge.cli.main import main as cli_main
 
     return cli_main(sys.argv[1:])
 

@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import msgspec  # noqa: E402
 
 from mcu_bridge.protocol import FrameDecoder, encode_frame  # noqa: E402
-from mcu_bridge.sim.random_frames import random_data  # noqa: E402
 from mcu_bridge.protocol.wire import DATA_BODY  # noqa: E402
+from mcu_bridge.sim.random_frames import random_data  # noqa: E402
 
 CHUNK = 4096
 

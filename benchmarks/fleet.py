@@ -33,7 +33,25 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import PY, Procs, ROOT, cpu_seconds, mem_kb, daemon_args, endpoint, free_port, lat_stats, log, module_main, open_client, query_json, ratio, script, table, wait_status
+from _common import (
+    PY,
+    ROOT,
+    Procs,
+    cpu_seconds,
+    daemon_args,
+    endpoint,
+    free_port,
+    lat_stats,
+    log,
+    mem_kb,
+    module_main,
+    open_client,
+    query_json,
+    ratio,
+    script,
+    table,
+    wait_status,
+)
 
 
 def _statuses(session, n: int) -> list[dict | None]:

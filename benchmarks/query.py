@@ -40,12 +40,24 @@ import select
 import sys
 import threading
 import time
-
 from pathlib import Path
 
 import _common
-from _common import HERE, Procs, Pty, free_port, lat_stats, module_main, open_client, percentile, ratio, script, table
+from _common import (
+    HERE,
+    Procs,
+    Pty,
+    free_port,
+    lat_stats,
+    module_main,
+    open_client,
+    percentile,
+    ratio,
+    script,
+    table,
+)
 from _pubsub import BridgeSource, unique_prefix
+
 from mcu_bridge.protocol import InverseKinematics
 
 

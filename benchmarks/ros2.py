@@ -38,7 +38,18 @@ import sys
 import threading
 import time
 
-from _common import Procs, Pty, cpu_seconds, json, lat_stats, log, module_main, ratio, script, table
+from _common import (
+    Procs,
+    Pty,
+    cpu_seconds,
+    json,
+    lat_stats,
+    log,
+    module_main,
+    ratio,
+    script,
+    table,
+)
 from _pubsub import BridgeSource
 
 RATE = 100.0

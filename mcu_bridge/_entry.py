@@ -7,7 +7,7 @@ traceback, so the import itself happens inside the handler."""
 
 def main() -> int:
     try:
-        from .cli import main as cli_main
+        from .cli.main import main as cli_main
 
         return cli_main()
     except KeyboardInterrupt:

@@ -16,9 +16,10 @@ import uuid
 import msgspec
 import zenoh
 
-from mcu_bridge.bridge import Bridge
-from mcu_bridge.config import build_config, zenoh_config
-from mcu_bridge.zenoh_async import Subscription, get_replies
+from mcu_bridge.common.config import build_config
+from mcu_bridge.common.session import zenoh_config
+from mcu_bridge.common.zenoh_async import Subscription, get_replies
+from mcu_bridge.daemon.bridge import Bridge
 
 
 async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:

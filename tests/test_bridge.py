@@ -13,6 +13,7 @@ import pytest
 import zenoh
 from harness import RunningBridge, query, until
 
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import (
     COMMANDS,
     GetPid,
@@ -24,7 +25,6 @@ from mcu_bridge.protocol import (
     McuPid,
 )
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.zenoh_async import Subscription
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -262,7 +262,7 @@ async def test_unknown_command_and_wildcards(bridge, mcu):
 
 
 async def _all_replies(rb, selector):
-    from mcu_bridge.zenoh_async import get_replies
+    from mcu_bridge.common.zenoh_async import get_replies
 
     return await get_replies(rb.session, selector, timeout=3)
 
@@ -520,7 +520,7 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
     """With a long status_interval it wakes for the stall deadline (the
     stall is published within STALL_AFTER and a little of the last frame,
     not at the next interval), and while stalled it sleeps: no 0.25 s tick."""
-    from mcu_bridge.bridge import STALL_AFTER
+    from mcu_bridge.daemon.bridge import STALL_AFTER
 
     async with VirtualMcu(seed=41) as mcu, RunningBridge(mcu.path, status_interval=10.0) as rb:
         await rb.wait_connected()

@@ -10,10 +10,10 @@ from harness import RunningBridge, endpoint
 from procs import reap, spawn
 
 from mcu_bridge import __version__
-from mcu_bridge.cli import _parse_fields, main
+from mcu_bridge.cli.main import _parse_fields, main
+from mcu_bridge.cli.watch import render
 from mcu_bridge.protocol import McuData, McuDof, McuPower
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.watch import render
 
 
 def test_version_from_console_script_and_module():

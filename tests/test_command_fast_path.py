@@ -17,10 +17,16 @@ import time
 import pytest
 from harness import RunningBridge, fill_pty, raw_pty, until
 
-from mcu_bridge.protocol import CommandDecoder, GetSerialNumber, InverseKinematics, Motor, SavePid
-from mcu_bridge.requests import RequestError
-from mcu_bridge.router import STOP, CommandRouter
-from mcu_bridge.serial_link import NotConnected, SerialLink
+from mcu_bridge.common.requests import RequestError
+from mcu_bridge.daemon.router import STOP, CommandRouter
+from mcu_bridge.daemon.serial_link import NotConnected, SerialLink
+from mcu_bridge.protocol import (
+    CommandDecoder,
+    GetSerialNumber,
+    InverseKinematics,
+    Motor,
+    SavePid,
+)
 from mcu_bridge.sim import VirtualMcu
 
 pytestmark = pytest.mark.timeout(120)

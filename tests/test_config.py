@@ -6,7 +6,7 @@ import argparse
 
 import pytest
 
-from mcu_bridge.config import (
+from mcu_bridge.common.config import (
     OPTIONS,
     ConfigError,
     add_run_arguments,

@@ -13,9 +13,9 @@ import zenoh
 from harness import endpoint, free_port, query, unique_prefix
 from procs import Daemon, Router, reap, run_cli, spawn
 
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.zenoh_async import Subscription
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -14,6 +14,7 @@ import pytest
 from harness import RunningBridge, endpoint
 
 from mcu_bridge.client import McuClient
+from mcu_bridge.common.status import BridgeStatus
 from mcu_bridge.dashboard import INSTALL_HINT, parse_http
 from mcu_bridge.dashboard.analysis import (
     RingBuffer,
@@ -23,10 +24,14 @@ from mcu_bridge.dashboard.analysis import (
     step_metrics,
 )
 from mcu_bridge.dashboard.drive import DrivePad
-from mcu_bridge.dashboard.live import DATA_STALE_S, STATUS_STALE_S, RobotLink, bridge_state
+from mcu_bridge.dashboard.live import (
+    DATA_STALE_S,
+    STATUS_STALE_S,
+    RobotLink,
+    bridge_state,
+)
 from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.status import BridgeStatus
 
 # --- ring buffer and decimation ---------------------------------------------------------
 
@@ -189,7 +194,7 @@ def test_http_option():
 
 
 def test_without_the_extra_one_line_says_how_to_install_it():
-    code = "import sys; sys.modules['nicegui'] = None; from mcu_bridge.cli import main; sys.exit(main(['dashboard']))"
+    code = "import sys; sys.modules['nicegui'] = None; from mcu_bridge.cli.main import main; sys.exit(main(['dashboard']))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 1
     assert out.stderr.strip() == INSTALL_HINT
@@ -205,8 +210,8 @@ def test_dashboard_help_lists_the_client_options():
 
 
 def test_dashboard_takes_prefix_and_endpoint_from_the_bridge_config(tmp_path):
-    from mcu_bridge.cli import build_parser
-    from mcu_bridge.client_config import resolve_client_arguments
+    from mcu_bridge.cli.main import build_parser
+    from mcu_bridge.client.settings import resolve_client_arguments
 
     toml = tmp_path / "bridge.toml"
     toml.write_text('prefix = "robot7/mcu"\n[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:7999"]\n')

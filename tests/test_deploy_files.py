@@ -1,7 +1,7 @@
 """The deployment files (config/, Dockerfile, compose.yaml) against the code.
 
 Each test fails when a file drifts from what the code defines: an option
-added to `mcu_bridge.config.OPTIONS` but missing from the sample TOML, a
+added to `mcu_bridge.common.config.OPTIONS` but missing from the sample TOML, a
 default changed in one place only, a Zenoh key the installed Zenoh does not
 know, a USB id missing from the udev rules, a command line the CLI refuses.
 Nothing here opens a network connection (loading a zenoh.Config does not).
@@ -21,8 +21,9 @@ import msgspec
 import pytest
 import zenoh
 
-from mcu_bridge.cli import build_parser, main as cli_main
-from mcu_bridge.config import (
+from mcu_bridge.cli.main import build_parser
+from mcu_bridge.cli.main import main as cli_main
+from mcu_bridge.common.config import (
     ENV_PREFIX,
     OPTIONS,
     OPTIONS_BY_NAME,
@@ -31,7 +32,7 @@ from mcu_bridge.config import (
     build_config,
     load_config,
 )
-from mcu_bridge.serial_link import USB_IDS
+from mcu_bridge.daemon.serial_link import USB_IDS
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"

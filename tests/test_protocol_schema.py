@@ -99,7 +99,13 @@ def test_schemas_exist_for_all_messages_and_commands():
 
 
 def test_schemas_are_msgspecs():
-    from mcu_bridge.protocol import COMMANDS, McuData, McuMagCalibrationData, McuPid, McuSerialNumber
+    from mcu_bridge.protocol import (
+        COMMANDS,
+        McuData,
+        McuMagCalibrationData,
+        McuPid,
+        McuSerialNumber,
+    )
 
     classes = {
         "message.data": McuData,

@@ -19,10 +19,10 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from procs import Daemon, reap, run_cli, spawn
 
-from mcu_bridge.cli import schemas
+from mcu_bridge.common.schemas import schemas
+from mcu_bridge.common.status import BridgeStatus
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import McuData, McuPid, McuSerialNumber
-from mcu_bridge.status import BridgeStatus
-from mcu_bridge.zenoh_async import Subscription
 
 pytestmark = pytest.mark.timeout(120)
 CLI = (sys.executable, "-m", "mcu_bridge")

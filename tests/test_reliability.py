@@ -22,6 +22,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from procs import Daemon, reap, spawn
 
+from mcu_bridge.common.requests import RequestError, parse_request
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import (
     COMMANDS,
     CommandDecoder,
@@ -29,10 +31,8 @@ from mcu_bridge.protocol import (
     SetPid,
     encode_frame,
 )
-from mcu_bridge.requests import RequestError, parse_request
 from mcu_bridge.sim import Faults, VirtualMcu
 from mcu_bridge.sim.random_frames import random_data
-from mcu_bridge.zenoh_async import Subscription
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from mcu_bridge.reply_sender import ReplySender
+from mcu_bridge.daemon.reply_sender import ReplySender
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -17,13 +17,19 @@ import pytest
 from harness import RunningBridge, endpoint, free_port, open_session, query
 from procs import HERE, Daemon, Router, reap, spawn
 
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import InverseKinematics, SoftwareEmergencyStop
 from mcu_bridge.ros2 import messages as m
-from mcu_bridge.ros2.graph import TF_QOS
 from mcu_bridge.ros2.attachment import decode_attachment, encode_attachment
-from mcu_bridge.ros2.names import AGENT_QOS, PUBLISHER, SUBSCRIPTION, NodeIdentity, data_keyexpr
+from mcu_bridge.ros2.graph import TF_QOS
+from mcu_bridge.ros2.names import (
+    AGENT_QOS,
+    PUBLISHER,
+    SUBSCRIPTION,
+    NodeIdentity,
+    data_keyexpr,
+)
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.zenoh_async import Subscription
 
 pytestmark = pytest.mark.timeout(90)
 

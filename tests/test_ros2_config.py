@@ -7,7 +7,13 @@ import argparse
 
 import pytest
 
-from mcu_bridge.config import OPTIONS_BY_NAME, ConfigError, add_run_arguments, build_config, load_config
+from mcu_bridge.common.config import (
+    OPTIONS_BY_NAME,
+    ConfigError,
+    add_run_arguments,
+    build_config,
+    load_config,
+)
 
 
 def parse(*argv: str) -> argparse.Namespace:
@@ -80,7 +86,7 @@ def test_readme_ros2_run_lines_parse_to_a_ros2_config():
     import shlex
     from pathlib import Path
 
-    from mcu_bridge.cli import build_parser
+    from mcu_bridge.cli.main import build_parser
 
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     section = readme.split("\n## ROS 2\n", 1)[1].split("\n## ", 1)[0]

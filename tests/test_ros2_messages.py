@@ -10,7 +10,13 @@ import random
 
 import pytest
 
-from mcu_bridge.protocol import CommandError, InverseKinematics, McuAxis, McuImuData, SoftwareEmergencyStop
+from mcu_bridge.protocol import (
+    CommandError,
+    InverseKinematics,
+    McuAxis,
+    McuImuData,
+    SoftwareEmergencyStop,
+)
 from mcu_bridge.ros2 import messages as m
 from mcu_bridge.sim.firmware import f32
 from mcu_bridge.sim.random_frames import random_data

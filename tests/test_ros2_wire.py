@@ -27,8 +27,13 @@ import pytest
 import xxhash
 
 from mcu_bridge.ros2 import messages as m
+from mcu_bridge.ros2.attachment import (
+    SIZE,
+    AttachmentError,
+    decode_attachment,
+    encode_attachment,
+)
 from mcu_bridge.ros2.graph import TF_QOS
-from mcu_bridge.ros2.attachment import SIZE, AttachmentError, decode_attachment, encode_attachment
 from mcu_bridge.ros2.names import (
     AGENT_QOS,
     PUBLISHER,
@@ -210,7 +215,7 @@ def test_standard_type_hashes_are_jazzys(type_name):
 
 
 def test_every_topic_type_hash_is_the_librarys():
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     fresh = get_typestore(Stores.ROS2_JAZZY)
     fresh.register(get_types_from_msg(m.SYSTEM_MSG, m.SYSTEM_TYPE))
@@ -223,7 +228,7 @@ def test_every_topic_type_hash_is_the_librarys():
 
 def test_system_hash_depends_on_its_definition():
     # The hash is of the definition as upstream wrote it: the misspelt field included.
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     other = get_typestore(Stores.ROS2_JAZZY)
     other.register(get_types_from_msg(m.SYSTEM_MSG.replace("bettery", "battery"), m.SYSTEM_TYPE))
@@ -243,7 +248,7 @@ def test_system_hash_pinned():
 def test_every_entity_of_the_bridge_written_out():
     """The adapter's whole graph (2026-02 firmware, publish_tf on), each token
     written out from the formats in liveliness_utils.cpp, in declaration order."""
-    from mcu_bridge.config import build_config
+    from mcu_bridge.common.config import build_config
     from mcu_bridge.ros2.graph import entity_plan
 
     head = f"@ros2_lv/0/{ZID}/0"

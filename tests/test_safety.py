@@ -19,17 +19,34 @@ import time
 
 import msgspec
 import pytest
-from harness import RunningBridge, endpoint, fill_pty, free_port, open_session, query, raw_pty, unique_prefix, until
+from harness import (
+    RunningBridge,
+    endpoint,
+    fill_pty,
+    free_port,
+    open_session,
+    query,
+    raw_pty,
+    unique_prefix,
+    until,
+)
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.client import McuClient, McuError
-from mcu_bridge.protocol import CommandDecoder, GetPid, InverseKinematics, Motor, SetPid, encode_frame
-from mcu_bridge.requests import RequestError
-from mcu_bridge.router import CommandRouter
-from mcu_bridge.serial_link import SerialLink
+from mcu_bridge.common.requests import RequestError
+from mcu_bridge.common.zenoh_async import get_replies
+from mcu_bridge.daemon.router import CommandRouter
+from mcu_bridge.daemon.serial_link import SerialLink
+from mcu_bridge.protocol import (
+    CommandDecoder,
+    GetPid,
+    InverseKinematics,
+    Motor,
+    SetPid,
+    encode_frame,
+)
 from mcu_bridge.sim import VirtualMcu
 from mcu_bridge.sim.random_frames import random_data
-from mcu_bridge.zenoh_async import get_replies
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -194,7 +211,7 @@ async def test_second_bridge_on_a_live_prefix_exits_2_and_the_first_is_unaffecte
 async def _router(listen: int | None = None, connect=()):
     import zenoh
 
-    from mcu_bridge.config import zenoh_config
+    from mcu_bridge.common.session import zenoh_config
 
     conf = zenoh_config(
         mode="router", listen=[endpoint(listen)] if listen else [], connect=[endpoint(p) for p in connect]
@@ -205,7 +222,7 @@ async def _router(listen: int | None = None, connect=()):
 async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one():
     """Two islands (a peer start finds nobody to ask) joined by a router
     soon after: the start rule still holds, the larger zid exits 2."""
-    from mcu_bridge.bridge import PrefixInUse
+    from mcu_bridge.daemon.bridge import PrefixInUse
 
     prefix = unique_prefix("race")
     async with VirtualMcu(seed=7) as m1, VirtualMcu(seed=8) as m2:
@@ -227,7 +244,7 @@ async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one()
 
 
 async def test_a_conflict_after_the_start_is_logged_shown_and_reported_to_clients(caplog, monkeypatch):
-    from mcu_bridge import bridge as bridge_module
+    from mcu_bridge.daemon import bridge as bridge_module
 
     monkeypatch.setattr(bridge_module, "START_WINDOW", 0.5)
     prefix = unique_prefix("conflict")
@@ -592,7 +609,7 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
 
 
 async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
-    from mcu_bridge.bridge import MAX_QUERIES_IN_FLIGHT
+    from mcu_bridge.daemon.bridge import MAX_QUERIES_IN_FLIGHT
 
     master, slave, path = raw_pty()
     try:
@@ -647,7 +664,7 @@ async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
 
 
 async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatch):
-    from mcu_bridge import serial_link
+    from mcu_bridge.daemon import serial_link
 
     async with VirtualMcu(seed=14) as mcu:
         rb = RunningBridge(mcu.path, motion_timeout=0)

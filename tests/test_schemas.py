@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mcu_bridge.cli import main, schemas
+from mcu_bridge.cli.main import main
+from mcu_bridge.common.schemas import schemas
 from mcu_bridge.protocol import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent

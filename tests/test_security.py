@@ -24,9 +24,10 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
 from harness import free_port, unique_prefix
-from mcu_bridge import certs
+
+from mcu_bridge.common import session
+from mcu_bridge.fleet import certs
 
 ROOT = Path(__file__).resolve().parent.parent
 MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
@@ -700,16 +701,16 @@ def test_tls_files_are_checked_only_when_a_tls_endpoint_uses_them(tmp_path):
     missing = str(tmp_path / "missing.pem")
     tls = {"root_ca_certificate": missing, "connect_certificate": missing, "connect_private_key": missing}
     plain = write_config(tmp_path / "plain.json5", "tcp/127.0.0.1:7447", tls)
-    assert certs.unreadable_tls_file(str(plain)) is None  # nothing would read them
-    assert missing in certs.unreadable_tls_file(str(plain), connect=["tls/127.0.0.1:7448"])  # a flag's endpoint counts
+    assert session.unreadable_tls_file(str(plain)) is None  # nothing would read them
+    assert missing in session.unreadable_tls_file(str(plain), connect=["tls/127.0.0.1:7448"])  # a flag's endpoint counts
     secure = write_config(tmp_path / "secure.json5", "tls/127.0.0.1:7448", tls)
-    line = certs.unreadable_tls_file(str(secure))
+    line = session.unreadable_tls_file(str(secure))
     assert line.startswith("TLS root ca certificate ") and missing in line and "\n" not in line
     # Listening files are not needed by a node that only connects.
     conf = json.loads(secure.read_text())
     conf["transport"]["link"]["tls"] = {"listen_certificate": missing}
     secure.write_text(json.dumps(conf))
-    assert certs.unreadable_tls_file(str(secure)) is None
+    assert session.unreadable_tls_file(str(secure)) is None
 
 
 @pytest.mark.parametrize(
@@ -718,6 +719,6 @@ def test_tls_files_are_checked_only_when_a_tls_endpoint_uses_them(tmp_path):
      ("tcp/127.0.0.1:notaport", False), ("127.0.0.1:7447", False), ("tcp/127.0.0.1", False), ("tcp/h:70000", False)],
 )
 def test_router_endpoint_check(endpoint, ok):
-    from mcu_bridge.zenoh_router import endpoint_problem
+    from mcu_bridge.fleet.router import endpoint_problem
 
     assert (endpoint_problem(endpoint) is None) == ok

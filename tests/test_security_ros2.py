@@ -24,11 +24,16 @@ import zenoh
 from test_ros2_bridge import TS, bool_cdr, key, twist_cdr
 from test_security import ROOT, Fleet, cli, ok_bodies, replies, until
 
-from mcu_bridge import certs, zenoh_router
-from mcu_bridge.config import Ros2Options
+from mcu_bridge.common.config import Ros2Options
+from mcu_bridge.fleet import certs
+from mcu_bridge.fleet import router as zenoh_router
 from mcu_bridge.ros2 import acl
 from mcu_bridge.ros2 import messages as m
-from mcu_bridge.ros2.attachment import AttachmentError, decode_attachment, encode_attachment
+from mcu_bridge.ros2.attachment import (
+    AttachmentError,
+    decode_attachment,
+    encode_attachment,
+)
 from mcu_bridge.ros2.graph import entity_plan
 from mcu_bridge.ros2.names import NodeIdentity
 

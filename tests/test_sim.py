@@ -29,7 +29,8 @@ from mcu_bridge.protocol import (
     encode_command,
 )
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.sim.firmware import K, WHEEL_RADIUS as R, f32
+from mcu_bridge.sim.firmware import WHEEL_RADIUS as R
+from mcu_bridge.sim.firmware import K, f32
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -33,7 +33,8 @@ from mcu_bridge.protocol import (
     encode_frame,
 )
 from mcu_bridge.sim import FirmwareModel, FlashError, load_flash, save_flash
-from mcu_bridge.sim.firmware import DEFAULT_SERIAL, K, WHEEL_RADIUS as R, f32
+from mcu_bridge.sim.firmware import DEFAULT_SERIAL, K, f32
+from mcu_bridge.sim.firmware import WHEEL_RADIUS as R
 
 DT = 0.01
 DEFAULT_MAX = [12.8520, 12.0586, 11.7413, 10.4720]

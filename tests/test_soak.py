@@ -27,8 +27,8 @@ import pytest
 from harness import query
 from procs import Daemon
 
+from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.zenoh_async import Subscription
 
 SECONDS = float(os.environ.get("MCUB_SOAK_SECONDS", "600"))
 

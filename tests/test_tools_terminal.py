@@ -16,9 +16,9 @@ from harness import RunningBridge, endpoint, until
 from procs import Daemon
 from tmux import Tmux
 
+from mcu_bridge.cli.teleop import HOLD
 from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
-from mcu_bridge.teleop import HOLD
 
 pytestmark = pytest.mark.timeout(90)
 CLI = [sys.executable, "-m", "mcu_bridge"]

@@ -10,16 +10,32 @@ import json
 import msgspec
 import pytest
 
-from mcu_bridge.call import ArgumentError, Schedule, command_reference, parse_arguments
-from mcu_bridge.client_config import client_settings
-from mcu_bridge.config import ConfigError
-from mcu_bridge.fleet import fleet_row, format_rows, prefix_of
-from mcu_bridge.ports import describe_open_error, no_mcu_message, not_a_serial_device
+from mcu_bridge.cli.call import (
+    ArgumentError,
+    Schedule,
+    command_reference,
+    parse_arguments,
+)
+from mcu_bridge.cli.recording import (
+    LivelinessEvent,
+    Pacer,
+    retarget,
+    schema_for,
+    split_key,
+)
+from mcu_bridge.cli.teleop import HOLD, KeyDecoder, Teleop
+from mcu_bridge.cli.teleop import render as teleop_render
+from mcu_bridge.cli.watch import KEYS, fit, live_screen, render_status
+from mcu_bridge.client.discovery import fleet_row, format_rows, prefix_of
+from mcu_bridge.client.settings import client_settings
+from mcu_bridge.common.config import ConfigError
+from mcu_bridge.common.zenoh_errors import EndpointError, check_endpoint, plain_error
+from mcu_bridge.daemon.ports import (
+    describe_open_error,
+    no_mcu_message,
+    not_a_serial_device,
+)
 from mcu_bridge.protocol import COMMANDS, McuData, McuDof, McuPower
-from mcu_bridge.recording import LivelinessEvent, Pacer, retarget, schema_for, split_key
-from mcu_bridge.teleop import HOLD, KeyDecoder, Teleop, render as teleop_render
-from mcu_bridge.watch import KEYS, fit, live_screen, render_status
-from mcu_bridge.zenoh_errors import EndpointError, check_endpoint, plain_error
 
 
 def _data(**kw) -> McuData:

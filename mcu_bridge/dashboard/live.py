@@ -19,9 +19,9 @@ import msgspec
 import zenoh
 
 from ..client import McuClient
+from ..common.status import BridgeStatus
+from ..common.zenoh_async import Subscription
 from ..protocol import McuData, McuMagCalibrationData, McuPid, McuSerialNumber
-from ..status import BridgeStatus
-from ..zenoh_async import Subscription
 from .analysis import RingBuffer
 
 log = logging.getLogger("mcu_bridge.dashboard")

@@ -5,7 +5,13 @@ from __future__ import annotations
 import msgspec
 
 from .commands import COMMAND_TYPES
-from .messages import NULL_MEANS_NAN, McuData, McuMagCalibrationData, McuPid, McuSerialNumber
+from .messages import (
+    NULL_MEANS_NAN,
+    McuData,
+    McuMagCalibrationData,
+    McuPid,
+    McuSerialNumber,
+)
 
 MESSAGE_TYPES = {
     "data": McuData,

@@ -17,13 +17,13 @@ import time
 
 import zenoh
 
+from ..common.requests import RequestError
+from ..common.status import Ros2Status
 from ..protocol import CommandError, McuData
-from ..requests import RequestError
 from . import messages as m
 from .attachment import AttachmentError, decode_attachment, encode_attachment
 from .graph import Entity, entity_plan, identity
 from .names import PUBLISHER, SUBSCRIPTION, entity_gid, fully_qualified
-from .stats import Ros2Status
 
 log = logging.getLogger(__name__)
 

@@ -49,15 +49,21 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcu_bridge.protocol import Command, CommandDecoder, SavePid, UsbPacketParser, encode_frame
+from mcu_bridge.protocol import (
+    Command,
+    CommandDecoder,
+    SavePid,
+    UsbPacketParser,
+    encode_frame,
+)
 from mcu_bridge.protocol.command_decoder import USB_PACKET_SIZE
 
 from .firmware import (
     BOOT_DELAY,
-    FLASH_WRITE_TIME,
     DEFAULT_BATTERY1_VOLTAGE,
     DEFAULT_BATTERY2_VOLTAGE,
     DEFAULT_SERIAL,
+    FLASH_WRITE_TIME,
     FirmwareModel,
 )
 from .flash import FlashSettings, load_flash, save_flash

@@ -19,7 +19,13 @@ import signal
 import sys
 
 from .device import Faults, VirtualMcu
-from .firmware import BOOT_DELAY, DEFAULT_BATTERY1_VOLTAGE, DEFAULT_BATTERY2_VOLTAGE, FLASH_WRITE_TIME, REVISIONS
+from .firmware import (
+    BOOT_DELAY,
+    DEFAULT_BATTERY1_VOLTAGE,
+    DEFAULT_BATTERY2_VOLTAGE,
+    FLASH_WRITE_TIME,
+    REVISIONS,
+)
 from .flash import FlashError
 
 PROG = "mcu-bridge simulate"

@@ -29,7 +29,7 @@ from typing import Literal
 
 import msgspec
 
-from . import __version__
+from .. import __version__
 
 LIVELINESS_KEYS = ("alive", "connected")
 
@@ -41,16 +41,15 @@ class LivelinessEvent(msgspec.Struct):
 
 
 def _schemas() -> dict[str, dict]:
-    from .cli import schemas
-
-    from .protocol import all_schemas
+    from ..common.schemas import schemas
+    from ..protocol import all_schemas
 
     docs = schemas()
     docs["liveliness"] = all_schemas({"liveliness": LivelinessEvent})["liveliness"]
     return docs
 
 
-#: key below the prefix -> schema name in cli.schemas()
+#: key below the prefix -> schema name in common.schemas.schemas()
 _SCHEMA_OF = {
     "data": "message.data",
     "serial_number": "message.serial_number",
@@ -281,9 +280,9 @@ async def replay(args) -> int:
 
     import zenoh
 
-    from .config import DEFAULT_ENDPOINT, zenoh_config
-    from .requests import RequestError
-    from .zenoh_errors import EndpointError, check_endpoint
+    from ..common.requests import RequestError
+    from ..common.session import DEFAULT_ENDPOINT, zenoh_config
+    from ..common.zenoh_errors import EndpointError, check_endpoint
 
     path = Path(args.file)
     if not path.is_file():

@@ -24,15 +24,22 @@ import time
 import msgspec
 import zenoh
 
-from . import __version__
-from .config import BridgeConfig, ConfigError, bridge_zenoh_config
-from .protocol import COMMANDS, FRAME_KEY, GetSerialNumber, McuData, McuSerialNumber, ResetTransform
+from .. import __version__
+from ..common.config import BridgeConfig, ConfigError, bridge_zenoh_config
+from ..common.requests import OkReply, RequestError, parse_request
+from ..common.status import BridgeStatus, RateMeter
+from ..common.zenoh_async import get_replies
+from ..protocol import (
+    COMMANDS,
+    FRAME_KEY,
+    GetSerialNumber,
+    McuData,
+    McuSerialNumber,
+    ResetTransform,
+)
 from .reply_sender import ReplySender
-from .requests import OkReply, RequestError, parse_request
 from .router import STOP, CommandRouter
 from .serial_link import SerialLink
-from .status import BridgeStatus, RateMeter
-from .zenoh_async import get_replies
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +205,7 @@ class Bridge:
     async def _start(self, stop: asyncio.Event) -> None:
         cfg = self.cfg
         if cfg.simulate:
-            from .sim import VirtualMcu
+            from ..sim import VirtualMcu
 
             self._sim = VirtualMcu(revision=cfg.simulate_revision)
             await self._sim.start()
@@ -266,7 +273,7 @@ class Bridge:
             )
         )
         if cfg.ros2.enabled:
-            from .ros2.adapter import Ros2Adapter
+            from ..ros2.adapter import Ros2Adapter
 
             self.ros2 = Ros2Adapter(s, cfg.ros2, self.router, loop=self._loop)
             log.info("ROS 2 (rmw_zenoh): domain %d, node %s", cfg.ros2.domain_id, self.ros2.status().node)

@@ -7,7 +7,26 @@ from typing import Literal
 
 import msgspec
 
-from .ros2.stats import Ros2Status
+
+# The `ros2` block, present while `run --ros2` is on (no docstring: it would
+# become the schema's description).
+class Ros2Status(msgspec.Struct, kw_only=True):
+    domain_id: int
+    node: str  # fully qualified node name
+    #: Samples put on the rmw_zenoh topics, per topic.
+    published: dict[str, int]
+    #: Samples taken from the subscribed topics, per topic.
+    received: dict[str, int]
+    #: Samples dropped before becoming a command: no or a malformed rmw_zenoh
+    #: attachment, not the topic's type, or a value the protocol refuses.
+    invalid: int
+    #: Commands the router refused with `read_only`.
+    refused_read_only: int
+    #: Commands that failed otherwise (not_connected, timeout...).
+    commands_failed: int
+    #: Frames the ROS side could not publish (logged once per kind; the
+    #: native keys are published regardless).
+    publish_errors: int = 0
 
 
 class BridgeStatus(msgspec.Struct, kw_only=True):

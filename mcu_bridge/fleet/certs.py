@@ -24,7 +24,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .ros2 import acl
+from ..ros2 import acl
 
 ROLES = ("robot", "controller", "monitor", "ros", "router")
 REGISTRY = "fleet.json"
@@ -458,55 +458,6 @@ def client_config_text(
         "/// The paths are absolute: move the files, and edit them here.\n"
     )
     return head + json.dumps(conf, indent=2) + "\n"
-
-
-# --- the bridge's startup check -------------------------------------------------
-
-_TLS_FILES = {
-    "root_ca_certificate": None,
-    "listen_certificate": "listen",
-    "listen_private_key": "listen",
-    "connect_certificate": "connect",
-    "connect_private_key": "connect",
-}
-
-
-def unreadable_tls_file(config_file: str | None, listen: list[str] = (), connect: list[str] = ()) -> str | None:
-    """One line naming the first TLS certificate or key the Zenoh config
-    file points at that cannot be read, when a tls/ or quic/ endpoint will
-    use it; None when all is well (or the file has no TLS). Zenoh itself
-    would fail later, with a message full of Rust source paths."""
-    if not config_file:
-        return None
-    import zenoh
-
-    try:
-        conf = zenoh.Config.from_file(config_file)
-        tls = json.loads(conf.get_json("transport/link/tls"))
-        ends = {
-            "listen": list(listen) + _endpoints(conf, "listen/endpoints"),
-            "connect": list(connect) + _endpoints(conf, "connect/endpoints"),
-        }
-    except Exception:
-        return None  # not our question: the config loader reports a bad file
-    secure = {side: any(e.split("/", 1)[0] in ("tls", "quic") for e in es) for side, es in ends.items()}
-    for key, side in _TLS_FILES.items():
-        path = tls.get(key)
-        if not path or not (secure["listen"] or secure["connect"]) or (side and not secure[side]):
-            continue
-        try:
-            with open(path, "rb") as f:
-                f.read(1)
-        except OSError as e:
-            return f"TLS {key.replace('_', ' ')} {path} (from {config_file}) cannot be read: {e.strerror}"
-    return None
-
-
-def _endpoints(conf, key: str) -> list[str]:
-    value = json.loads(conf.get_json(key))
-    if isinstance(value, dict):  # per-mode endpoints: {"router": [...], "peer": [...]}
-        return [e for v in value.values() for e in v]
-    return list(value or [])
 
 
 # --- the `mcu-bridge certs` command ------------------------------------------------

@@ -16,8 +16,9 @@ import math
 import os
 from dataclasses import dataclass
 
-from .config import DEFAULT_ENDPOINT, ENV_PREFIX, ConfigError, load_config
-from .zenoh_errors import EndpointError, check_endpoint
+from ..common.config import load_config
+from ..common.session import DEFAULT_ENDPOINT, ENV_PREFIX, ConfigError
+from ..common.zenoh_errors import EndpointError, check_endpoint
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import json
 
 import zenoh
 
-from .zenoh_async import get_replies
+from ..common.zenoh_async import get_replies
 
 #: Seconds to wait for one McuData frame of each connected bridge.
 DATA_WAIT = 0.5
@@ -106,7 +106,7 @@ async def statuses(session: zenoh.Session, pattern: str, timeout: float) -> dict
 
 async def discover(session: zenoh.Session, pattern: str, timeout: float) -> list[dict]:
     """A fleet_row for every bridge with a live `<pattern>/alive` token, sorted by prefix."""
-    from .zenoh_async import Subscription
+    from ..common.zenoh_async import Subscription
 
     data: dict[str, dict] = {}
     with Subscription(session, f"{pattern}/data", maxlen=100) as sub:

@@ -16,8 +16,8 @@ import shutil
 import sys
 import time
 
-from .protocol import McuData, decode_frame_json
-from .zenoh_async import Subscription
+from ..common.zenoh_async import Subscription
+from ..protocol import McuData, decode_frame_json
 
 #: Keys below the prefix, for `watch --help`.
 KEYS = {

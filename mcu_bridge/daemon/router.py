@@ -23,8 +23,16 @@ import logging
 import time
 from collections.abc import Callable
 
-from .protocol import Command, CommandError, InverseKinematics, Motor, SavePid, SetMotorMaximumSpeed, SoftwareEmergencyStop
-from .requests import RequestError
+from ..common.requests import RequestError
+from ..protocol import (
+    Command,
+    CommandError,
+    InverseKinematics,
+    Motor,
+    SavePid,
+    SetMotorMaximumSpeed,
+    SoftwareEmergencyStop,
+)
 from .serial_link import MotionRefused, NotConnected, WriteTimeout
 
 log = logging.getLogger(__name__)

@@ -11,7 +11,7 @@ from typing import Literal
 
 import msgspec
 
-from .protocol import Command, CommandError, parse_command
+from ..protocol import Command, CommandError, parse_command
 
 #: Larger payloads are refused before parsing: no command needs more than ~200 bytes.
 MAX_PAYLOAD = 64 * 1024

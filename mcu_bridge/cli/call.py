@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import msgspec.inspect as mi
 
-from .protocol import COMMANDS
+from ..protocol import COMMANDS
 
 
 class ArgumentError(ValueError):
@@ -170,7 +170,7 @@ async def repeat(client, name: str, args: dict, schedule: Schedule, stop: asynci
     """Send `name` by `schedule` until it is done or `stop` is set; then a
     stop for a motion command. Returns (sends, ok) — ok False after an
     error reply, which ends the repeat."""
-    from .client import McuError
+    from ..client import McuError
 
     schedule.begin(time.monotonic())
     ok = True

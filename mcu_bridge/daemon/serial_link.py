@@ -23,8 +23,8 @@ from collections.abc import Callable
 import serial
 import serial_asyncio
 
+from ..protocol import FrameDecoder
 from . import ports
-from .protocol import FrameDecoder
 
 log = logging.getLogger(__name__)
 

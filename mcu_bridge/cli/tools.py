@@ -8,12 +8,12 @@ import argparse
 import json
 import sys
 
-from .config import DEFAULT_ENDPOINT
+from ..common.session import DEFAULT_ENDPOINT
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from .cli import _client, _run_client, _settings
-    from .fleet import discover, format_rows
+    from ..client.discovery import discover, format_rows
+    from .main import _client, _run_client, _settings
 
     settings = _settings(args)
 
@@ -35,7 +35,7 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_teleop(args: argparse.Namespace) -> int:
-    from .cli import _client, _run_client
+    from .main import _client, _run_client
     from .teleop import run_teleop
 
     if not (sys.stdin.isatty() and sys.stdout.isatty()):
@@ -45,21 +45,25 @@ def cmd_teleop(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .cli import _client, _run_client
+    from .main import _client, _run_client
     from .recording import record
 
     return _run_client(lambda: record(_client(args), args))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .cli import _run_client
+    from .main import _run_client
     from .recording import replay
 
     return _run_client(lambda: replay(args))
 
 
 def add_parsers(sub) -> None:
-    from .client_config import add_client_arguments, positive_number, positive_seconds
+    from ..client.settings import (
+        add_client_arguments,
+        positive_number,
+        positive_seconds,
+    )
 
     p = sub.add_parser("list", help="one line per live bridge: state, firmware, serial, rate, batteries, e-stops")
     add_client_arguments(p, prefix_help="key pattern of the bridges (default: **, every one)", default_prefix="**")

@@ -10,8 +10,8 @@ import signal
 import sys
 from pathlib import Path
 
-from . import __version__
-from .config import ConfigError, add_run_arguments, load_config
+from .. import __version__
+from ..common.config import ConfigError, add_run_arguments, load_config
 
 log = logging.getLogger("mcu_bridge")
 
@@ -44,7 +44,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"mcu-bridge: {problem}", file=sys.stderr)
         return 2
     _setup_logging(cfg.log_level)
-    from .bridge import Bridge
+    from ..daemon.bridge import Bridge
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -59,7 +59,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as e:  # zenoh.open refusing an endpoint, for one
-        from .zenoh_errors import plain_error
+        from ..common.zenoh_errors import plain_error
 
         code, line = plain_error(e)
         print(f"mcu-bridge: {line}", file=sys.stderr)
@@ -70,8 +70,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _run_preflight(cfg) -> str | None:
     """Usage errors `run` can see before it starts: a malformed endpoint, a
     --port that exists but is no serial device (a missing one is waited for)."""
-    from .ports import not_a_serial_device
-    from .zenoh_errors import EndpointError, check_endpoint
+    from ..common.zenoh_errors import EndpointError, check_endpoint
+    from ..daemon.ports import not_a_serial_device
 
     try:
         for ep in [*cfg.zenoh.connect, *cfg.zenoh.listen]:
@@ -89,7 +89,7 @@ def _run_preflight(cfg) -> str | None:
 
 
 def _add_client_arguments(p: argparse.ArgumentParser, **kw) -> None:
-    from .client_config import add_client_arguments
+    from ..client.settings import add_client_arguments
 
     add_client_arguments(p, **kw)
 
@@ -98,13 +98,13 @@ def _settings(args, **kw):
     s = getattr(args, "client_settings", None)
     if s is not None:  # resolved by main()
         return s
-    from .client_config import client_settings
+    from ..client.settings import client_settings
 
     return client_settings(args, **kw)
 
 
 def _client(args, settings=None):
-    from .client import McuClient
+    from ..client import McuClient
 
     s = settings or _settings(args)
     return McuClient(
@@ -148,9 +148,9 @@ def _fail(err) -> int:
 
 
 def cmd_call(args: argparse.Namespace) -> int:
+    from ..client import McuError
+    from ..protocol import COMMANDS
     from .call import ArgumentError, Schedule, is_motion, parse_arguments, repeat
-    from .client import McuError
-    from .protocol import COMMANDS
 
     if args.command not in COMMANDS:
         print(f"mcu-bridge call: unknown command {args.command!r} (known: {', '.join(COMMANDS)})", file=sys.stderr)
@@ -205,8 +205,8 @@ def cmd_call(args: argparse.Namespace) -> int:
 
 
 def _run_client(main) -> int:
-    from .client import McuError
-    from .zenoh_errors import plain_error
+    from ..client import McuError
+    from ..common.zenoh_errors import plain_error
 
     try:
         return asyncio.run(main())
@@ -227,12 +227,12 @@ def _run_client(main) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from .client import McuError
+    from ..client import McuError
 
     async def main() -> int:
         async with _client(args) as client:
             if "*" in client.prefix:
-                from .fleet import statuses
+                from ..client.discovery import statuses
 
                 docs = await statuses(client.session, client.prefix, client.timeout)
                 if not docs:
@@ -272,7 +272,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
-    from . import dashboard
+    from .. import dashboard
 
     return dashboard.run(args)
 
@@ -280,19 +280,13 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
 # --- schema -------------------------------------------------------------------
 
 
-def schemas() -> dict[str, dict]:
-    from .protocol import all_schemas
-    from .requests import ErrorReply, OkReply
-    from .status import BridgeStatus
-
-    return all_schemas({"status": BridgeStatus, "reply.error": ErrorReply, "reply.ok": OkReply})
-
-
 def cmd_schema(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         print(f"mcu-bridge schema: --out {out} is a file; give a directory", file=sys.stderr)
         return 2
+    from ..common.schemas import schemas
+
     docs = schemas()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -309,7 +303,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .sim import standalone
+    from ..sim import standalone
 
     return standalone.run(args)
 
@@ -327,12 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("simulate", help="run a virtual MCU on a pseudo-terminal")
-    from .sim import standalone
+    from ..sim import standalone
 
     standalone.add_arguments(p)
     p.set_defaults(func=cmd_simulate)
 
-    from .client_config import positive_number, positive_seconds
+    from ..client.settings import positive_number, positive_seconds
 
     p = sub.add_parser(
         "call",
@@ -373,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_watch)
 
-    from . import tools_cli
+    from . import tools as tools_cli
 
     tools_cli.add_parsers(sub)  # list, teleop, record, replay (issue 14)
 
@@ -382,13 +376,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_status)
 
     p = sub.add_parser("dashboard", help="serve a web dashboard and PID tuner for one robot")
-    from . import dashboard
+    from .. import dashboard
 
     dashboard.add_arguments(p)
     _add_client_arguments(p)
     p.set_defaults(func=cmd_dashboard)
 
-    from . import certs, zenoh_router  # issue 16: `certs` and `router`
+    from ..fleet import certs  # issue 16: `certs` and `router`
+    from ..fleet import router as zenoh_router
 
     p = sub.add_parser("certs", help="a fleet's CA and identities for mutual TLS (see README, Security)")
     certs.add_arguments(p)
@@ -429,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
-        from .client_config import resolve_client_arguments
+        from ..client.settings import resolve_client_arguments
 
         # Client commands get their prefix and endpoints from the same
         # sources as `run` (flags, MCU_BRIDGE_*, --config FILE) before they start.

@@ -16,12 +16,21 @@ from typing import Any
 import msgspec
 import zenoh
 
-from .config import DEFAULT_ENDPOINT, zenoh_config
-from .protocol import COMMANDS, FRAME_KEY, McuData, McuMagCalibrationData, McuPid, McuSerialNumber, decode_frame_json, parse_command
-from .requests import ErrorReply
-from .status import BridgeStatus
-from .zenoh_async import Subscription, get_replies
-from .zenoh_errors import plain_error
+from ..common.requests import ErrorReply
+from ..common.session import DEFAULT_ENDPOINT, zenoh_config
+from ..common.status import BridgeStatus
+from ..common.zenoh_async import Subscription, get_replies
+from ..common.zenoh_errors import plain_error
+from ..protocol import (
+    COMMANDS,
+    FRAME_KEY,
+    McuData,
+    McuMagCalibrationData,
+    McuPid,
+    McuSerialNumber,
+    decode_frame_json,
+    parse_command,
+)
 
 _REPLY_TYPES = {c.name: c.reply for c in COMMANDS.values() if c.reply is not None}
 

@@ -21,8 +21,8 @@ import sys
 import threading
 from pathlib import Path
 
+from ..ros2 import acl
 from .certs import ANY_PREFIX, CA_CERT, CertError, Identity, load_registry
-from .ros2 import acl
 
 DEFAULT_PLAIN_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/0.0.0.0:7448"
@@ -37,7 +37,7 @@ def _key(prefix: str, rest: str) -> str:
 
 
 def _gets() -> list[str]:
-    from .protocol import COMMANDS
+    from ..protocol import COMMANDS
 
     return sorted(name for name, c in COMMANDS.items() if c.kind == "get")
 

@@ -184,9 +184,9 @@ def raw_terminal(fd_in: int, out):
 async def run_teleop(client, args) -> int:
     import msgspec
 
-    from .client import McuError
-    from .protocol import McuData, decode_frame_json
-    from .zenoh_async import Subscription
+    from ..client import McuError
+    from ..common.zenoh_async import Subscription
+    from ..protocol import McuData, decode_frame_json
 
     state = Teleop(linear=min(args.linear, MAX_LINEAR), angular=min(args.angular, MAX_ANGULAR))
     decoder = KeyDecoder()

@@ -19,17 +19,17 @@ from typing import Any, Literal
 
 import msgspec
 
-from .certs import unreadable_tls_file
-from .protocol import REVISION_2025_11, REVISION_2026_02
+from ..protocol import REVISION_2025_11, REVISION_2026_02
+from .session import (
+    DEFAULT_ENDPOINT,
+    ENV_PREFIX,
+    ConfigError,
+    unreadable_tls_file,
+    zenoh_config,
+)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: A watchdog that waits longer than this is no watchdog.
 MAX_MOTION_TIMEOUT = 60.0
-ENV_PREFIX = "MCU_BRIDGE_"
-
-
-class ConfigError(ValueError):
-    """Bad configuration: the CLI prints the message on one line and exits 2."""
 
 
 class ZenohOptions(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -363,44 +363,6 @@ def _valid_prefix(prefix: str) -> bool:
     if any(c in prefix for c in "*$?#"):
         return False
     return all(prefix.split("/"))
-
-
-def zenoh_config(
-    *,
-    mode: str = "peer",
-    connect: list[str] | None = None,
-    listen: list[str] | None = None,
-    config_file: str | None = None,
-    multicast_scouting: bool = False,
-    explicit: frozenset[str] | None = None,
-):
-    """A `zenoh.Config`. With a config file, only explicitly given options
-    override it (None for `explicit` means all given ones do); scouting
-    follows `multicast_scouting` always, so a partial file cannot turn on
-    multicast by leaving it out."""
-    import zenoh
-
-    try:
-        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    except Exception as e:  # zenoh raises its own ZError with a readable message
-        raise ConfigError(f"zenoh config file {config_file}: {e}") from None
-    if problem := unreadable_tls_file(config_file, listen or [], connect or []):  # clients too
-        raise ConfigError(problem)
-
-    def wanted(name: str) -> bool:
-        return not config_file or explicit is None or f"zenoh.{name}" in explicit
-
-    try:
-        if wanted("mode"):
-            conf.insert_json5("mode", json.dumps(mode))
-        if connect is not None and wanted("connect"):
-            conf.insert_json5("connect/endpoints", json.dumps(connect))
-        if listen is not None and wanted("listen"):
-            conf.insert_json5("listen/endpoints", json.dumps(listen))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
-    except Exception as e:
-        raise ConfigError(f"invalid zenoh option: {e}") from None
-    return conf
 
 
 def bridge_zenoh_config(cfg: BridgeConfig):
