@@ -10,7 +10,8 @@ from harness import RunningBridge, endpoint
 from procs import reap, spawn
 
 from mcu_bridge import __version__
-from mcu_bridge.cli.main import _parse_fields, main
+from mcu_bridge.cli.call import parse_arguments as _parse_fields
+from mcu_bridge.cli.main import main
 from mcu_bridge.cli.watch import render
 from mcu_bridge.protocol import McuData, McuDof, McuPower
 from mcu_bridge.sim import VirtualMcu

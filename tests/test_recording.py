@@ -186,6 +186,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
         finally:
             assert await reap(rp, 20) == 0
         assert ok and status["prefix"] == new and status["state"] == "connected"
+        assert status["replay"] == path.name  # no live robot behind it
         assert {f"{new}/alive", f"{new}/connected"} <= tokens
         assert len(got) > 100 and all(s in log_time for s, _ in got)
         assert [s for s, _ in got] == sorted(s for s, _ in got)

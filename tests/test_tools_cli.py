@@ -127,6 +127,18 @@ async def test_watch_count_gives_up_after_the_timeout():
         assert code == 1 and "for 0.5 s" in err
 
 
+async def test_watch_count_names_a_bridge_that_has_no_mcu(tmp_path):
+    # The bridge is there but its port is not: the line says so and quotes
+    # the bridge's own error, rather than asking whether a bridge runs.
+    async with RunningBridge(str(tmp_path / "ttyACM-absent")) as rb:
+        c = ["--connect", endpoint(rb.zport), "--prefix", rb.prefix]
+        await until(lambda: rb.bridge.status().last_error is not None, what="the bridge's first failed open")
+        code, out, err = await run_cli("watch", "data", "--count", "1", "--timeout", "0.5", *c)
+        assert code == 1 and out == "", err
+        assert f"the bridge {rb.prefix!r} is running but has no MCU" in err, err
+        assert rb.bridge.status().last_error in err and "is a bridge running" not in err
+
+
 async def test_watch_lines_carry_seq_and_rx_ns():
     async with VirtualMcu(seed=66) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()

@@ -25,7 +25,7 @@ from mcu_bridge.cli.recording import (
 )
 from mcu_bridge.cli.teleop import HOLD, KeyDecoder, Teleop
 from mcu_bridge.cli.teleop import render as teleop_render
-from mcu_bridge.cli.watch import KEYS, fit, live_screen, render_status
+from mcu_bridge.cli.watch import KEYS, fit, live_screen, render_status, silent_reason
 from mcu_bridge.client.discovery import fleet_row, format_rows, prefix_of
 from mcu_bridge.client.settings import client_settings
 from mcu_bridge.common.config import ConfigError
@@ -246,6 +246,8 @@ def test_fleet_rows():
     assert lines[1].split() == ["r1", "connected", "2025-11", "AB", "99.9Hz", "12.50V", "11.50V", "hardware"]
     assert lines[2].split() == ["r2", "disconnected", "-", "-", "-", "-", "-", "-"]
     assert prefix_of("a/b/alive", "alive") == "a/b"
+    # A replayed status keeps its recorded state; the row says it is a replay.
+    assert fleet_row("r3", {"state": "connected", "replay": "run.mcap"}, None)["state"] == "replay"
 
 
 # --- teleop -------------------------------------------------------------------------
@@ -296,3 +298,11 @@ def test_keys_schemas_and_prefix_moves():
     p = Pacer(1_000_000_000, start=50.0, speed=2.0)
     assert p.deadline(3_000_000_000) == pytest.approx(51.0)
     assert json.loads(msgspec.json.encode(LivelinessEvent("put"))) == {"event": "put"}
+
+
+def test_watch_says_why_nothing_came():
+    # A bridge that answers but cannot open its port is named with its error,
+    # not taken for a missing bridge.
+    why = silent_reason("mcu", "disconnected", "cannot open /dev/ttyACM0: Permission denied (add yourself to dialout)")
+    assert "running but has no MCU" in why and "Permission denied" in why and "is a bridge running" not in why
+    assert "no MCU" not in silent_reason("mcu", "connected", None)

@@ -7,9 +7,11 @@ that drives a client with them.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass
 
@@ -202,3 +204,90 @@ async def repeat(client, name: str, args: dict, schedule: Schedule, stop: asynci
             except (McuError, asyncio.TimeoutError):
                 pass
     return schedule.sent, ok
+
+
+# --- the subcommand ---------------------------------------------------------
+
+
+def add_parser(sub) -> None:
+    from ..client.settings import positive_number, positive_seconds
+    from .common import add_client_arguments, positive_int
+
+    p = sub.add_parser(
+        "call",
+        help="send one command (or repeat it with --rate) and print the reply",
+        description="Send a command to the bridge and print its reply (JSON). Exit 0 on success, "
+        "1 on an error reply or when no bridge answers, 2 for bad arguments.",
+        epilog=command_reference(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("command", metavar="COMMAND", help="command name, e.g. inverse_kinematics (listed below)")
+    p.add_argument("fields", nargs="*", metavar="FIELD=VALUE", help="arguments, values parsed as JSON; or one JSON object")
+    p.add_argument("--rate", type=positive_number, metavar="HZ", help="repeat at this rate until Ctrl-C, --duration or --count (a motion command ends with a stop)")
+    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="with --rate: repeat for this long")
+    p.add_argument("--count", type=positive_int, metavar="N", help="with --rate: send this many times")
+    add_client_arguments(p)
+    p.set_defaults(func=cmd_call)
+
+
+def cmd_call(args: argparse.Namespace) -> int:
+    from ..client import McuError
+    from .common import (
+        client_of,
+        fail,
+        install_stop,
+        print_json,
+        run_client,
+        settings_of,
+    )
+
+    if args.command not in COMMANDS:
+        print(f"mcu-bridge call: unknown command {args.command!r} (known: {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
+    try:
+        fields = parse_arguments(args.fields)
+    except ArgumentError as e:
+        print(f"mcu-bridge call: {e}", file=sys.stderr)
+        return 2
+    if (args.duration is not None or args.count is not None) and args.rate is None:
+        print("mcu-bridge call: --duration and --count need --rate HZ", file=sys.stderr)
+        return 2
+    settings = settings_of(args)
+    if args.rate is not None and is_motion(args.command) and args.rate < 2:
+        print(
+            f"mcu-bridge call: warning: at {args.rate:g} Hz the bridge's motion watchdog (0.5 s by default) stops the robot between repeats",
+            file=sys.stderr,
+        )
+
+    async def main() -> int:
+        try:
+            return await drive()
+        except McuError as e:  # unreachable: the session did not open
+            return fail(e)
+
+    async def drive() -> int:
+        async with client_of(args, settings) as client:
+            if args.rate is None:
+                try:
+                    result = await client.call(args.command, fields)
+                except McuError as e:
+                    return fail(e)
+                print_json(result if result is not None else b'{"ok": true}')
+                return 0
+            stop = asyncio.Event()
+            install_stop(stop)
+            errors = []
+
+            def on_reply(result, err) -> None:
+                if err is not None:
+                    errors.append(err)
+                    return
+                print_json(result if result is not None else b'{"ok": true}')
+
+            schedule = Schedule(args.rate, duration=args.duration, count=args.count)
+            sent, ok = await repeat(client, args.command, fields, schedule, stop, on_reply)
+            note = ", then a stop" if is_motion(args.command) else ""
+            print(f"mcu-bridge call: sent {args.command} {sent} times at {args.rate:g} Hz{note}", file=sys.stderr)
+            return fail(errors[0]) if errors else 0
+
+    return run_client(main)

@@ -275,7 +275,8 @@ def _scan(path: Path) -> tuple[int | None, dict[str, bytes]]:
 
 async def replay(args) -> int:
     """Republish a recording with its timing; answer `<p>/status` with the latest
-    recorded status and every command with an error (there is no robot)."""
+    recorded status (marked as a replay) and every command with an error
+    (there is no robot)."""
     import signal
 
     import zenoh
@@ -361,7 +362,7 @@ async def replay(args) -> int:
     for topic, body in first_status.items():
         key = retarget(topic, split_key(topic)[0], args.prefix)
         prefix = split_key(key)[0]
-        latest_status[prefix] = _retarget_status(body, prefix) if args.prefix else body
+        latest_status[prefix] = _replayed_status(body, prefix, path)
         serve(prefix)
     reader = asyncio.create_task(asyncio.to_thread(read_all))
     pacer: Pacer | None = None  # started by the first message, not by the reader's start-up
@@ -394,7 +395,7 @@ async def replay(args) -> int:
                     tokens.pop(key).undeclare()
                 continue
             if suffix == "status":
-                latest_status[prefix] = _retarget_status(message.data, prefix) if args.prefix else message.data
+                latest_status[prefix] = _replayed_status(message.data, prefix, path)
             pub = publishers.get(key)
             if pub is None:
                 pub = publishers[key] = session.declare_publisher(key, encoding=JSON)
@@ -420,10 +421,51 @@ async def replay(args) -> int:
     return 0
 
 
-def _retarget_status(body: bytes, prefix: str) -> bytes:
+def _replayed_status(body: bytes, prefix: str, path: Path) -> bytes:
+    """A recorded status as the replay serves it: under the prefix it is
+    replayed at, and saying it is a replay (its `state` is the recorded one)."""
     with contextlib.suppress(ValueError, TypeError):
         doc = json.loads(body)
         if isinstance(doc, dict):
             doc["prefix"] = prefix
+            doc["replay"] = path.name
             return json.dumps(doc).encode()
     return body
+
+
+# --- the subcommands ----------------------------------------------------------
+
+
+def add_parsers(sub) -> None:
+    from ..client.settings import positive_number, positive_seconds
+    from ..common.session import DEFAULT_ENDPOINT
+    from .common import add_client_arguments
+
+    p = sub.add_parser("record", help="record every key of a robot (or a fleet) into an MCAP file")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--duration", type=positive_seconds, metavar="SECONDS", help="stop after this long (default: Ctrl-C)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing file")
+    add_client_arguments(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--prefix", metavar="KEY", help="publish under this prefix instead of the recorded one(s)")
+    p.add_argument("--speed", type=positive_number, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer, like the bridge)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"listen endpoint, repeatable (default: {DEFAULT_ENDPOINT} in peer mode)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (a router), repeatable")
+    p.add_argument("--zenoh-config", metavar="FILE", help="full Zenoh JSON5 config")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_record(args) -> int:
+    from .common import client_of, run_client
+
+    return run_client(lambda: record(client_of(args), args))
+
+
+def cmd_replay(args) -> int:
+    from .common import run_client
+
+    return run_client(lambda: replay(args))

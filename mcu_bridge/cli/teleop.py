@@ -285,3 +285,31 @@ async def run_teleop(client, args) -> int:
                         await asyncio.wait_for(client.stop(), 2.0)
     print("teleop: stopped the robot and exited")
     return 0
+
+
+# --- the subcommand ---------------------------------------------------------
+
+
+def add_parser(sub) -> None:
+    from ..client.settings import positive_number
+    from .common import add_client_arguments
+
+    p = sub.add_parser(
+        "teleop",
+        help="drive the robot from the keyboard",
+        description="Arrows or W/S (x) A/D (y), Q/E rotation, +/- speed, space stop, Esc or Ctrl-C stop and exit. "
+        "inverse_kinematics is repeated at 10 Hz while a key is held.",
+    )
+    p.add_argument("--linear", type=positive_number, default=0.2, metavar="M_PER_S", help="starting linear speed (default: 0.2 m/s; at most 2)")
+    p.add_argument("--angular", type=positive_number, default=0.5, metavar="RAD_PER_S", help="starting rotation speed (default: 0.5 rad/s; at most 6)")
+    add_client_arguments(p)
+    p.set_defaults(func=cmd_teleop, timeout=1.0)
+
+
+def cmd_teleop(args) -> int:
+    from .common import client_of, run_client
+
+    if not (sys.stdin.isatty() and sys.stdout.isatty()):
+        print("mcu-bridge teleop: needs a terminal (stdin and stdout)", file=sys.stderr)
+        return 2
+    return run_client(lambda: run_teleop(client_of(args), args))

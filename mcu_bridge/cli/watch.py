@@ -9,6 +9,7 @@ terminal. Screens are built by pure functions (`render`, `render_status`,
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import os
@@ -203,10 +204,8 @@ async def watch(
                     sample, liveliness = await asyncio.wait_for(queue.get(), 0.2)
                 except asyncio.TimeoutError:
                     if timeout is not None and time.monotonic() - last >= timeout:
-                        print(
-                            f"mcu-bridge watch: nothing under {selector} for {timeout:g} s (is a bridge running with prefix {client.prefix!r}?)",
-                            file=sys.stderr,
-                        )
+                        why = await _why_silent(client)
+                        print(f"mcu-bridge watch: nothing under {selector} for {timeout:g} s ({why})", file=sys.stderr)
                         return 1
                     continue
                 last = time.monotonic()
@@ -219,6 +218,23 @@ async def watch(
             for t in pumps:
                 t.cancel()
     return 0
+
+
+async def _why_silent(client) -> str:
+    """Why nothing came: a bridge that answers its status query but has no
+    MCU says so with its last error; no answer means no bridge at all."""
+    try:
+        status = await asyncio.wait_for(client.status(), min(client.timeout, 2.0))
+    except Exception:  # no reply, unreachable, a timeout: no bridge to ask
+        return f"is a bridge running with prefix {client.prefix!r}?"
+    return silent_reason(client.prefix, status.state, status.last_error)
+
+
+def silent_reason(prefix: str, state: str, last_error: str | None) -> str:
+    if state == "connected":
+        return f"the bridge {prefix!r} is connected to its MCU, but published nothing there"
+    error = f": {last_error}" if last_error else ""
+    return f"the bridge {prefix!r} is running but has no MCU{error}"
 
 
 async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
@@ -283,3 +299,54 @@ async def _live(client, key: str, stop: asyncio.Event, count: int = 0) -> int:
             for t in tasks:
                 t.cancel()
     return 0
+
+
+# --- the subcommand ---------------------------------------------------------
+
+
+def add_parser(sub) -> None:
+    from ..client.settings import positive_seconds
+    from .common import add_client_arguments, positive_int
+
+    p = sub.add_parser(
+        "watch",
+        help="print what the bridge publishes",
+        description="Print samples as JSON lines {key, value, seq, rx_ns} (liveliness keys: {key, event}), "
+        "or a live view of the robot on a terminal.",
+        epilog=keys_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("key", nargs="?", default="**", help="key below the prefix (default: everything; listed below)")
+    p.add_argument("--count", type=positive_int, default=0, help="exit after this many samples (default: never)")
+    live = p.add_mutually_exclusive_group()
+    live.add_argument("--live", dest="live", action="store_const", const=True, default=None, help="live view (data or status)")
+    live.add_argument("--json", dest="live", action="store_const", const=False, help="JSON lines even on a terminal")
+    add_client_arguments(p, timeout=False)
+    p.add_argument(
+        "--timeout",
+        type=positive_seconds,
+        default=None,
+        metavar="SECONDS",
+        help="exit 1 after this long without a sample (default: 5 with --count, else wait)",
+    )
+    p.set_defaults(func=cmd_watch)
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from .common import client_of, install_stop, run_client
+
+    if args.live and args.key not in ("data", "status"):
+        print(f"mcu-bridge watch: --live shows data or status, not {args.key!r} (JSON lines: --json)", file=sys.stderr)
+        return 2
+    timeout = args.timeout
+    if timeout is None and args.count:
+        timeout = 5.0  # waiting for samples that never come is a failure, not a hang
+
+    async def main() -> int:
+        async with client_of(args) as client:
+            stop = asyncio.Event()
+            install_stop(stop)
+            live = args.live if args.live is not None else (sys.stdout.isatty() and args.key in ("data", "status"))
+            return await watch(client, args.key, count=args.count, live=live, stop=stop, timeout=timeout)
+
+    return run_client(main)

@@ -39,7 +39,8 @@ def fleet_row(prefix: str, status: dict | None, data: dict | None) -> dict:
 
     return {
         "prefix": prefix,
-        "state": status.get("state", "unknown"),
+        # A replay's status is the recorded one: say it is no live robot.
+        "state": "replay" if status.get("replay") else status.get("state", "unknown"),
         "firmware_revision": status.get("firmware_revision"),
         "serial_number": status.get("serial_number"),
         "data_rate_hz": status.get("data_rate_hz"),

@@ -78,6 +78,9 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     version: str
     #: The ROS 2 side's counters; null unless the bridge runs with --ros2.
     ros2: Ros2Status | None = None
+    #: The recording this status is replayed from (`mcu-bridge replay`): no
+    #: robot is behind it. Null from a live bridge.
+    replay: str | None = None
 
 
 class RateMeter:
