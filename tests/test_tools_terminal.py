@@ -12,7 +12,7 @@ import signal
 import sys
 
 import pytest
-from harness import RunningBridge, endpoint, until
+from harness import RunningBridge, endpoint, free_port, until
 from procs import Daemon
 from tmux import Tmux
 
@@ -69,6 +69,19 @@ async def test_status_live_view_and_small_terminals():
             lines = screen.rstrip("\n").split("\n")
             assert len(lines) <= 8 and lines[0].startswith("mcu-bridge watch")  # the top did not scroll away
             assert all(len(line) <= 30 for line in lines)
+
+
+async def test_a_call_nobody_answers_says_so_once_on_a_terminal():
+    # stdout and stderr are the same terminal: the error shows once, as a
+    # plain line (piped, stdout still gets the JSON document; test_tools_cli).
+    nobody = endpoint(free_port())
+    # The shell prints the exit code after the call and keeps the pane (tmux
+    # may drop the last output of a pane whose process has just ended).
+    shell = ["sh", "-c", '"$@"; echo "exit=$?"; sleep 60', "sh"]
+    with Tmux([*shell, *CLI, "call", "get_pid", "--connect", nobody, "--timeout", "1"], width=200) as t:
+        screen = await t.wait_for(lambda s: "exit=" in s, timeout=20)
+    assert "exit=1" in screen and screen.count("mcu-bridge: ") == 1 and '"error"' not in screen, screen
+    assert "no bridge reachable" in screen
 
 
 async def test_status_and_call_pretty_print_on_a_terminal(tmp_path):

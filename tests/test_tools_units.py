@@ -170,7 +170,7 @@ RUST = "/root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980"
         (
             f"Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98) at {RUST}/io/zenoh-link-commons/src/tcp.rs:61.] at {RUST}/io/x.rs:338.",
             1,
-            "port 7447 already in use",
+            "port 7447 already in use (tcp/127.0.0.1:7447): is another bridge running? (for a second bridge: --listen another port and --prefix another name)",
         ),
         (
             f'invalid zenoh option: Json5Err(Message {{ msg: "Endpoints must be of the form <protocol>/<address>[?<metadata>][#<config>]: foo at {RUST}/commons/endpoint.rs:615.", location: None }}) at {RUST}/config.rs:86.',
@@ -197,6 +197,13 @@ def test_port_checks(tmp_path):
     assert not_a_serial_device(str(tmp_path / "missing")) is None  # waited for, like an unplug
     assert "--simulate" in no_mcu_message() and "--port PATH" in no_mcu_message()
     assert "dialout" in describe_open_error("/dev/ttyACM0", PermissionError(13, "Permission denied"))
+    # pyserial's own exception, as the link gets it: the errno's text once.
+    import serial
+
+    with pytest.raises(serial.SerialException) as missing:
+        serial.Serial(str(tmp_path / "ttyACM-absent"))
+    line = describe_open_error(str(tmp_path / "ttyACM-absent"), missing.value)
+    assert line == "No such file or directory", line
 
 
 # --- live view ----------------------------------------------------------------------

@@ -75,9 +75,12 @@ def print_json(body) -> None:
 
 def fail(err) -> int:
     """An McuError: the error document on stdout (scripts parse it), and for
-    a bridge that cannot be reached also one plain line on stderr."""
-    print(json.dumps({"error": err.code, "message": err.message}))
-    if err.code in ("unreachable", "no_reply"):
+    a bridge that cannot be reached also one plain line on stderr. On a
+    terminal, where both would show, that line alone says it once."""
+    unreachable = err.code in ("unreachable", "no_reply")
+    if not (unreachable and sys.stdout.isatty()):
+        print(json.dumps({"error": err.code, "message": err.message}))
+    if unreachable:
         print(f"mcu-bridge: {err.message}", file=sys.stderr)
     return 1
 

@@ -50,6 +50,11 @@ def strip_rust(text: str) -> str:
     return _RUST_TAIL.sub("", text).strip()
 
 
+#: A second bridge on one machine needs its own port and its own prefix: the
+#: same prefix on two ports looks like one robot to a fleet router.
+_SECOND_BRIDGE = "(for a second bridge: --listen another port and --prefix another name)"
+
+
 def plain_error(exc: BaseException, *, connect: list[str] | None = None) -> tuple[int, str]:
     """(exit code, one line) for an exception from opening or using Zenoh."""
     text = str(exc)
@@ -60,9 +65,9 @@ def plain_error(exc: BaseException, *, connect: list[str] | None = None) -> tupl
     m = re.search(r"bound to ([a-z]+/\S+?):? \[.*Address already in use", text, re.S)
     if m:
         ep = m.group(1)
-        return RUNTIME, f"port {ep.rsplit(':', 1)[-1]} already in use ({ep}): is another bridge running? (--listen another port)"
+        return RUNTIME, f"port {ep.rsplit(':', 1)[-1]} already in use ({ep}): is another bridge running? {_SECOND_BRIDGE}"
     if "Address already in use" in text:
-        return RUNTIME, "a listen port is already in use: is another bridge running? (--listen another port)"
+        return RUNTIME, f"a listen port is already in use: is another bridge running? {_SECOND_BRIDGE}"
     m = re.search(r"bound to ([a-z]+/\S+?):? \[.*Cannot assign requested address", text, re.S)
     if m:
         return USAGE, f"cannot listen on {m.group(1)}: no such address on this machine"

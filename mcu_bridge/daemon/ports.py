@@ -71,14 +71,18 @@ def holders(path: str) -> list[tuple[int, str]]:
 
 def describe_open_error(port: str, exc: BaseException) -> str:
     """The message for a failed open, with who holds the port where that can be found."""
-    msg = str(exc)
-    busy = "exclusively lock" in msg or getattr(exc, "errno", None) in (errno.EBUSY, errno.EAGAIN)
+    code = getattr(exc, "errno", None)
+    # pyserial's message repeats the errno and the path ("[Errno 2] could not
+    # open port P: [Errno 2] No such file or directory: 'P'"): the caller
+    # names the port already, so the OS's words are enough.
+    msg = os.strerror(code) if isinstance(code, int) and code > 0 else str(exc)
+    busy = "exclusively lock" in str(exc) or code in (errno.EBUSY, errno.EAGAIN)
     if busy and port != "auto":
         held = holders(port)
         if held:
             who = ", ".join(f"PID {pid} ({name})" for pid, name in held)
             return f"{port} is held by {who}"
         return f"{port} is in use by another process"
-    if "Permission denied" in msg or getattr(exc, "errno", None) == errno.EACCES:
+    if "Permission denied" in msg or code == errno.EACCES:
         return f"{msg} (is this user in the dialout group?)"
     return msg
