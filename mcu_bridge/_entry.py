@@ -2,13 +2,21 @@
 
 Importing the CLI (Zenoh, msgspec, asyncio) takes a noticeable fraction of
 a second; a Ctrl-C in that time must end the program quietly, not with a
-traceback, so the import itself happens inside the handler."""
+traceback, so the import itself happens inside the handler. SIGINT waits
+until the import is done: a KeyboardInterrupt raised while a native module
+runs Python code at import (msgspec.inspect, under protocol/) can crash the
+interpreter instead of unwinding it."""
+
+import signal
 
 
 def main() -> int:
     try:
-        from .cli.main import main as cli_main
-
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            from .cli.main import main as cli_main
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending Ctrl-C is raised here
         return cli_main()
     except KeyboardInterrupt:
         return 130
