@@ -354,7 +354,7 @@ def _check_ros2(r: Ros2Options, need) -> None:
         import importlib.util
 
         missing = [m for m in ("rosbags", "xxhash") if importlib.util.find_spec(m) is None]
-        need(not missing, f"ros2.enabled needs the ros2 extra ({', '.join(missing)} missing): pip install 'mcu-bridge[ros2]'")
+        need(not missing, f"ros2.enabled needs the ros2 extra ({', '.join(missing)} missing): pip install 'mcu-bridge[ros2]' (from a checkout: pip install '.[ros2]')")
 
 
 def _valid_prefix(prefix: str) -> bool:

@@ -1,7 +1,8 @@
 """`mcu-bridge dashboard`: a web page for one robot, served by a separate
 process that is a Zenoh client of a running bridge (the daemon stays lean).
 
-The UI needs the optional extra: `pip install 'mcu-bridge[dashboard]'`.
+The UI needs the optional extra: `pip install 'mcu-bridge[dashboard]'` (from a
+checkout: `pip install '.[dashboard]'`).
 `analysis`, `drive` and `live` do not, and are tested on their own."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 import os
 import sys
 
-INSTALL_HINT = "mcu-bridge dashboard needs the dashboard extra: pip install 'mcu-bridge[dashboard]'"
+INSTALL_HINT = "mcu-bridge dashboard needs the dashboard extra: pip install 'mcu-bridge[dashboard]' (from a checkout: pip install '.[dashboard]')"
 DEFAULT_HTTP = "127.0.0.1:8080"
 
 

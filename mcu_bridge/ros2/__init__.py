@@ -5,6 +5,7 @@
 - `messages`: McuData -> CDR, subscribed CDR -> commands (sans-IO; rosbags)
 - `adapter`: the thin Zenoh shell the bridge runs with `--ros2`
 
-`messages` and `adapter` need the `ros2` extra (`pip install 'mcu-bridge[ros2]'`);
+`messages` and `adapter` need the `ros2` extra (`pip install 'mcu-bridge[ros2]'`,
+from a checkout `pip install '.[ros2]'`);
 nothing here is imported unless ROS 2 is enabled.
 """
