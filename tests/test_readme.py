@@ -1,6 +1,7 @@
 """The README is the newcomer's path: its commands and examples must work.
 
-The CLI and Python examples are taken from README.md as written and run
+The CLI and Python examples are taken as written from README.md and from the
+pages it sends a user to first (docs/usage.md, docs/deployment.md), and run
 against a bridge on the simulator; only the endpoint and the prefix are
 changed, so the test does not collide with anything else on the machine.
 """
@@ -21,17 +22,19 @@ from mcu_bridge.sim import VirtualMcu
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
+#: The pages whose shell and Python examples run against a bridge like the README's.
+PAGES = (README, *((ROOT / "docs" / name).read_text() for name in ("usage.md", "deployment.md")))
 
 pytestmark = pytest.mark.timeout(120)
 
 
-def blocks(lang: str) -> list[str]:
-    return re.findall(rf"```{lang}\n(.*?)```", README, re.S)
+def blocks(lang: str, texts: tuple[str, ...] = (README,)) -> list[str]:
+    return [b for text in texts for b in re.findall(rf"```{lang}\n(.*?)```", text, re.S)]
 
 
-def cli_examples() -> list[list[str]]:
+def cli_examples(texts: tuple[str, ...] = PAGES) -> list[list[str]]:
     out = []
-    for block in blocks("sh"):
+    for block in blocks("sh", texts):
         for line in block.splitlines():
             line = re.sub(r"\s+#.*$", "", line).strip()
             if not line.startswith("mcu-bridge "):
@@ -39,6 +42,19 @@ def cli_examples() -> list[list[str]]:
             argv = shlex.split(line)[1:]
             out.append(argv)
     return out
+
+
+def retarget(argv: list[str], **flags: str) -> list[str]:
+    """argv with the value of each --FLAG replaced (or the flag added): the
+    example's endpoint and prefix become the test's own."""
+    argv = list(argv)
+    for name, value in flags.items():
+        flag = "--" + name.replace("_", "-")
+        if flag in argv:
+            argv[argv.index(flag) + 1] = value
+        else:
+            argv += [flag, value]
+    return argv
 
 
 def test_ci_runs_the_readme_test_command():
@@ -52,29 +68,46 @@ def test_ci_runs_the_readme_test_command():
 
 
 def test_readme_has_the_examples_this_test_runs():
-    names = {tuple(a[:2]) for a in cli_examples()}
+    # The README's first five minutes...
+    first = cli_examples((README,))
+    names = {tuple(a[:2]) for a in first}
     assert ("call", "inverse_kinematics") in names and ("watch", "data") in names
+    assert {"status", "teleop", "dashboard"} <= {a[0] for a in first}
+    # ... and the pages after it.
     assert {"list", "record", "replay"} <= {a[0] for a in cli_examples()}
-    assert len(blocks("python")) >= 2
+    assert len(blocks("python", PAGES)) >= 2
+
+
+def test_the_replay_example_does_not_take_the_bridges_port():
+    """docs/usage.md: a replay beside a running bridge needs a port of its own."""
+    (replay,) = [a for a in cli_examples() if a[0] == "replay"]
+    assert "--listen" in replay
+    listen = replay[replay.index("--listen") + 1]
+    assert listen.startswith("tcp/127.0.0.1:") and not listen.endswith(":7447")
 
 
 async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
     async with VirtualMcu(seed=11) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
-        conn = ["--connect", endpoint(rb.zport), "--prefix", rb.prefix]
+        conn = {"connect": endpoint(rb.zport), "prefix": rb.prefix}
         ran = 0
         for argv in cli_examples():
             if argv[0] == "teleop":
                 continue  # needs a terminal: test_tools_terminal drives it in tmux
             if argv[0] in ("record", "replay"):
                 # Files in a scratch folder; the replay on a port of its own, under a prefix of its own.
-                extra = conn if argv[0] == "record" else ["--listen", endpoint(free_port()), "--prefix", unique_prefix()]
+                if argv[0] == "record":
+                    argv = retarget(argv, **conn)
+                else:
+                    argv = retarget(argv, listen=endpoint(free_port()), prefix=unique_prefix())
                 proc = await asyncio.create_subprocess_exec(
-                    sys.executable, "-m", "mcu_bridge", *argv, *extra, cwd=tmp_path,
+                    sys.executable, "-m", "mcu_bridge", *argv, cwd=tmp_path,
                     stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
                 )  # fmt: skip
                 out, err = await asyncio.wait_for(proc.communicate(), 60)
                 assert proc.returncode == 0, (argv, err.decode())
+                if argv[0] == "replay":
+                    assert re.search(rb"published [1-9]\d* samples", err), err.decode()
                 ran += 1
                 continue
             if argv[0] == "run":
@@ -83,7 +116,7 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
                 continue  # a web server: test_dashboard_browser runs the README's line in a browser
             if argv[0] == "watch" and "--count" not in argv:
                 # The open-ended watch: start it, see it print, stop it like Ctrl-C.
-                proc = await spawn(sys.executable, "-m", "mcu_bridge", *argv, *conn)
+                proc = await spawn(sys.executable, "-m", "mcu_bridge", *retarget(argv, **conn))
                 try:
                     line = await asyncio.wait_for(proc.stdout.readline(), 10)
                     assert b'"transform"' in line
@@ -92,17 +125,17 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
                     assert await reap(proc, 10) == 0
                 ran += 1
                 continue
-            code, out, err = await run_cli(*argv, *conn)
+            code, out, err = await run_cli(*retarget(argv, **conn))
             assert code == 0, (argv, out, err)
             assert out.strip(), argv
             ran += 1
-        assert ran >= 8
+        assert ran >= 16
 
 
 async def test_readme_python_examples_run_against_a_bridge():
     async with VirtualMcu(seed=12) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
-        for code in blocks("python"):
+        for code in blocks("python", PAGES):
             code = code.replace("tcp/127.0.0.1:7447", endpoint(rb.zport))
             code = code.replace('McuClient("mcu"', f'McuClient("{rb.prefix}"')
             code = code.replace('"mcu/cmd/', f'"{rb.prefix}/cmd/')

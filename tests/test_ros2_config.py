@@ -81,16 +81,15 @@ def test_unknown_key_in_the_table(tmp_path):
         load_config(argparse.Namespace(config=str(f)), env={})
 
 
-def test_readme_ros2_run_lines_parse_to_a_ros2_config():
+def test_docs_ros2_run_lines_parse_to_a_ros2_config():
     import re
     import shlex
     from pathlib import Path
 
     from mcu_bridge.cli.main import build_parser
 
-    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    section = readme.split("\n## ROS 2\n", 1)[1].split("\n## ", 1)[0]
-    lines = [re.sub(r"\s+#.*$", "", x).strip() for x in section.splitlines()]
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "ros2.md").read_text()
+    lines = [re.sub(r"\s+#.*$", "", x).strip() for x in doc.splitlines()]
     runs = [x for x in lines if x.startswith("mcu-bridge run ")]
     assert runs
     for line in runs:

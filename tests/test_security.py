@@ -535,7 +535,7 @@ EXAMPLE_DIR = "/etc/zenoh/fleet"
 
 
 def _example_fleet(d: Path, endpoint: str) -> None:
-    # The fleet the example is written for (README, Security).
+    # The fleet config/zenoh-router-secure.json5 is written for (docs/security.md).
     assert cli("certs", "init", str(d)).returncode == 0
     for name, role in (("router", "router"), ("robot1", "robot"), ("operator", "controller"), ("dashboard", "monitor")):
         r = cli("certs", "issue", str(d), name, "--role", role, "--connect", endpoint)
@@ -635,51 +635,98 @@ def test_expiring_certificate_is_cut_off_when_it_expires(fleet, tmp_path):
         router.stop(signal.SIGINT)
 
 
-# --- the README's recipe, as written ------------------------------------------------------
+# --- the recipe of docs/security.md, as written ----------------------------------------
+
+SECURITY_DOC = ROOT / "docs" / "security.md"
 
 
-def _readme_recipe() -> list[str]:
-    readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("### A secure fleet"):]
-    block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
-    return [re.sub(r"\s+#.*$", "", ln).strip() for ln in block.splitlines() if ln.startswith("mcu-bridge ")]
-
-
-def test_readme_security_recipe_runs_as_written(tmp_path):
+def _recipe(marker: str) -> list[list[str]]:
+    """The `mcu-bridge` lines of the block between <!-- recipe:MARKER --> and
+    <!-- /recipe:MARKER -->, comments dropped, as argv (without the program)."""
     import shlex
 
+    text = SECURITY_DOC.read_text()
+    m = re.search(rf"<!-- recipe:{marker} -->\n```bash\n(.*?)```\n<!-- /recipe:{marker} -->", text, re.S)
+    assert m, f"no recipe:{marker} block in {SECURITY_DOC.name}"
+    lines = [re.sub(r"\s+#.*$", "", ln).strip() for ln in m.group(1).splitlines()]
+    return [shlex.split(ln)[1:] for ln in lines if ln.startswith("mcu-bridge ")]
+
+
+def _is_daemon(argv: list[str]) -> bool:
+    """The lines that run until Ctrl-C: the router (not its --print-*) and the bridge."""
+    return argv[0] == "run" or (argv[:2] == ["router", "--secure"] and not any(a.startswith("--print-") for a in argv))
+
+
+def test_security_recipe_on_one_machine_runs_as_written(tmp_path):
+    """Every line of the one-machine recipe, as real processes on loopback:
+    only the port changes (7448 may be taken on a shared machine)."""
     port = free_port()
-    lines = _readme_recipe()
-    assert [ln.split()[1] for ln in lines][:2] == ["certs", "certs"] and any("--secure" in ln for ln in lines)
+    recipe = _recipe("one-machine")
+    assert [a[0] for a in recipe[:2]] == ["certs", "certs"] and sum(map(_is_daemon, recipe)) == 2
+    assert "router.local" not in json.dumps(recipe) and any("--simulate" in a for a in recipe if a[0] == "run")
+    assert all(a.endswith(":7448") for argv in recipe for a in argv if a.startswith("tls/"))
+    lines = [[a.replace(":7448", f":{port}") for a in argv] for argv in recipe]
+    status = next(a for a in lines if a[0] == "status")
     procs: list[Proc] = []
     try:
-        for n, line in enumerate(lines):
-            # Only the address changes: router.local is this machine's loopback here.
-            argv = shlex.split(line.replace("router.local", "127.0.0.1").replace(":7448", f":{port}"))[1:]
-            if argv[:2] == ["router", "--secure"] and "--print-policy" not in argv:
-                p = Proc(f"recipe-{n}", [*argv, "--listen", f"tls/127.0.0.1:{port}"], tmp_path, cwd=tmp_path)
+        for n, argv in enumerate(lines):
+            if _is_daemon(argv):
+                p = Proc(f"recipe-{n}", argv, tmp_path, cwd=tmp_path)
                 procs.append(p)
-                p.wait_for_output("listening on")
-            elif argv[0] == "run":
-                p = Proc(f"recipe-{n}", [*argv, "--simulate"], tmp_path, cwd=tmp_path)
-                procs.append(p)
-                p.wait_for_output("serial link up")
-                # Up once the recipe's own status line (the monitor's) gets an answer.
-                status = next(shlex.split(ln)[1:] for ln in lines if ln.startswith("mcu-bridge status"))
-                until(lambda: cli(*status, "--timeout", "1", cwd=tmp_path).returncode == 0, timeout=30, what="the bridge")
-            else:
-                r = cli(*argv, cwd=tmp_path)
-                assert r.returncode == 0, (line, r.stdout, r.stderr)
-                assert r.stdout.strip(), line
-                if argv[0] == "call":
-                    assert json.loads(r.stdout) == {"ok": True}
-                if argv[0] == "watch":
-                    assert len(r.stdout.splitlines()) == 2
+                if argv[0] == "router":
+                    p.wait_for_output("listening on")
+                else:
+                    p.wait_for_output("serial link up")
+                    # Up once the recipe's own status line (the monitor's) gets an answer.
+                    until(lambda: cli(*status, "--timeout", "1", cwd=tmp_path).returncode == 0, timeout=30, what="the bridge")
+                continue
+            r = cli(*argv, cwd=tmp_path)
+            assert r.returncode == 0, (argv, r.stdout, r.stderr)
+            assert r.stdout.strip(), argv
+            if argv[0] == "call":
+                assert json.loads(r.stdout) == {"ok": True}
+            if argv[0] == "watch":
+                assert len(r.stdout.splitlines()) == 2 and all('"transform"' in x for x in r.stdout.splitlines())
+            if argv[0] == "status":
+                body = json.loads(r.stdout)
+                assert body["state"] == "connected" and body["prefix"] == "robot1"
+            if argv[:3] == ["router", "--secure", "fleet"]:
+                assert json.loads(r.stdout)["rules"]  # --print-policy
+        # The page's "Try ...": the same command under the monitor's identity gets no reply.
+        import shlex
+
+        tried = re.search(r"Try `(mcu-bridge call [^`]*)`", SECURITY_DOC.read_text()).group(1)
+        argv = shlex.split(tried)[1:]
+        assert "fleet/grafana.json5" in argv
+        r = cli(*argv, "--timeout", "2", cwd=tmp_path)
+        assert r.returncode == 1 and json.loads(r.stdout)["error"] == "no_reply", (r.stdout, r.stderr)
+        # ... and nothing reached the robot: alice's one motor command is all it ran.
+        assert json.loads(cli(*status, cwd=tmp_path).stdout)["commands_ok"].get("motor") == 1
     finally:
         for p in reversed(procs):
             p.stop(signal.SIGINT)
     for p in procs:
         assert "Traceback" not in p.text(), p.text()
+
+
+def test_security_recipe_across_machines_is_the_one_machine_recipe():
+    """The fleet recipe cannot run here (router.local, a real MCU): it must be
+    the one-machine recipe, which runs, with only the host, the router's
+    listen address and the robot's port changed."""
+
+    def same_machine(argv: list[str]) -> list[str]:
+        out, it = [], iter(argv)
+        for a in it:
+            if a in ("--listen", "--port"):
+                next(it)  # the router's listen address, the robot's serial port
+            elif a != "--simulate":
+                out.append(a.replace("router.local", "127.0.0.1"))
+        return out
+
+    fleet, local = _recipe("fleet"), _recipe("one-machine")
+    assert any(a[0] == "run" and "--port" in a for a in fleet)
+    assert any(a[0] == "router" and "--listen" in a for a in local)
+    assert [same_machine(a) for a in fleet] == [same_machine(a) for a in local]
 
 
 def test_a_second_bridge_with_the_same_identity_is_refused(fleet):

@@ -385,12 +385,12 @@ def test_killed_ros_driver_leaves_the_robot_stopped(rosfleet):
         odom.close()
 
 
-def test_readme_ros2_recipe_issues_what_the_policy_then_allows(tmp_path):
+def test_docs_ros2_recipe_issues_what_the_policy_then_allows(tmp_path):
     import re
     import shlex
 
-    readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("**ROS 2 through the secure router.**"):]
+    doc = (ROOT / "docs" / "security.md").read_text()
+    section = doc[doc.index("## ROS 2 through the secure router"):]
     block = re.search(r"```bash\n(.*?)```", section, re.S).group(1)
     lines = [re.sub(r"\s+#.*$", "", ln).strip() for ln in block.splitlines()]
     issues = [shlex.split(ln)[1:] for ln in lines if ln.startswith("mcu-bridge certs issue")]

@@ -620,7 +620,7 @@ def test_standalone_corrupt_flash_exits_2(tmp_path):
     assert len(errors) == 1 and str(bad) in errors[0]
 
 
-def test_firmware_fidelity_options_are_in_help_and_readme():
+def test_firmware_fidelity_options_are_in_help_and_docs():
     import argparse
 
     from mcu_bridge.sim import standalone
@@ -628,9 +628,17 @@ def test_firmware_fidelity_options_are_in_help_and_readme():
     parser = argparse.ArgumentParser()
     standalone.add_arguments(parser)
     text = parser.format_help()
-    readme = (REPO / "README.md").read_text()
+    doc = (REPO / "docs" / "simulator.md").read_text()
     for option in ("--boot-delay", "--flash-write-time", "--usb-packets", "--usb-busy-drop"):
-        assert option in text and option in readme, option
+        assert option in text and option in doc, option
+    # The page's own `mcu-bridge simulate` lines are ones the command takes.
+    import re
+    import shlex
+
+    examples = re.findall(r"^mcu-bridge simulate (.*?)(?:\s+#.*)?$", doc, re.M)
+    assert examples
+    for line in examples:
+        parser.parse_args(shlex.split(line))
     args = parser.parse_args([])
     assert args.boot_delay is None and args.flash_write_time is None  # None: the revision's
     with pytest.raises(SystemExit):
