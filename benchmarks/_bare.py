@@ -59,6 +59,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _relay_frame import RELAY_BODY, relay_dict  # noqa: E402
+
 
 def _exit(*_):
     raise SystemExit(0)
@@ -200,8 +202,7 @@ def _json_encoder():
 
 
 _encode = _json_encoder()
-_DATA = struct.Struct("<I3f3f4f4f4f4I2f2f???")  # McuData 2025-11 body (PROTOCOL.md)
-_DATA_LEN = 3 + _DATA.size + 2
+_DATA_LEN = 3 + RELAY_BODY.size + 2
 
 
 def relay_payload(buf, off: int) -> bytes | None:
@@ -211,26 +212,7 @@ def relay_payload(buf, off: int) -> bytes | None:
         return None
     if buf[off + _DATA_LEN - 2] != 0xA5 or buf[off + _DATA_LEN - 1] != 0x5A:
         return None
-    return _encode(relay_dict(_DATA.unpack_from(buf, off + 3)))
-
-
-def relay_dict(v: tuple) -> dict:
-    """The McuData fields `_DATA` unpacked, in the contract's JSON shape."""
-    return {
-        "response_time": v[0],
-        "transform": {"x": v[1], "y": v[2], "rotation": v[3]},
-        "forward_kinematic": {"x": v[4], "y": v[5], "rotation": v[6]},
-        "motors_target_velocity": list(v[7:11]),
-        "motors_desired_velocity": list(v[11:15]),
-        "motors_actual_velocity": list(v[15:19]),
-        "motors_ccr": list(v[19:23]),
-        "battery1": {"voltage": v[23], "current": v[24]},
-        "battery2": {"voltage": v[25], "current": v[26]},
-        "software_emergency_stop_enabled": v[27],
-        "hardware_emergency_stop_enabled": v[28],
-        "battery_low_emergency_stop_enabled": v[29],
-        "imu": None,
-    }
+    return _encode(relay_dict(RELAY_BODY.unpack_from(buf, off + 3)))
 
 
 def cmd_relay(args) -> int:

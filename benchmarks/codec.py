@@ -1,7 +1,7 @@
 """Codec throughput: FrameDecoder on 116-byte McuData frames fed in 4 KiB chunks,
 decode + JSON encode, and a bare struct.unpack_from loop as the floor; the
 size of the JSON the bridge publishes per frame (over 256 distinct frames);
-and the relay baseline's JSON (`_bare.relay_dict`) encoded by msgspec, as
+and the relay baseline's JSON (`_relay_frame.relay_dict`) encoded by msgspec, as
 the relay does, against the standard library's json.dumps.
 
     python benchmarks/codec.py [--frames N] [--runs N]
@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import msgspec  # noqa: E402
+from _relay_frame import RELAY_BODY, relay_dict  # noqa: E402
 
 from mcu_bridge.protocol import FrameDecoder, encode_frame  # noqa: E402
 from mcu_bridge.protocol.wire import DATA_BODY  # noqa: E402
@@ -82,9 +83,7 @@ def measure(count: int, runs: int = 5) -> dict:
     attachment = len(b'{"seq":%d,"rx_ns":%d}' % (1_000_000, time.time_ns()))
 
     # The relay's dicts, made once: only the encoders are timed.
-    from _bare import _DATA, relay_dict
-
-    dicts = [relay_dict(_DATA.unpack_from(data, off)) for off in range(3, min(len(data), 116 * 10_000), 116)]
+    dicts = [relay_dict(RELAY_BODY.unpack_from(data, off)) for off in range(3, min(len(data), 116 * 10_000), 116)]
     dumps = json.dumps
 
     def relay_msgspec():
