@@ -90,7 +90,7 @@ def open_publisher(args):
 
 
 def cmd_pub(args) -> int:
-    from _common import paced, template_json
+    from _pty import paced, template_json
 
     templates = template_json()
     session, pub = open_publisher(args)
@@ -155,7 +155,7 @@ def cmd_ptypub(args) -> int:
     import os
     import struct
 
-    from _common import template_json
+    from _pty import template_json
 
     templates = template_json()
     session, pub = open_publisher(args)

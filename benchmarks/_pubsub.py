@@ -23,7 +23,6 @@ import uuid
 
 from _common import (
     Procs,
-    Pty,
     cpu_ns,
     daemon_args,
     free_port,
@@ -37,6 +36,7 @@ from _common import (
     thread_stats,
     wait_status,
 )
+from _pty import Pty
 
 WARM_SEQ = 0xFFFFFF00  # warm-up frames: never matched against a measurement
 

@@ -46,7 +46,6 @@ import _common
 from _common import (
     HERE,
     Procs,
-    Pty,
     free_port,
     lat_stats,
     module_main,
@@ -56,6 +55,7 @@ from _common import (
     script,
     table,
 )
+from _pty import Pty
 from _pubsub import BridgeSource, unique_prefix
 
 from mcu_bridge.protocol import InverseKinematics

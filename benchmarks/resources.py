@@ -47,7 +47,8 @@ def frame_costs(count: int, before: str | None = None) -> list[dict]:
     import tempfile
     from pathlib import Path
 
-    from _common import HERE, Procs, Pty, checkout, log
+    from _common import HERE, Procs, checkout, log
+    from _pty import Pty
     from _pubsub import BridgeSource, Subscribers
     from _stamped_daemon import frame_profile
 

@@ -40,7 +40,6 @@ import time
 
 from _common import (
     Procs,
-    Pty,
     cpu_seconds,
     json,
     lat_stats,
@@ -50,6 +49,7 @@ from _common import (
     script,
     table,
 )
+from _pty import Pty
 from _pubsub import BridgeSource
 
 RATE = 100.0

@@ -19,7 +19,7 @@ Two pty writers, labelled in the results:
 - `dropping`: like the firmware, which drops a frame when USB is busy
   (the host has not read what it was sent), a frame is not sent while
   more than 4 KiB wait unread in the pty (the tty's read buffer; see
-  _common.Pty.write_paced): `dropped` is what the reader missed because it
+  _pty.Pty.write_paced): `dropped` is what the reader missed because it
   did not read in time. Loss = dropped + lost
   downstream. No flat-out step (it would only measure the pty).
 
@@ -40,7 +40,8 @@ from __future__ import annotations
 import sys
 import time
 
-from _common import Procs, Pty, cpu_seconds, module_main, ratio, table
+from _common import Procs, cpu_seconds, module_main, ratio, table
+from _pty import Pty
 from _pubsub import BareSource, BridgeSource, RelaySource, Subscribers, match, pubsub
 
 TARGET_FPS = 5000

@@ -15,30 +15,30 @@ import msgspec
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 
 import _bare  # noqa: E402
-import _common  # noqa: E402
+import _pty  # noqa: E402
 
 from mcu_bridge.protocol import FrameDecoder  # noqa: E402
 
 
 def test_relay_payload_is_the_bridge_payload():
     dec = FrameDecoder()
-    frames = _common.template_frames()
+    frames = _pty.template_frames()
     for seq, raw in enumerate(frames):
         raw = bytearray(raw)
-        _common.SEQ.pack_into(raw, 3, seq * 7919)
+        _pty.SEQ.pack_into(raw, 3, seq * 7919)
         (frame,) = dec.feed(bytes(raw))
         assert _bare.relay_payload(bytes(raw), 0) == msgspec.json.encode(frame)
 
 
 def test_relay_payload_refuses_what_is_not_a_frame():
-    raw = _common.template_frames()[0]
+    raw = _pty.template_frames()[0]
     assert _bare.relay_payload(b"\x00" + raw, 0) is None  # not at a header
     assert _bare.relay_payload(raw[:-1] + b"\x00", 0) is None  # no trailer
     assert _bare.relay_payload(raw[:2] + b"S" + raw[3:], 0) is None  # another type
 
 
 def test_dropping_writer_drops_whole_frames_when_the_reader_is_slow():
-    with _common.Pty() as pty:
+    with _pty.Pty() as pty:
         got = bytearray()
         done = threading.Event()
 
@@ -75,25 +75,25 @@ def test_dropping_writer_drops_whole_frames_when_the_reader_is_slow():
             reader.join(10)
         assert pty.frames_dropped > 0, "the pty never filled up: the test did not test dropping"
         assert len(sent) + pty.frames_dropped == count
-        assert pty.bytes_written == _common.FRAME_LEN * len(sent)  # whole frames only
+        assert pty.bytes_written == _pty.FRAME_LEN * len(sent)  # whole frames only
         frames = FrameDecoder().feed(bytes(got))
         assert [f.response_time for f in frames] == sorted(sent)  # every written frame arrives whole, in order
 
 
 def test_blocking_writer_never_drops():
-    with _common.Pty() as pty:
+    with _pty.Pty() as pty:
         got = bytearray()
         stop = threading.Event()
 
         def reader():
             fd = os.open(pty.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
             try:
-                while not stop.is_set() or len(got) < 500 * _common.FRAME_LEN:
+                while not stop.is_set() or len(got) < 500 * _pty.FRAME_LEN:
                     try:
                         got.extend(os.read(fd, 65536))
                     except BlockingIOError:
                         time.sleep(0.005)
-                    if stop.is_set() and len(got) >= 500 * _common.FRAME_LEN:
+                    if stop.is_set() and len(got) >= 500 * _pty.FRAME_LEN:
                         break
             finally:
                 os.close(fd)
