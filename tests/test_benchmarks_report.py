@@ -18,6 +18,16 @@ BENCH = ROOT / "benchmarks"
 sys.path.insert(0, str(BENCH))
 
 import report  # noqa: E402
+from report_sections.codec import block_codec  # noqa: E402
+from report_sections.dashboard import DASHBOARD_KEYS, block_readme_dashboard  # noqa: E402
+from report_sections.fleet import block_fleet, fleet_model, kept_up  # noqa: E402
+from report_sections.formatting import MISSING, fmt, pct, span  # noqa: E402
+from report_sections.latency import block_latency  # noqa: E402
+from report_sections.query import block_query  # noqa: E402
+from report_sections.resources import block_resources  # noqa: E402
+from report_sections.ros2 import block_readme_ros2, block_ros2, ros2_cpu_split  # noqa: E402
+from report_sections.summary import block_readme  # noqa: E402
+from report_sections.throughput import block_loss_free  # noqa: E402
 
 RESULTS = report.load()  # results.json, with dashboard-results.json under "dashboard"
 
@@ -68,17 +78,17 @@ def test_a_changed_figure_changes_the_rendered_tables():
 
 def test_each_block_renders_from_its_own_figures():
     res = RESULTS
-    assert f"{res['codec']['struct_unpack_fps']:,}" in report.block_codec(res)
+    assert f"{res['codec']['struct_unpack_fps']:,}" in block_codec(res)
     lat = res["latency"]["100hz"]
-    assert report.fmt(lat["bridge"]["latency"]["p50_us"]) in report.block_latency(res)
-    assert report.fmt(res["query"]["bridge"]["deliver"]["p50_us"]) in report.block_query(res)
-    sweep = report.block_loss_free(res)
+    assert fmt(lat["bridge"]["latency"]["p50_us"]) in block_latency(res)
+    assert fmt(res["query"]["bridge"]["deliver"]["p50_us"]) in block_query(res)
+    sweep = block_loss_free(res)
     for name, sw in res["throughput"]["sweeps"].items():
         assert name in sweep and sw["writer"] in sweep
     for n in res["fleet"]:
-        assert f"N={n} bridge" in report.block_fleet(res)
+        assert f"N={n} bridge" in block_fleet(res)
     idle = res["resources"]["idle_cpu_pct"]["bridge"]
-    assert report.pct(idle) in report.block_resources(res)
+    assert pct(idle) in block_resources(res)
 
 
 def test_readme_ros2_block_follows_the_results():
@@ -89,56 +99,56 @@ def test_readme_ros2_block_follows_the_results():
     r["cdr_cost"]["ours_us"] = 12.3
     r["imu_tf"]["latency_target_met"] = False
     res["meta"]["date"] = "2099-01-02T03:04:05+00:00"
-    out = report.block_readme_ros2(res)
+    out = block_readme_ros2(res)
     for figure in ("1.23x", "987.6 vs", "12.3 µs", "2026-02 +tf: **missed**", "2099-01-02T03:04:05+00:00"):
         assert figure in out, figure
-    assert out != report.block_readme_ros2(RESULTS)
+    assert out != block_readme_ros2(RESULTS)
     # The README's ROS 2 table is the RESULTS.md table's figures, not others.
     base = RESULTS["ros2"]
-    for figure in (report.fmt(base["cpu_ratio"]), report.fmt(base["ros2_odom"]["latency"]["p50_us"]),
-                   report.fmt(base["cdr_cost"]["serialize_cdr_us"])):
-        assert figure in report.block_readme_ros2(RESULTS) and figure in report.block_ros2(RESULTS), figure
+    for figure in (fmt(base["cpu_ratio"]), fmt(base["ros2_odom"]["latency"]["p50_us"]),
+                   fmt(base["cdr_cost"]["serialize_cdr_us"])):
+        assert figure in block_readme_ros2(RESULTS) and figure in block_ros2(RESULTS), figure
 
 
 def test_ros2_targets_show_the_threshold_the_run_recorded():
     res = copy.deepcopy(RESULTS)
     for x in (res["ros2"], res["ros2"]["imu_tf"]):
         x["cpu_ratio_target"], x["latency_ratio_target"] = 2.5, 1.75
-    out = report.block_readme_ros2(res)
+    out = block_readme_ros2(res)
     assert "at most 2.5x — " in out and "at most 1.75x — " in out
-    assert "at most 1.75x: " in report.block_ros2(res)
+    assert "at most 1.75x: " in block_ros2(res)
     # A file without the thresholds (written before ros2.py recorded them)
     # states whether each was met and names no threshold of its own.
     for x in (res["ros2"], res["ros2"]["imu_tf"]):
         del x["cpu_ratio_target"], x["latency_ratio_target"]
-    assert "at most" not in report.block_readme_ros2(res)
+    assert "at most" not in block_readme_ros2(res)
 
 
 def test_ros2_cpu_split_is_the_conversion_cost_at_the_runs_frame_rate():
     r = copy.deepcopy(RESULTS["ros2"])
     r.update(frames=1000, seconds=10.0)
     r["plain"]["cpu_pct"], r["ros2_native"]["cpu_pct"], r["cdr_cost"]["ours_us"] = 2.0, 3.0, 25.0
-    split = report.ros2_cpu_split(r)
+    split = ros2_cpu_split(r)
     # 25 µs x 100 frames/s = 2.5 ms of CPU a second = 0.25 % of one core.
     assert split["added_pct"] == pytest.approx(1.0) and split["conversion_pct"] == pytest.approx(0.25)
     assert split["share"] == pytest.approx(0.25)
     r["cdr_cost"]["ours_us"] = None
-    assert report.ros2_cpu_split(r) is None
+    assert ros2_cpu_split(r) is None
 
 
 def test_readme_dashboard_block_shows_every_figure_it_reads():
     # Distinct figures per key: each must come out where the block puts it.
-    d = {k: 100 + i + 0.25 for i, k in enumerate(report.DASHBOARD_KEYS)}
+    d = {k: 100 + i + 0.25 for i, k in enumerate(DASHBOARD_KEYS)}
     d.update(date="2099-01-02T03:04:05+00:00", load_avg=[7.77, 8.88, 9.99], plot_note="buffer note 4242",
              requests_outside_loopback=["http://x/", "http://y/"], cpu_target_met=False)
-    out = " ".join(report.block_readme_dashboard({"dashboard": d}).split())  # unwrapped
-    for k in report.DASHBOARD_KEYS:
+    out = " ".join(block_readme_dashboard({"dashboard": d}).split())  # unwrapped
+    for k in DASHBOARD_KEYS:
         if isinstance(d[k], float):
             assert str(d[k]) in out, k
     for figure in ("2099-01-02T03:04:05+00:00", "7.77", "9.99", "buffer note 4242", "requests outside loopback: 2",
                    f"target at most {d['cpu_target_pct']:g} %: **missed**"):
         assert figure in out, figure
-    assert report.block_readme_dashboard(RESULTS) != report.block_readme_dashboard({"dashboard": d})
+    assert block_readme_dashboard(RESULTS) != block_readme_dashboard({"dashboard": d})
 
 
 def test_dashboard_results_are_read_from_their_own_file(tmp_path):
@@ -147,8 +157,8 @@ def test_dashboard_results_are_read_from_their_own_file(tmp_path):
     f = tmp_path / "dash.json"
     f.write_text(json.dumps(d))
     res = report.load(BENCH / "results.json", f)
-    assert "43.21 frames/s" in " ".join(report.block_readme_dashboard(res).split())
-    assert report.block_readme_dashboard(report.load(BENCH / "results.json", tmp_path / "none.json")) == report.MISSING
+    assert "43.21 frames/s" in " ".join(block_readme_dashboard(res).split())
+    assert block_readme_dashboard(report.load(BENCH / "results.json", tmp_path / "none.json")) == MISSING
 
 
 def test_indented_blocks_keep_their_indent():
@@ -169,17 +179,17 @@ def test_missing_measures_render_as_missing_not_as_old_figures():
     for name, fn in report.BLOCKS.items():
         if name in ("run", "readme"):
             continue
-        assert fn(res) == report.MISSING, name
-    assert report.block_readme(res) == report.MISSING
+        assert fn(res) == MISSING, name
+    assert block_readme(res) == MISSING
     # Parts of a measure missing (an older or partial file): the block
     # renders, with "–" where a figure is not in the file.
     partial = {"meta": RESULTS["meta"], "ros2": {k: v for k, v in RESULTS["ros2"].items() if k not in ("imu_tf", "cdr_cost")},
                "dashboard": {"date": RESULTS["dashboard"]["date"]}}
     partial["ros2"]["plain"] = {}
-    out = report.block_readme_ros2(partial)
+    out = block_readme_ros2(partial)
     assert "2026-02" not in out and "conversion" not in out and "vs – of a core" in out
-    assert "2026-02" not in report.block_ros2(partial)
-    assert "**– of one core**" in " ".join(report.block_readme_dashboard(partial).split())
+    assert "2026-02" not in block_ros2(partial)
+    assert "**– of one core**" in " ".join(block_readme_dashboard(partial).split())
 
 
 def test_unknown_block_is_an_error():
@@ -189,17 +199,17 @@ def test_unknown_block_is_an_error():
 
 def test_fleet_model_plans_with_the_costliest_fleet_that_kept_up():
     res = copy.deepcopy(RESULTS)
-    m = report.fleet_model(res)
+    m = fleet_model(res)
     assert m is not None and m["router_us_per_msg"] > 0 and len(m["spread"]) >= 2
     assert m["router_us_per_msg"] == max(m["spread"])
     n, kind = str(m["robots"]), m["kind"]
     res["fleet"][n][kind]["router_cpu_pct"] *= 2
-    assert report.fleet_model(res)["router_us_per_msg"] == pytest.approx(2 * m["router_us_per_msg"])
+    assert fleet_model(res)["router_us_per_msg"] == pytest.approx(2 * m["router_us_per_msg"])
     # Another fleet made the costliest: the model follows it.
     other = next((k, x) for k, v in res["fleet"].items() if k.isdigit() and int(k) >= 16
-                 for x in (v["bridge"], v["bare"]) if (k, x["kind"]) != (n, kind) and report.kept_up(x))
+                 for x in (v["bridge"], v["bare"]) if (k, x["kind"]) != (n, kind) and kept_up(x))
     other[1]["router_cpu_pct"] *= 10
-    m3 = report.fleet_model(res)
+    m3 = fleet_model(res)
     assert (str(m3["robots"]), m3["kind"]) == (other[0], other[1]["kind"])
     # A fleet that lost nothing but received too little (frames late, or
     # never produced) did not keep up: neither the model nor the README
@@ -207,29 +217,29 @@ def test_fleet_model_plans_with_the_costliest_fleet_that_kept_up():
     behind = copy.deepcopy(res)
     x = behind["fleet"][other[0]][other[1]["kind"]]
     x["received_fps"] = 0.75 * x["expected_fps"]
-    assert not report.kept_up(x)
-    m4 = report.fleet_model(behind)
+    assert not kept_up(x)
+    m4 = fleet_model(behind)
     assert (str(m4["robots"]), m4["kind"]) != (other[0], other[1]["kind"])
-    largest = max((k for k in RESULTS["fleet"] if k.isdigit() and report.kept_up(RESULTS["fleet"][k]["bridge"])), key=int)
-    assert f"{largest} bridges behind one router (the largest" in report.block_readme(RESULTS)
+    largest = max((k for k in RESULTS["fleet"] if k.isdigit() and kept_up(RESULTS["fleet"][k]["bridge"])), key=int)
+    assert f"{largest} bridges behind one router (the largest" in block_readme(RESULTS)
     late = copy.deepcopy(RESULTS)
     late["fleet"][largest]["bridge"]["received_fps"] = 0.75 * late["fleet"][largest]["bridge"]["expected_fps"]
-    text = report.block_readme(late)
+    text = block_readme(late)
     assert f"{largest} bridges behind one router (the largest" not in text
     assert "(behind: it did not keep up)" in text
     assert "every size kept up" not in text
     # A fleet that lost frames is not one the model is built on.
     res["fleet"][other[0]][other[1]["kind"]]["lost"] = 5
-    m2 = report.fleet_model(res)
+    m2 = fleet_model(res)
     assert m2 is None or (str(m2["robots"]), m2["kind"]) != (other[0], other[1]["kind"])
 
 
 def test_span_and_formatting():
-    assert report.span([1.0, 1.0]) == "1.00"
-    assert report.span([2.5, 1.25], unit=" %") == "1.25–2.50 %"
-    assert report.span([None]) == "–"
-    assert report.fmt(1234567) == "1,234,567"
-    assert report.fmt(None) == "–"
+    assert span([1.0, 1.0]) == "1.00"
+    assert span([2.5, 1.25], unit=" %") == "1.25–2.50 %"
+    assert span([None]) == "–"
+    assert fmt(1234567) == "1,234,567"
+    assert fmt(None) == "–"
 
 
 @pytest.mark.timeout(150)
@@ -244,7 +254,7 @@ def test_dashboard_benchmark_writes_what_the_readme_block_reads(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (BENCH / "dashboard-results.json").read_bytes() == committed
     d = json.loads(out.read_text())
-    assert set(report.DASHBOARD_KEYS) <= set(d), set(report.DASHBOARD_KEYS) - set(d)
+    assert set(DASHBOARD_KEYS) <= set(d), set(DASHBOARD_KEYS) - set(d)
     assert d["requests_outside_loopback"] == []
-    text = " ".join(report.block_readme_dashboard(report.load(BENCH / "results.json", out)).split())
+    text = " ".join(block_readme_dashboard(report.load(BENCH / "results.json", out)).split())
     assert f"**{d['page_fps']} frames/s**" in text and f"target at most {d['cpu_target_pct']:g} %" in text

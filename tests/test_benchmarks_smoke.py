@@ -65,11 +65,12 @@ def test_json_file_holds_the_run_and_renders(tmp_path):
     assert 0 < sizes["min"] <= sizes["mean"] <= sizes["max"]
     sys.path.insert(0, str(RUN.parent))
     import report
+    from report_sections.formatting import MISSING
 
     text = "<!-- report:codec -->\n<!-- /report:codec -->\n<!-- report:latency -->\n<!-- /report:latency -->\n"
     rendered = report.render_text(text, saved)
     assert f"{saved['codec']['decode_fps']:,}" in rendered
-    assert report.MISSING in rendered  # latency was not run
+    assert MISSING in rendered  # latency was not run
 
 
 @pytest.mark.timeout(120)

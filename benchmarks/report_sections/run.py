@@ -1,0 +1,31 @@
+"""The run itself and the targets it was held to: the head of RESULTS.md
+(when, on what machine, under what load, with which versions).
+"""
+
+from __future__ import annotations
+
+from .formatting import MISSING, fmt, md_table
+
+
+def block_run(res: dict) -> str:
+    m = res["meta"]
+    mach, ver = m.get("machine", {}), m.get("versions", {})
+    load = f"{fmt(mach.get('load_avg_start', [None])[0])} at the start, {fmt((mach.get('load_avg_end') or [None])[0])} at the end"
+    kind = "quick" if m.get("quick") else "full"
+    commit = (ver.get("git_commit") or "?")[:10] + (" (with uncommitted changes)" if ver.get("git_dirty") else "")
+    return "\n".join([
+        f"- run: `benchmarks/run.py` ({kind}), {m['date']}, {fmt(m.get('seconds'))} s, commit {commit}",
+        f"- machine: {mach.get('cpus')} × {mach.get('cpu_model')}, {fmt(mach.get('mem_total_mb'))} MB, Linux {mach.get('kernel')}",
+        f"- load: 1-minute load average {load} (the run's own sweeps and fleet load the machine; other work may have shared it)",
+        *([f"- CPU time the hypervisor gave to other machines while this one wanted it (steal), per measure: "
+           + ", ".join(f"{k} {fmt(v)} s" for k, v in mach["steal_s"].items())] if mach.get("steal_s") else []),
+        "- versions: " + ", ".join(f"{k} {v}" for k, v in ver.items() if k not in ("git_commit", "git_dirty") and v),
+    ])
+
+
+def block_targets(res: dict) -> str:
+    t = res.get("targets")
+    if not t:
+        return MISSING
+    rows = [[f"`{k}`", fmt(v["value"]), "met" if v["met"] else "**missed**"] for k, v in t.items()]
+    return md_table(["target", "this run", "result"], rows, "lrl")
