@@ -17,7 +17,7 @@ second in the page; plot redraws are the `rendered` events of one wheel
 chart per second (the page redraws every chart 10 times a second).
 Prints a table and a JSON line; writes the JSON to
 benchmarks/dashboard-results.json (or --json FILE), which
-`benchmarks/report.py` renders into the README. Needs the test extra and Debian's
+`benchmarks/report.py` renders into docs/benchmarks.md. Needs the test extra and Debian's
 chromium (as the tests: `pip install -e '.[test]'`, `apt-get install chromium`).
 """
 

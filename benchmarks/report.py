@@ -1,4 +1,4 @@
-"""RESULTS.md's tables and the README's benchmark figures, rendered from a
+"""RESULTS.md's tables and docs/benchmarks.md's figures, rendered from a
 results file written by `run.py --json` and from the dashboard's results
 file written by `dashboard.py`: no figure is typed in by hand.
 
@@ -9,9 +9,9 @@ RESULTS_JSON defaults to benchmarks/results.json (the committed full run),
 --dashboard to benchmarks/dashboard-results.json (the committed dashboard
 run; its figures are read under the key "dashboard"). Each generated block
 sits between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in
-benchmarks/RESULTS.md or README.md (indented markers, e.g. inside a list
-item, get their block indented alike); the prose around the blocks is
-written by hand and carries no figure. A measure missing from the results
+benchmarks/RESULTS.md or docs/benchmarks.md (indented markers, e.g. inside
+a list item, get their block indented alike); the prose around the blocks
+is written by hand and carries no figure. A measure missing from the results
 renders as "(not in this results file)".
 
 Each section's blocks are rendered by a module of `report_sections/`;
@@ -49,7 +49,7 @@ from report_sections import (  # noqa: E402
 
 DEFAULT_RESULTS = HERE / "results.json"
 DEFAULT_DASHBOARD = HERE / "dashboard-results.json"
-TARGETS = {"RESULTS.md": HERE / "RESULTS.md", "README.md": ROOT / "README.md"}
+TARGETS = {"RESULTS.md": HERE / "RESULTS.md", "docs/benchmarks.md": ROOT / "docs" / "benchmarks.md"}
 
 BLOCKS = {
     "run": run.block_run,
@@ -74,8 +74,9 @@ BLOCKS = {
     "readme-ros2": ros2.block_readme_ros2,
     "readme-dashboard": dashboard.block_readme_dashboard,
 }
-# Blocks of the README only; every other block is in RESULTS.md.
-README_BLOCKS = ("readme", "readme-ros2", "readme-dashboard")
+# Blocks of docs/benchmarks.md only (named for the README, where they were
+# first); every other block is in RESULTS.md.
+PAGE_BLOCKS = ("readme", "readme-ros2", "readme-dashboard")
 
 _BLOCK = re.compile(r"^([ \t]*)(<!-- report:([\w-]+) -->\n)(.*?)^\1(<!-- /report:\3 -->)", re.S | re.M)
 

@@ -13,7 +13,7 @@ and, last, one JSON line with every figure. Progress goes to stderr.
 machine (CPU model, cores, memory, kernel, load average before and after),
 the versions (Python, Zenoh, msgspec, pyserial, the bridge and its git
 commit) and every figure of every measure. `benchmarks/report.py` renders
-RESULTS.md's tables and the README's benchmark table from such a file.
+RESULTS.md's tables and docs/benchmarks.md's tables from such a file.
 --before REF also runs the daemon of git REF (git archive into a temporary
 directory) beside the current one in `resources` and `query`, so a change
 is measured before/after in the same run.

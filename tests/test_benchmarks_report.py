@@ -1,7 +1,8 @@
-"""benchmarks/report.py: the committed RESULTS.md and README tables are what
-the committed results files give (benchmarks/results.json and
-benchmarks/dashboard-results.json), and the generator puts each figure of a
-results file where it belongs (no timing is asserted anywhere)."""
+"""benchmarks/report.py: the committed tables of RESULTS.md and
+docs/benchmarks.md are what the committed results files give
+(benchmarks/results.json and benchmarks/dashboard-results.json), and the
+generator puts each figure of a results file where it belongs (no timing is
+asserted anywhere)."""
 
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ RESULTS = report.load()  # results.json, with dashboard-results.json under "dash
 
 def test_committed_files_match_the_committed_results():
     proc = subprocess.run([sys.executable, str(BENCH / "report.py"), "--check"], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0, ("RESULTS.md / README.md differ from benchmarks/results.json and "
+    assert proc.returncode == 0, ("RESULTS.md / docs/benchmarks.md differ from benchmarks/results.json and "
                                   "benchmarks/dashboard-results.json; run benchmarks/report.py\n" + proc.stdout[-4000:])
 
 
@@ -56,9 +57,11 @@ def test_every_block_in_the_docs_is_known_and_filled():
         assert names, path
         for name in names:
             assert name in report.BLOCKS, name
-    assert set(report.README_BLOCKS) <= set(report.blocks_in((ROOT / "README.md").read_text()))
+    assert set(report.PAGE_BLOCKS) <= set(report.blocks_in((ROOT / "docs" / "benchmarks.md").read_text()))
+    # The README is not a file the report writes: a block there would never be filled.
+    assert report.blocks_in((ROOT / "README.md").read_text()) == []
     results_blocks = set(report.blocks_in((BENCH / "RESULTS.md").read_text()))
-    assert set(report.BLOCKS) - set(report.README_BLOCKS) <= results_blocks
+    assert set(report.BLOCKS) - set(report.PAGE_BLOCKS) <= results_blocks
 
 
 def test_a_changed_figure_changes_the_rendered_tables():
@@ -103,7 +106,7 @@ def test_readme_ros2_block_follows_the_results():
     for figure in ("1.23x", "987.6 vs", "12.3 µs", "2026-02 +tf: **missed**", "2099-01-02T03:04:05+00:00"):
         assert figure in out, figure
     assert out != block_readme_ros2(RESULTS)
-    # The README's ROS 2 table is the RESULTS.md table's figures, not others.
+    # The ROS 2 table of docs/benchmarks.md is the RESULTS.md table's figures, not others.
     base = RESULTS["ros2"]
     for figure in (fmt(base["cpu_ratio"]), fmt(base["ros2_odom"]["latency"]["p50_us"]),
                    fmt(base["cdr_cost"]["serialize_cdr_us"])):
@@ -162,9 +165,9 @@ def test_dashboard_results_are_read_from_their_own_file(tmp_path):
 
 
 def test_indented_blocks_keep_their_indent():
-    """A block inside a list item (the README's dashboard bullet) stays
-    inside it: every line of the block, and its end marker, are indented
-    like its start marker, and rendering again changes nothing."""
+    """A block inside a list item (as the dashboard's was in the README)
+    stays inside it: every line of the block, and its end marker, are
+    indented like its start marker, and rendering again changes nothing."""
     text = "- item\n  <!-- report:readme-dashboard -->\n  old\n  <!-- /report:readme-dashboard -->\n- next\n"
     out = report.render_text(text, RESULTS)
     lines = out.splitlines()
@@ -212,7 +215,7 @@ def test_fleet_model_plans_with_the_costliest_fleet_that_kept_up():
     m3 = fleet_model(res)
     assert (str(m3["robots"]), m3["kind"]) == (other[0], other[1]["kind"])
     # A fleet that lost nothing but received too little (frames late, or
-    # never produced) did not keep up: neither the model nor the README
+    # never produced) did not keep up: neither the model nor the summary
     # calls it fine.
     behind = copy.deepcopy(res)
     x = behind["fleet"][other[0]][other[1]["kind"]]
@@ -245,8 +248,9 @@ def test_span_and_formatting():
 @pytest.mark.timeout(150)
 def test_dashboard_benchmark_writes_what_the_readme_block_reads(tmp_path):
     """benchmarks/dashboard.py (real bridge, dashboard, Chromium; one-second
-    windows) writes every figure the README block reads, to --json FILE
-    rather than over the committed file, and the block renders from it."""
+    windows) writes every figure the docs/benchmarks.md block reads, to
+    --json FILE rather than over the committed file, and the block renders
+    from it."""
     out = tmp_path / "dashboard.json"
     committed = (BENCH / "dashboard-results.json").read_bytes()
     proc = subprocess.run([sys.executable, str(BENCH / "dashboard.py"), "--seconds", "1", "--json", str(out)],

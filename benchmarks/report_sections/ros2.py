@@ -1,4 +1,4 @@
-"""The ROS 2 section of RESULTS.md and the summary table of `run --ros2`:
+"""The ROS 2 section of RESULTS.md and the ROS 2 table of docs/benchmarks.md:
 what `--ros2` costs against `run` beside it, per firmware scenario
 (benchmarks/ros2.py).
 """
@@ -93,8 +93,8 @@ def block_ros2(res: dict) -> str:
 
 
 def block_readme_ros2(res: dict) -> str:
-    """The README's ROS 2 table: what `run --ros2` costs against `run`
-    beside it, per scenario, with the targets it was held to."""
+    """The ROS 2 table of docs/benchmarks.md: what `run --ros2` costs
+    against `run` beside it, per scenario, with the targets it was held to."""
     r = measured(res, "ros2")
     if not r:
         return MISSING

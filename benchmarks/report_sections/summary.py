@@ -1,5 +1,5 @@
-"""The summary table of the benchmarks: each measure of mcu-bridge beside
-its baseline in the same run, one row per measure.
+"""The summary table of docs/benchmarks.md: each measure of mcu-bridge
+beside its baseline in the same run, one row per measure.
 """
 
 from __future__ import annotations
