@@ -86,8 +86,13 @@ def test_fleet_bridges_run_on_simulators_of_their_own():
     assert r["lost"] == 0, r
     assert r["received"] > 0 and r["per_robot_fps_min"] > 0, r
     assert "simulators_cpu_pct" in r and r["simulators_cpu_pct"] > 0, r
-    # The simulators' own counters over the window: they sent about what was received.
-    assert r["simulators"]["frames_sent"] >= r["received"] > 0, r
+    # The simulators' own counters over the window: they sent about what was
+    # received. Not exactly: the window counts frames by their bridge's read
+    # stamp, so a frame written just before it opened and read just after
+    # is received in it but was not sent in it. Allow 100 ms of read lag at
+    # that edge (a loaded machine showed 1 to 4 frames).
+    edge = round(0.1 * 100 * r["robots"])
+    assert r["simulators"]["frames_sent"] + edge >= r["received"] > 0, r
     # A published rate in the daemons' status means they read the farm's ptys.
     assert r["published_fps"] and r["published_fps"] > 150, r
     assert r["received_fps"] <= 1.05 * r["expected_fps"], r
