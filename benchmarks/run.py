@@ -4,7 +4,7 @@ in the same run (absolute times drift on a shared machine; ratios hold).
     python benchmarks/run.py [--quick] [--only NAME ...] [--frames N] [--json FILE] [--before REF]
 
 Measures (NAME): codec, latency, query, resources, throughput, fleet, ros2.
---quick runs in under a minute (shorter runs, fleet of 1 and 4);
+--quick runs in under two minutes here (shorter runs, fleet of 1 and 4);
 --frames N caps the frame/query counts of the latency, query, resources
 measures and of the fan-out (for smoke tests; the figures are then rough).
 Prints a table per measure as it completes, a summary of the targets,
@@ -185,7 +185,7 @@ def targets_render(t: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="a run under a minute")
+    ap.add_argument("--quick", action="store_true", help="a run under two minutes (shorter runs, fleet of 1 and 4)")
     ap.add_argument("--only", nargs="+", action="extend", choices=list(MEASURES), metavar="NAME",
                     help=f"run only these ({', '.join(MEASURES)})")
     ap.add_argument("--frames", type=int, help="cap frame/query counts (smoke tests)")
