@@ -1,0 +1,58 @@
+"""`mcu-bridge exporter`: Prometheus metrics of every live bridge under a
+key pattern, served at `/metrics` by a separate process that is a Zenoh
+client of the bridges (the daemon stays lean). One `prefix` label per robot.
+
+Needs the optional extra: `pip install 'mcu-bridge[exporter]'`. The
+snapshot (snapshot.py) does not; the collector (metrics.py) and the
+process around them (server.py) do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..client.settings import positive_seconds
+from ..common.session import ConfigError
+from .snapshot import DEFAULT_FORGET
+
+INSTALL_HINT = "mcu-bridge exporter needs the exporter extra: pip install 'mcu-bridge[exporter]'"
+DEFAULT_LISTEN = "127.0.0.1:9464"
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """HOST:PORT (IPv6 as [::1]:9464). ConfigError (one line, exit 2) otherwise."""
+    host, sep, port = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not sep or not host or "[" in host or "]" in host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--listen must look like HOST:PORT (e.g. {DEFAULT_LISTEN}), got {text!r}")
+    return host, int(port)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--listen",
+        default=DEFAULT_LISTEN,
+        metavar="HOST:PORT",
+        help=f"where /metrics is served (default: {DEFAULT_LISTEN}, this machine only)",
+    )
+    p.add_argument(
+        "--forget",
+        type=positive_seconds,
+        default=DEFAULT_FORGET,
+        metavar="SECONDS",
+        help=f"how long a bridge that went away stays as mcu_bridge_up 0 (default: {DEFAULT_FORGET:g})",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    host, port = parse_listen(args.listen)  # a usage error before anything starts
+    try:
+        import prometheus_client  # noqa: F401
+    except ImportError:
+        print(INSTALL_HINT, file=sys.stderr)
+        return 1
+    from .server import run_exporter
+
+    return run_exporter(args, host, port)

@@ -1,0 +1,150 @@
+"""The exporter process: the Zenoh subscribers that keep the fleet snapshot
+current, prometheus_client's HTTP server for `/metrics`, and the life of
+the process (SIGTERM or Ctrl-C ends it with exit 0; a failure to start is
+one plain line and exit 1, or 2 for a listen address that cannot be).
+
+Zenoh's callbacks run on Zenoh's threads and only store the latest
+payload; scrapes run on the HTTP server's threads and only read it. The
+event loop just waits for the signal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import errno
+import logging
+import signal
+import socket
+import sys
+
+import zenoh
+from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
+
+from ..client import McuClient, McuError
+from ..common.session import ConfigError
+from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
+from .metrics import FleetCollector
+from .snapshot import FleetSnapshot
+
+log = logging.getLogger("mcu_bridge.exporter")
+
+
+class FleetWatch:
+    """The three subscriptions under the key pattern, feeding a snapshot."""
+
+    def __init__(self, session: zenoh.Session, pattern: str, snapshot: FleetSnapshot) -> None:
+        self._snapshot = snapshot
+        self._subs = [
+            session.declare_subscriber(f"{pattern}/status", self._on_status),
+            session.declare_subscriber(f"{pattern}/data", self._on_data),
+            # history: the tokens of bridges that were up before we started.
+            session.liveliness().declare_subscriber(f"{pattern}/alive", self._on_token, history=True),
+        ]
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        self._snapshot.token(str(sample.key_expr)[: -len("/alive")], sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self._snapshot.status(str(sample.key_expr)[: -len("/status")], sample.payload)
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        # 100 Hz per robot: kept, not decoded (a scrape decodes the latest).
+        self._snapshot.data(str(sample.key_expr)[: -len("/data")], sample.payload)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()
+
+
+class ListenError(Exception):
+    def __init__(self, code: int, line: str) -> None:
+        super().__init__(line)
+        self.code = code
+        self.line = line
+
+
+def _where(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
+def listen(host: str, port: int, registry: CollectorRegistry):
+    """prometheus_client's threaded HTTP server on exactly `host`. Raises
+    ListenError with the line to print."""
+    where = _where(host, port)
+    try:
+        httpd, _thread = start_http_server(port, addr=host, registry=registry)
+    except socket.gaierror:
+        raise ListenError(USAGE, f"cannot listen on {where}: no such host") from None
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE:
+            raise ListenError(RUNTIME, f"port {port} already in use ({where}): is another exporter running? (--listen another port)") from None
+        if e.errno == errno.EADDRNOTAVAIL:
+            raise ListenError(USAGE, f"cannot listen on {where}: no such address on this machine") from None
+        raise ListenError(RUNTIME, f"cannot listen on {where}: {e.strerror or e}") from None
+    return httpd
+
+
+def _close_http(httpd) -> None:
+    httpd.shutdown()  # returns once serve_forever has ended
+    httpd.server_close()
+
+
+async def serve(args: argparse.Namespace, host: str, port: int) -> int:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+
+    snapshot = FleetSnapshot(forget=args.forget)
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(FleetCollector(snapshot))
+    ProcessCollector(registry=registry)  # the exporter's own process_* metrics
+    try:
+        httpd = await asyncio.to_thread(listen, host, port, registry)  # a host name may need DNS
+    except ListenError as e:
+        print(f"mcu-bridge: {e.line}", file=sys.stderr)
+        return e.code
+    try:
+        client = McuClient(
+            args.prefix,
+            connect=args.connect,
+            mode=args.mode,
+            config_file=args.zenoh_config,
+            validate=False,
+            stop_on_exit=False,  # it never sends a command
+        )
+        try:
+            await client.open()
+        except McuError as e:
+            print(f"mcu-bridge: {e.message}", file=sys.stderr)
+            return 1
+        try:
+            watch = FleetWatch(client.session, args.prefix, snapshot)
+            print(
+                f"mcu-bridge exporter for {args.prefix!r} on http://{_where(host, port)}/metrics", file=sys.stderr, flush=True
+            )
+            await stop.wait()
+            await asyncio.to_thread(watch.close)
+        finally:
+            await client.close()
+    finally:
+        await asyncio.to_thread(_close_http, httpd)
+    return 0
+
+
+def run_exporter(args: argparse.Namespace, host: str, port: int) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return asyncio.run(serve(args, host, port))
+    except KeyboardInterrupt:  # before the handlers were in place
+        return 130
+    except ConfigError:
+        raise  # main() prints it, exit 2
+    except Exception as e:  # a Zenoh failure: one plain line, no Rust paths
+        code, line = plain_error(e, connect=args.connect)
+        print(f"mcu-bridge: {line}", file=sys.stderr)
+        return code
