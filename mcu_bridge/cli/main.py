@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     recording.add_parsers(sub)  # record, replay
     status.add_parser(sub)
     _add_dashboard(sub)
+    _add_exporter(sub)
     _add_fleet_tools(sub)  # certs, router
     schema.add_parser(sub)
     return parser
@@ -55,6 +56,17 @@ def _add_dashboard(sub) -> None:
     dashboard.add_arguments(p)
     add_client_arguments(p)
     p.set_defaults(func=dashboard.run)
+
+
+def _add_exporter(sub) -> None:
+    from .. import exporter
+
+    p = sub.add_parser("exporter", help="serve Prometheus metrics of every live bridge at /metrics")
+    exporter.add_arguments(p)
+    add_client_arguments(
+        p, prefix_help="key pattern of the bridges (default: *, every one-level prefix)", default_prefix="*", timeout=False
+    )
+    p.set_defaults(func=exporter.run)
 
 
 def _add_fleet_tools(sub) -> None:
