@@ -520,7 +520,7 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
     """With a long status_interval it wakes for the stall deadline (the
     stall is published within STALL_AFTER and a little of the last frame,
     not at the next interval), and while stalled it sleeps: no 0.25 s tick."""
-    from mcu_bridge.daemon.bridge import STALL_AFTER
+    from mcu_bridge.daemon.status_reporter import STALL_AFTER
 
     async with VirtualMcu(seed=41) as mcu, RunningBridge(mcu.path, status_interval=10.0) as rb:
         await rb.wait_connected()
@@ -532,12 +532,12 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
                     break
             assert st["last_frame_age_s"] < STALL_AFTER + 0.3, st["last_frame_age_s"]
         wakes = []
-        real = rb.bridge._watch_zenoh_links
+        real = rb.bridge.reporter.poll_links
 
         def counting() -> None:
             wakes.append(time.monotonic())
             real()
 
-        rb.bridge._watch_zenoh_links = counting
+        rb.bridge.reporter.poll_links = counting
         await asyncio.sleep(3.0)
         assert len(wakes) <= 1, wakes  # 12 with the old 0.25 s tick

@@ -297,7 +297,7 @@ async def test_queries_take_the_fast_path_and_the_watchdog_still_stops_the_robot
             ok, err = await rb.call("inverse_kinematics", {"x": 0.1 * (i + 1), "y": 0, "rotation": 0})
             assert ok, err
         assert calls and any(calls), "no command was written in _on_query's call"
-        assert not rb.bridge._queries  # nothing left in flight
+        assert not rb.bridge.server._queries  # nothing left in flight
         n = len(mcu.commands)
         await until(lambda: any(c == STOP for _, c in mcu.commands[n:]), 3, "the watchdog's stop")
         assert rb.bridge.router.watchdog_stops >= 1

@@ -455,7 +455,7 @@ async def test_client_vanishing_mid_query_leaves_nothing_behind():
             s.get(f"{rb.prefix}/cmd/get_pid", lambda reply: None, timeout=5)
             await asyncio.sleep(0.05)
             await asyncio.to_thread(s.close)
-        await until(lambda: not rb.bridge._queries and not rb.bridge.router._pending, 5)
+        await until(lambda: not rb.bridge.server._queries and not rb.bridge.router._pending, 5)
         assert not any(rb.bridge.router._waiters.values())
         ok, status = await query(rb.session, f"{rb.prefix}/status")
         assert ok and status["state"] == "connected"

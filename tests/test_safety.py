@@ -222,7 +222,7 @@ async def _router(listen: int | None = None, connect=()):
 async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one():
     """Two islands (a peer start finds nobody to ask) joined by a router
     soon after: the start rule still holds, the larger zid exits 2."""
-    from mcu_bridge.daemon.bridge import PrefixInUse
+    from mcu_bridge.daemon.prefix_guard import PrefixInUse
 
     prefix = unique_prefix("race")
     async with VirtualMcu(seed=7) as m1, VirtualMcu(seed=8) as m2:
@@ -244,9 +244,9 @@ async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one()
 
 
 async def test_a_conflict_after_the_start_is_logged_shown_and_reported_to_clients(caplog, monkeypatch):
-    from mcu_bridge.daemon import bridge as bridge_module
+    from mcu_bridge.daemon import prefix_guard
 
-    monkeypatch.setattr(bridge_module, "START_WINDOW", 0.5)
+    monkeypatch.setattr(prefix_guard, "START_WINDOW", 0.5)
     prefix = unique_prefix("conflict")
     r1, r2 = free_port(), free_port()
     router1, router2 = await _router(r1), await _router(r2)
@@ -609,7 +609,7 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
 
 
 async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
-    from mcu_bridge.daemon.bridge import MAX_QUERIES_IN_FLIGHT
+    from mcu_bridge.daemon.command_server import MAX_QUERIES_IN_FLIGHT
 
     master, slave, path = raw_pty()
     try:
@@ -638,7 +638,7 @@ async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
                 codes.append("ok" if r.ok is not None else json.loads(r.err.payload.to_bytes())["error"])
             assert codes.count("busy") == rb.bridge.queries_busy >= 55
             assert codes.count("ok") + codes.count("busy") == n
-            assert len(rb.bridge._queries) == 0
+            assert len(rb.bridge.server._queries) == 0
     finally:
         os.close(master)
         os.close(slave)
@@ -655,12 +655,12 @@ async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
             def broken() -> None:
                 raise RuntimeError("a bug in the status loop")
 
-            rb.bridge._watch_zenoh_links = broken
+            rb.bridge.reporter.poll_links = broken
             await asyncio.wait({rb.task}, timeout=10)  # run() ends by itself
         with pytest.raises(RuntimeError, match="a bug in the status loop"):
             rb.task.result()
         await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "stop before exit")
-        assert rb.bridge._alive_token is None
+        assert rb.bridge.guard.alive_token is None
 
 
 async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatch):

@@ -4,7 +4,12 @@ Zenoh.
 - `serial_link`, `ports`: the port, its reconnects and its error wording
 - `router`: validated commands -> the one path to the wire, the watchdog
 - `reply_sender`: query replies sent off the event loop
-- `bridge`: composes them with Zenoh and owns the start and shutdown order
+- `publisher`: decoded frames -> Zenoh samples, reply frames -> the router
+- `command_server`: Zenoh queries -> commands -> replies, bounded in flight
+- `prefix_guard`: one bridge per prefix (the alive check, the start race)
+- `status_reporter`: the status document, its loop, stall and link watching
+- `zenoh_glue`: the small Zenoh helpers those share
+- `bridge`: composes them and owns the start and shutdown order
 
 It imports `protocol/` and `common/`; `ros2/` and `sim/` only when asked for.
 """
