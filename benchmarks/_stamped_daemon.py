@@ -7,16 +7,18 @@ functions are wrapped to note CLOCK_MONOTONIC ns (system-wide on Linux, so
 comparable with the querier's stamps) when a command passes them:
 
   thread   the queryable callback starts, on a Zenoh thread
-  loop     Bridge._on_query starts on the event loop (the hand-off is done)
+  loop     CommandServer._on_query (Bridge._on_query in older daemons) starts
+           on the event loop (the hand-off is done)
   parsed   parse_request returned (JSON parsed and validated)
   task     the router gets the command: the query's task starts
            (Bridge._serve, older daemons) or CommandRouter.start is called
   send     SerialLink.submit (or .send) is called (the router has checked it)
   write    the serial transport's write() starts (submit() or the writer task has it)
   written  write() returned (the bytes are in the pty)
-  reply    Bridge._reply starts (the write drained, the router returned)
+  reply    CommandServer._reply (or Bridge._reply) starts (the write drained,
+           the router returned)
   reply_thread  the reply starts on a reply thread (where replies go
-           through a thread pool: bridge._send_reply)
+           through a thread pool: command_server._send_reply, or bridge._send_reply)
   replied  query.reply returned
 
 A stage whose function is not found (the code moved) is left out. The
@@ -28,8 +30,9 @@ daemon exits.
 stamps each frame's way through the event-loop thread instead, in that
 thread's CPU time (time.thread_time_ns: what each stage costs, not how
 long it waited): the selector's select() in and out, the transport's read
-callback in and out, FrameDecoder.feed in and out, Bridge._on_frames in and
-out, and the put (Bridge._put) in and out. `frame_profile` turns them into
+callback in and out, FrameDecoder.feed in and out, FramePublisher.on_frames
+(Bridge._on_frames in older daemons) in and out, and the put
+(FramePublisher._put, or Bridge._put) in and out. `frame_profile` turns them into
 per-stage medians. The wrappers cost a few µs each: the profile says where the
 time goes, the plain daemon (query.py) says how long it takes.
 """
@@ -92,14 +95,22 @@ def _wrap(owner, name: str, before: str | None = None, after: str | None = None,
     setattr(owner, name, wrapper)
 
 
-def install() -> None:
-    from mcu_bridge.daemon import bridge, router, serial_link
+def _daemon_module(name: str):
+    """mcu_bridge.daemon.<name>, or None in a checkout without it."""
+    import importlib
 
-    B = bridge.Bridge
-    orig_cb = B._zenoh_callback
+    try:
+        return importlib.import_module(f"mcu_bridge.daemon.{name}")
+    except ImportError:
+        return None
 
-    def _zenoh_callback(self, handler, *args):
-        cb = orig_cb(self, handler, *args)
+
+def _stamp_thread(make_callback):
+    """Wrap a queryable-callback factory so a command query notes `thread`."""
+
+    def wrapped(*a):
+        cb = make_callback(*a)
+        handler, args = a[1], a[2:]  # (loop or bridge, handler, *args)
         if getattr(handler, "__name__", "") != "_on_query" or not args or args[0] is None:
             return cb
 
@@ -109,19 +120,32 @@ def install() -> None:
 
         return stamped
 
-    B._zenoh_callback = _zenoh_callback
-    _wrap(B, "_on_query", before="loop")
-    _wrap(bridge, "parse_request", after="parsed")
-    _wrap(B, "_serve", before="task")  # daemons that start a task per query
+    return wrapped
+
+
+def install() -> None:
+    from mcu_bridge.daemon import bridge, router, serial_link
+
+    # Where the query path lives: the command server, or (older daemons)
+    # the Bridge itself.
+    server = _daemon_module("command_server")
+    owner, where = (server.CommandServer, server) if server is not None else (bridge.Bridge, bridge)
+    if server is not None:  # its queryable callbacks come from zenoh_glue.on_loop(loop, handler, *args)
+        server.on_loop = _stamp_thread(server.on_loop)
+    else:  # Bridge._zenoh_callback(self, handler, *args)
+        bridge.Bridge._zenoh_callback = _stamp_thread(bridge.Bridge._zenoh_callback)
+    _wrap(owner, "_on_query", before="loop")
+    _wrap(where, "parse_request", after="parsed")
+    _wrap(owner, "_serve", before="task")  # daemons that start a task per query
     _wrap(router.CommandRouter, "start", before="task")  # daemons that start the command in _on_query
     _wrap(serial_link.SerialLink, "submit", before="send")
     _wrap(serial_link.SerialLink, "send", before="send")  # (first stamp wins where send calls submit)
     _wrap(serial_link._SerialTransport, "write", before="write", after="written")
-    if hasattr(bridge, "_send_reply"):  # replies sent from a thread pool
-        _wrap(B, "_reply", before="reply")
-        _wrap(bridge, "_send_reply", before="reply_thread", after="replied")
+    if hasattr(where, "_send_reply"):  # replies sent from a thread pool
+        _wrap(owner, "_reply", before="reply")
+        _wrap(where, "_send_reply", before="reply_thread", after="replied")
     else:
-        _wrap(B, "_reply", before="reply", after="replied")
+        _wrap(owner, "_reply", before="reply", after="replied")
 
 
 def install_frames() -> None:
@@ -134,8 +158,13 @@ def install_frames() -> None:
     _wrap(selectors.EpollSelector, "select", before="select_in", after="select_out", note=n)
     _wrap(serial_link._SerialTransport, "_read_ready", before="read_in", after="read_out", note=n)
     _wrap(decoder.FrameDecoder, "feed", before="feed_in", after="feed_out", note=n)
-    _wrap(bridge.Bridge, "_on_frames", before="frames_in", after="frames_out", note=n)
-    _wrap(bridge.Bridge, "_put", before="put_in", after="put_out", note=n)
+    publisher = _daemon_module("publisher")
+    if publisher is not None:  # the frame publisher, bound by the Bridge at its start
+        _wrap(publisher.FramePublisher, "on_frames", before="frames_in", after="frames_out", note=n)
+        _wrap(publisher.FramePublisher, "_put", before="put_in", after="put_out", note=n)
+    else:  # older daemons: the Bridge itself
+        _wrap(bridge.Bridge, "_on_frames", before="frames_in", after="frames_out", note=n)
+        _wrap(bridge.Bridge, "_put", before="put_in", after="put_out", note=n)
 
 
 # (label, from, to): one frame's way through the event-loop thread.
