@@ -1,7 +1,9 @@
 """McuData -> CDR and subscribed CDR -> commands. Every published message is
-decoded back with rosbags (an independent path: its deserializer, not our
-templates) and compared with the McuData it came from, field by field as
-the upstream agent's sensors.cpp fills them (differences named)."""
+decoded back with rosbags over the message definitions in tests/ros2_msgs
+(an independent path: its deserializer and the .msg files, not our templates
+nor our typestore) and compared with the McuData it came from, field by
+field as the upstream agent's sensors.cpp fills them (differences named);
+the subscribed messages are built and serialized the same way."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import math
 import random
 
 import pytest
+import ros2_peer
 
 from mcu_bridge.protocol import (
     CommandError,
@@ -21,7 +24,7 @@ from mcu_bridge.ros2 import messages as m
 from mcu_bridge.sim.firmware import f32
 from mcu_bridge.sim.random_frames import random_data
 
-TS = m.typestore()
+TS = ros2_peer.typestore()
 RX_NS = 1_765_000_000_123_456_789
 
 

@@ -1,6 +1,7 @@
 """rmw_zenoh's wire names: data keys, liveliness tokens, QoS strings,
 attachments, GIDs and type hashes, against values taken from ros2/rmw_zenoh's
-sources and from published ROS 2 Jazzy values.
+sources and from published ROS 2 Jazzy values, and against zenoh-ros2-sdk
+(tests/ros2_peer.py), an rmw_zenoh implementation that is not the project's.
 
 Sources (ros2/rmw_zenoh, read at these commits):
 - docs/design.md @ 2feea92b2e423b74ae2a4c0171c56ac851db45af: key expression
@@ -22,9 +23,21 @@ lgdxrobot2_agent/src/sensors.cpp) declares every topic with
 from __future__ import annotations
 
 import struct
+import subprocess
+import sys
 
 import pytest
+import ros2_peer as rp
 import xxhash
+from zenoh_ros2_sdk.attachment import Attachment
+from zenoh_ros2_sdk.entity import EndpointEntity, EntityKind, NodeEntity
+from zenoh_ros2_sdk.keyexpr import (
+    endpoint_liveliness_keyexpr,
+    node_liveliness_keyexpr,
+    topic_keyexpr,
+)
+from zenoh_ros2_sdk.qos import QosProfile
+from zenoh_ros2_sdk.utils import ros2_to_dds_type
 
 from mcu_bridge.ros2 import messages as m
 from mcu_bridge.ros2.attachment import (
@@ -214,31 +227,33 @@ def test_standard_type_hashes_are_jazzys(type_name):
     assert m.type_hash(type_name) == JAZZY_HASHES[type_name]
 
 
-def test_every_topic_type_hash_is_the_librarys():
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    fresh = get_typestore(Stores.ROS2_JAZZY)
-    fresh.register(get_types_from_msg(m.SYSTEM_MSG, m.SYSTEM_TYPE))
-    topics = [m.ODOM, m.SYSTEM, m.JOINT_STATES, m.IMU, m.MAG, m.TF, m.CMD_VEL, m.CMD_VEL_STAMPED, m.ESTOP]
-    for t in topics:
-        h = m.type_hash(t.type_name)
-        assert h == fresh.hash_rihs01(t.type_name)
-        assert h.startswith("RIHS01_") and len(h) == 7 + 64
+#: Every type the bridge speaks.
+TOPIC_TYPES = [m.ODOM, m.SYSTEM, m.JOINT_STATES, m.IMU, m.MAG, m.TF, m.CMD_VEL, m.CMD_VEL_STAMPED, m.ESTOP]
 
 
-def test_system_hash_depends_on_its_definition():
-    # The hash is of the definition as upstream wrote it: the misspelt field included.
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+@pytest.mark.parametrize("type_name", sorted(JAZZY_HASHES))
+def test_the_sdk_computes_the_published_hashes_from_the_msg_files(type_name):
+    # zenoh-ros2-sdk's own RIHS01 code over tests/ros2_msgs: checks those
+    # files and that code, before the end-to-end tests rely on them.
+    assert rp.type_hash(type_name) == JAZZY_HASHES[type_name]
 
-    other = get_typestore(Stores.ROS2_JAZZY)
-    other.register(get_types_from_msg(m.SYSTEM_MSG.replace("bettery", "battery"), m.SYSTEM_TYPE))
-    assert other.hash_rihs01(m.SYSTEM_TYPE) != m.type_hash(m.SYSTEM_TYPE)
+
+def test_system_definition_is_upstreams():
+    # tests/ros2_msgs/lgdxrobot2_msgs/msg/System.msg is upstream's text
+    # (misspelt field included: it is part of the type, hence of its hash).
+    assert m.SYSTEM_MSG.split() == rp.definition(m.SYSTEM_TYPE).split()
 
 
 #: lgdxrobot2_msgs/msg/System from upstream's .msg text: not published
-#: anywhere we could read, so pinned from rosbags' hash_rihs01 (REP 2016),
-#: which the standard types above check against published values.
+#: anywhere we could read; rosbags' hash_rihs01 (REP 2016) and zenoh-ros2-sdk's
+#: RIHS01 code, which both give the published values above, agree on it.
 SYSTEM_HASH = "RIHS01_b2967880081fdfb207be62a2d153116f615fa6a9c095662fccb2e0d81e972550"
+
+
+def test_every_topic_type_hash_is_the_sdks():
+    assert rp.type_hash(m.SYSTEM_TYPE) == SYSTEM_HASH
+    for t in TOPIC_TYPES:
+        assert m.type_hash(t.type_name) == rp.type_hash(t.type_name), t.type_name
 
 
 def test_system_hash_pinned():
@@ -276,3 +291,60 @@ def test_every_entity_of_the_bridge_written_out():
     stamped = entity_plan(build_config({"ros2.cmd_vel_stamped": True}).ros2, ZID, imu=False)
     assert [e.topic for e in stamped] == [None, "/agent/odom", "/joint_states", "/agent/system", "/cmd_vel", "/agent/software_emergency_stop"]
     assert "geometry_msgs::msg::dds_::TwistStamped_/" + JAZZY_HASHES["geometry_msgs/msg/TwistStamped"] in stamped[4].token
+
+
+# --- against zenoh-ros2-sdk -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("topic", TOPIC_TYPES, ids=lambda t: t.type_name)
+@pytest.mark.parametrize("namespace", ["/", "/robot7", "/fleet/robot7"])
+def test_data_keys_are_the_sdks(topic, namespace):
+    fq = fully_qualified(namespace, topic.name)
+    h = m.type_hash(topic.type_name)
+    assert data_keyexpr(3, fq, topic.type_name, h) == topic_keyexpr(3, fq, ros2_to_dds_type(topic.type_name), h)
+    assert dds_type_name(topic.type_name) == ros2_to_dds_type(topic.type_name)
+
+
+@pytest.mark.parametrize("namespace", ["/", "/robot7", "/fleet/robot7"])
+def test_tokens_are_the_sdks(namespace):
+    from mcu_bridge.common.config import build_config
+    from mcu_bridge.ros2.graph import entity_plan
+
+    opts = build_config({"ros2.publish_tf": True, "ros2.namespace": namespace, "ros2.domain_id": 7}).ros2
+    plan = entity_plan(opts, ZID, imu=True)
+    node = NodeEntity(domain_id=7, session_id=ZID, node_id=0, node_name="lgdxrobot2_agent_node", namespace=namespace)
+    assert plan[0].token == node_liveliness_keyexpr(node)
+    kinds = {PUBLISHER: EntityKind.PUBLISHER, SUBSCRIPTION: EntityKind.SUBSCRIPTION}
+    for e in plan[1:]:
+        qos = QosProfile(history_depth=100 if e.topic == "/tf" else 5).encode()
+        h = m.type_hash(e.type_name)
+        sdk = EndpointEntity(node, e.entity_id, kinds[e.kind], e.topic, ros2_to_dds_type(e.type_name), h, qos)
+        assert e.token == endpoint_liveliness_keyexpr(sdk)
+        assert e.key == topic_keyexpr(7, e.topic, ros2_to_dds_type(e.type_name), h)
+
+
+def test_qos_strings_read_back_with_the_sdk():
+    q = QosProfile.decode(AGENT_QOS.to_keyexpr())
+    assert (q.reliability.name, q.durability.name, q.history_kind.name, q.history_depth) == ("RELIABLE", "VOLATILE", "KEEP_LAST", 5)
+    assert QosProfile.decode(TF_QOS.to_keyexpr()).history_depth == 100
+    best_effort = QosProfile.decode(Qos(reliability=2, durability=1, depth=1).to_keyexpr())
+    assert (best_effort.reliability.name, best_effort.durability.name) == ("BEST_EFFORT", "TRANSIENT_LOCAL")
+
+
+def test_attachments_are_the_sdks():
+    gid = bytes(range(100, 116))
+    ours = encode_attachment(7, 1_700_000_000_123_456_789, gid)
+    assert ours == Attachment(sequence_id=7, timestamp_ns=1_700_000_000_123_456_789, gid=gid).to_bytes()
+    back = Attachment.from_bytes(ours)
+    assert (back.sequence_id, back.timestamp_ns, back.gid) == (7, 1_700_000_000_123_456_789, gid)
+    sdk = rp.attachment(9, gid)
+    assert decode_attachment(sdk).sequence_number == 9 and decode_attachment(sdk).gid == gid
+
+
+def test_the_peer_never_imports_the_project():
+    # The end-to-end tests' expectations come from it: it must not lean on
+    # what it checks.
+    code = "import sys, ros2_peer, ros2_controller; print(sorted(m for m in sys.modules if m.startswith('mcu_bridge')))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=rp.MSG_DIR.parent, capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"

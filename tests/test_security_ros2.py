@@ -1,7 +1,9 @@
 """ROS 2 through `mcu-bridge router --secure`, as real processes with real
 TLS on loopback: a robot identity issued with `--ros2-namespace robot7`
 running `run --simulate --ros2` behind the secure router, a `ros` identity
-speaking rmw_zenoh's format from a plain Zenoh session, and the other roles.
+speaking rmw_zenoh's format from a plain Zenoh session (keys, attachments,
+CDR and tokens from zenoh-ros2-sdk through ros2_peer.py, never from
+mcu_bridge.ros2), and the other roles.
 
 As in test_security.py, every refusal is checked beside the same thing
 allowed, and a link's earlier messages are known to have passed the router
@@ -20,22 +22,17 @@ import time
 
 import msgspec
 import pytest
+import ros2_peer as rp
 import zenoh
-from test_ros2_bridge import TS, bool_cdr, key, twist_cdr
 from test_security import ROOT, Fleet, cli, ok_bodies, replies, until
+from zenoh_ros2_sdk.entity import NodeEntity
+from zenoh_ros2_sdk.keyexpr import node_liveliness_keyexpr
 
 from mcu_bridge.common.config import Ros2Options
 from mcu_bridge.fleet import certs
 from mcu_bridge.fleet import router as zenoh_router
 from mcu_bridge.ros2 import acl
-from mcu_bridge.ros2 import messages as m
-from mcu_bridge.ros2.attachment import (
-    AttachmentError,
-    decode_attachment,
-    encode_attachment,
-)
 from mcu_bridge.ros2.graph import entity_plan
-from mcu_bridge.ros2.names import NodeIdentity
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -43,6 +40,24 @@ NS = "/robot7"
 OTHER_NS = "/robot8"
 #: The GID the test's own samples carry: the bridge's are derived from its tokens.
 FAKE_GID = bytes(range(16))
+ODOM, SYSTEM = "nav_msgs/msg/Odometry", "lgdxrobot2_msgs/msg/System"
+TWIST, BOOL = "geometry_msgs/msg/Twist", "std_msgs/msg/Bool"
+
+
+def key(domain: int, type_name: str, namespace: str, topic: str) -> str:
+    return rp.key(domain, f"{namespace}/{topic}", type_name)
+
+
+def twist_cdr(x: float) -> bytes:
+    return rp.cdr(TWIST, rp.twist(x, 0.0, 0.0))
+
+
+def bool_cdr(value: bool) -> bytes:
+    return rp.cdr(BOOL, rp.boolean(value))
+
+
+def node_token(domain: int, zid: str, namespace: str, name: str) -> str:
+    return node_liveliness_keyexpr(NodeEntity(domain_id=domain, session_id=zid, node_id=0, node_name=name, namespace=namespace))
 
 
 class Samples:
@@ -54,8 +69,8 @@ class Samples:
 
         def on_sample(s: zenoh.Sample) -> None:
             try:
-                gid = decode_attachment(s.attachment.to_bytes()).gid
-            except (AttributeError, AttachmentError):  # none, or a native sample's JSON attachment
+                gid = rp.read_attachment(s.attachment.to_bytes()).gid
+            except (AttributeError, ValueError):  # none, or a native sample's JSON attachment
                 gid = None
             with self._lock:
                 self.items.append((str(s.key_expr), gid, s.payload.to_bytes()))
@@ -71,7 +86,7 @@ class Samples:
 
 
 def ros_put(session: zenoh.Session, keyexpr: str, payload: bytes, seq: int = 1) -> None:
-    session.put(keyexpr, payload, attachment=encode_attachment(seq, time.time_ns(), FAKE_GID))
+    session.put(keyexpr, payload, attachment=rp.attachment(seq, FAKE_GID))
 
 
 def graph_round_trip(session: zenoh.Session, domain: int) -> set[str]:
@@ -118,11 +133,11 @@ def rosfleet(tmp_path_factory):
 
 
 def _odom(payload: bytes):
-    return TS.deserialize_cdr(payload, m.ODOM.type_name)
+    return rp.decode(payload, ODOM)
 
 
 def _twist_key(domain: int, namespace: str = NS) -> str:
-    return key(domain, m.CMD_VEL, namespace)
+    return key(domain, TWIST, namespace, "cmd_vel")
 
 
 # --- the policy itself, against what the adapter declares --------------------------
@@ -239,15 +254,15 @@ def test_registry_without_ros2_fields_loads_and_cli_errors_are_one_line(tmp_path
 
 def test_ros_identity_reads_odom_and_its_cmd_vel_drives_the_robot(rosfleet):
     f, dom = rosfleet, rosfleet.domain
-    odom = Samples(f.nav, key(dom, m.ODOM, NS))
+    odom = Samples(f.nav, key(dom, ODOM, NS, "agent/odom"))
     try:
         until(lambda: len(odom.snapshot()) >= 3, timeout=20, what="agent/odom samples at the ros identity")
         k, _, payload = odom.snapshot()[-1]
-        assert k == key(dom, m.ODOM, NS)
+        assert k == key(dom, ODOM, NS, "agent/odom")
         assert _odom(payload).header.frame_id == "odom"
         # It also sees the robot's node in the graph.
-        node = NodeIdentity(domain_id=dom, zid=f.bridge_status()["zid"], namespace=NS)
-        assert node.node_token() in graph_round_trip(f.nav, dom)
+        zid = f.bridge_status()["zid"]
+        assert f"@ros2_lv/{dom}/{zid}/0/0/NN/%/%robot7/lgdxrobot2_agent_node" in graph_round_trip(f.nav, dom)
 
         before = f.bridge_status()
         seq = 0
@@ -255,7 +270,7 @@ def test_ros_identity_reads_odom_and_its_cmd_vel_drives_the_robot(rosfleet):
         def driving():
             nonlocal seq
             seq += 1
-            ros_put(f.nav, _twist_key(dom), twist_cdr(0.3, 0.0, 0.0), seq)
+            ros_put(f.nav, _twist_key(dom), twist_cdr(0.3), seq)
             time.sleep(0.05)
             return any(_odom(p).twist.twist.linear.x > 0.1 for _, gid, p in odom.snapshot()[-3:])
         until(driving, timeout=20, what="the robot driving from the ros identity's cmd_vel")
@@ -271,14 +286,14 @@ def test_ros_identity_reads_odom_and_its_cmd_vel_drives_the_robot(rosfleet):
 
 def test_ros_identity_engages_and_releases_the_software_emergency_stop(rosfleet):
     f, dom = rosfleet, rosfleet.domain
-    system = Samples(f.nav, key(dom, m.SYSTEM, NS))
+    system = Samples(f.nav, key(dom, SYSTEM, NS, "agent/system"))
 
     def estop_is(value: bool, seq: int):
         def check():
-            ros_put(f.nav, key(dom, m.ESTOP, NS), bool_cdr(value), seq)
+            ros_put(f.nav, key(dom, BOOL, NS, "agent/software_emergency_stop"), bool_cdr(value), seq)
             time.sleep(0.05)
             return any(
-                TS.deserialize_cdr(p, m.SYSTEM.type_name).software_emergency_stop_enabled is value
+                rp.decode(p, SYSTEM).software_emergency_stop_enabled is value
                 for _, _, p in system.snapshot()[-2:]
             )
         return check
@@ -296,11 +311,11 @@ def test_cmd_vel_from_a_controller_or_monitor_identity_is_denied(rosfleet):
     before = f.bridge_status()
     for who in (f.alice, mon):
         for seq in range(1, 6):
-            ros_put(who, _twist_key(dom), twist_cdr(0.25, 0.0, 0.0), seq)
+            ros_put(who, _twist_key(dom), twist_cdr(0.25), seq)
         # Round trips on the same links: the puts above have passed the router.
         assert ok_bodies(replies(who, f"{f.p1}/status"))
     # The control: the same Twist from the ros identity arrives.
-    ros_put(f.nav, _twist_key(dom), twist_cdr(0.25, 0.0, 0.0))
+    ros_put(f.nav, _twist_key(dom), twist_cdr(0.25))
     base = before["ros2"]["received"].get("/robot7/cmd_vel", 0)
     until(lambda: f.bridge_status()["ros2"]["received"].get("/robot7/cmd_vel", 0) > base, timeout=20, what="the ros identity's Twist")
     after = f.bridge_status()
@@ -311,13 +326,13 @@ def test_cmd_vel_from_a_controller_or_monitor_identity_is_denied(rosfleet):
 
 def test_ros_identity_cannot_publish_telemetry_nor_reach_native_keys(rosfleet):
     f, dom = rosfleet, rosfleet.domain
-    seen = Samples(f.alice, key(dom, m.ODOM, NS))
+    seen = Samples(f.alice, key(dom, ODOM, NS, "agent/odom"))
     native = Samples(f.nav, f"{f.p1}/data")
     control = Samples(f.alice, f"{f.p1}/data")
     try:
         until(lambda: seen.snapshot(), timeout=20, what="the bridge's own odom at the controller")
         for seq in range(1, 6):
-            ros_put(f.nav, key(dom, m.ODOM, NS), b"\x00\x01\x00\x00forged", seq)
+            ros_put(f.nav, key(dom, ODOM, NS, "agent/odom"), b"\x00\x01\x00\x00forged", seq)
         graph_round_trip(f.nav, dom)  # the forged samples have passed the router
         n = len(seen.snapshot())
         until(lambda: len(seen.snapshot()) > n + 2, timeout=20, what="more of the bridge's odom")
@@ -340,16 +355,15 @@ def test_robot_identity_cannot_publish_or_appear_under_another_namespace(rosflee
     robot7 = f.session("robot7")  # a second session with robot7's certificate
     seen = Samples(f.nav, f"{dom}/*/agent/system/*/*")
     zid = str(robot7.info.zid())
-    own = NodeIdentity(domain_id=dom, zid=zid, namespace=NS, name="probe")
-    other = NodeIdentity(domain_id=dom, zid=zid, namespace=OTHER_NS, name="probe")
-    tokens = [robot7.liveliness().declare_token(other.node_token()), robot7.liveliness().declare_token(own.node_token())]
+    own, other = node_token(dom, zid, NS, "probe"), node_token(dom, zid, OTHER_NS, "probe")
+    tokens = [robot7.liveliness().declare_token(other), robot7.liveliness().declare_token(own)]
     try:
-        ros_put(robot7, key(dom, m.SYSTEM, OTHER_NS), b"\x00\x01\x00\x00robot8")
-        ros_put(robot7, key(dom, m.SYSTEM, NS), b"\x00\x01\x00\x00robot7")  # the control, after it on the same link
+        ros_put(robot7, key(dom, SYSTEM, OTHER_NS, "agent/system"), b"\x00\x01\x00\x00robot8")
+        ros_put(robot7, key(dom, SYSTEM, NS, "agent/system"), b"\x00\x01\x00\x00robot7")  # the control, after it on the same link
         until(lambda: any(p.endswith(b"robot7") for _, _, p in seen.snapshot()), timeout=20, what="robot7's own sample")
         assert [s for s in seen.snapshot() if s[2].endswith(b"robot8") or "/robot8/" in s[0]] == []
-        graph = until(lambda: (g := graph_round_trip(f.nav, dom)) and own.node_token() in g and g, timeout=20, what="robot7's own token")
-        assert other.node_token() not in graph
+        graph = until(lambda: (g := graph_round_trip(f.nav, dom)) and own in g and g, timeout=20, what="robot7's own token")
+        assert other not in graph
         assert not [t for t in graph if "/%robot8/" in t]
     finally:
         for t in tokens:
@@ -363,7 +377,7 @@ def test_killed_ros_driver_leaves_the_robot_stopped(rosfleet):
     f, dom = rosfleet, rosfleet.domain
     until(lambda: not f.bridge_status()["watchdog_armed"], timeout=20, what="the robot at rest")
     stops = f.bridge_status()["watchdog_stops"]
-    odom = Samples(f.nav, key(dom, m.ODOM, NS))
+    odom = Samples(f.nav, key(dom, ODOM, NS, "agent/odom"))
     ctl = subprocess.Popen(
         [sys.executable, str(ROOT / "tests" / "ros2_controller.py"), str(f.conf("nav")), str(dom), "0.3", "0", "0", "20", "robot7"],
         stdout=subprocess.PIPE, cwd=ROOT,
