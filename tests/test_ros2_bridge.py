@@ -306,7 +306,9 @@ async def test_sdk_cmd_vel_drives_and_the_watchdog_stops_when_its_twists_stop(ro
         await until(lambda: all(v == 0 for v in mcu.model.motors_target_velocity), what="the wheels at rest")
         status = await status_of(rb.session, rb.prefix)
         assert status["ros2"]["received"]["/cmd_vel"] == 10 and status["ros2"]["invalid"] == 1
-        assert status["commands_ok"]["inverse_kinematics"] >= 10
+        # Each Twist written is one command (newest wins: a Twist that arrives
+        # while one is written replaces the queued one, so there may be fewer).
+        assert status["commands_ok"]["inverse_kinematics"] == len(driven) <= 10
         # NaN is refused by the protocol's validation, as for a query.
         pub.publish(**_twist(peer, float("nan"), 0.0, 0.0))
         await until(lambda: rb.bridge.ros2.invalid == 2, what="the NaN Twist refused")
