@@ -261,6 +261,18 @@ async def test_unknown_command_and_wildcards(bridge, mcu):
     assert len(mcu.commands) == before
 
 
+async def test_a_status_wildcard_is_no_invalid_request(bridge, mcu):
+    # `mcu-bridge list` asks `**/status`, which crosses the bridge's cmd/**
+    # catch-all too: the status answers, and no client mistake is counted.
+    counted = bridge.bridge.status().invalid_requests
+    replies = await asyncio.wait_for(_all_replies(bridge, "**/status"), 10)
+    mine = [r for r in replies if r.ok is not None and json.loads(r.ok.payload.to_bytes()).get("prefix") == bridge.prefix]
+    assert len(mine) == 1 and all(r.err is None for r in replies), replies
+    ok, err = await bridge.call("launch_rocket")  # a real mistake still counts, and its count is the marker
+    assert not ok
+    assert bridge.bridge.status().invalid_requests == counted + 1
+
+
 async def _all_replies(rb, selector):
     from mcu_bridge.common.zenoh_async import get_replies
 

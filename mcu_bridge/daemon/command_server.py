@@ -103,6 +103,11 @@ class CommandServer:
             if exact and tail in COMMANDS:
                 _finish(query)
                 return
+            if not exact and "cmd" not in key.split("/"):
+                # Aimed elsewhere and only crossing cmd/** (`**/status` from
+                # `mcu-bridge list`): no client's mistake, nothing to count.
+                _finish(query)
+                return
             if exact:
                 err = RequestError("invalid_request", f"unknown command {tail!r} (known: {', '.join(COMMANDS)})")
             else:
