@@ -13,6 +13,8 @@ import argparse
 import json
 import re
 import shlex
+import shutil
+import subprocess
 import tomllib
 from fnmatch import fnmatch
 from pathlib import Path
@@ -289,9 +291,11 @@ def _one(section, key) -> str:
 
 def test_service_restart_and_stop():
     svc = _unit(SERVICE)["Service"]
-    assert _one(svc, "Type") == "simple"
-    assert _one(svc, "Restart") == "on-failure"
-    assert _one(svc, "RestartSec") == "2"
+    assert _one(svc, "Type") == "notify" and _one(svc, "NotifyAccess") == "main"
+    assert _one(svc, "WatchdogSec") == "2s"  # the daemon pings at half of it (tests/test_systemd.py)
+    assert _one(svc, "Restart") == "always"
+    assert _one(svc, "RestartSec") == "500ms"  # + 0.45 s to the stop: under the 1.5 s target
+    assert _one(_unit(SERVICE)["Unit"], "StartLimitIntervalSec") == "0"
     assert _one(svc, "KillSignal") == "SIGTERM"
     assert _one(svc, "TimeoutStopSec") == "10"
 
@@ -328,6 +332,17 @@ def test_service_hardening_still_allows_the_serial_port():
     allowed = [v.split() for v in _values(svc, "DeviceAllow")]
     assert ["char-ttyACM", "rw"] in allowed  # hot-plugged ports are resolved by class
     assert ["/dev/lgdxrobot2", "rw"] in allowed
+
+
+def test_service_loads_in_systemd(tmp_path):
+    # systemd's own parser: a key it does not know or a value it cannot read
+    # is a warning on stderr, which would silently drop that setting.
+    exe = shutil.which("mcu-bridge")
+    assert exe, "the mcu-bridge script is installed with the package"
+    unit = tmp_path / "mcu-bridge.service"
+    unit.write_text(SERVICE.read_text().replace("ExecStart=/usr/local/bin/mcu-bridge", f"ExecStart={exe}"))
+    out = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stderr.strip() == "", out.stderr
 
 
 def test_service_ordering_and_install():

@@ -37,6 +37,7 @@ from ..common.requests import RequestError
 from ..common.status import BridgeStatus
 from ..protocol import GetSerialNumber, ResetTransform
 from .command_server import CommandServer
+from .notify import Notifier, keep_alive
 from .prefix_guard import PrefixGuard
 from .publisher import FramePublisher
 from .router import STOP, CommandRouter
@@ -112,6 +113,8 @@ class Bridge:
         self.zid: str | None = None
         self._zenoh_summary = ""
         self.ros2 = None  # the ROS 2 side (mcu_bridge/ros2/), with --ros2
+        #: systemd's notify socket under `Type=notify` (does nothing without one).
+        self.notifier = Notifier()
 
     @property
     def serial_number(self) -> str | None:
@@ -176,6 +179,8 @@ class Bridge:
         )
         self.publisher.router = self.router  # reply frames reach it from the first frame on
         self._spawn(self.link.run(), "serial-link")
+        if self.notifier.enabled:
+            self._spawn(self._tell_systemd(), "systemd")
 
         s = await self._open_session(stop)
         if s is None:
@@ -263,6 +268,28 @@ class Bridge:
             if self._stop is not None:
                 self._stop.set()
 
+    # --- systemd ----------------------------------------------------------
+
+    async def _tell_systemd(self) -> None:
+        """READY=1 once the serial link was tried and Zenoh serves; from the
+        start, STATUS= lines and (with WatchdogSec=) WATCHDOG=1 from this loop."""
+        pings = asyncio.create_task(keep_alive(self.notifier, self._state_line, starting=lambda: not self.ready.is_set()))
+        try:
+            await self.ready.wait()
+            await self.link.tried.wait()
+            self.notifier.send("READY=1", f"STATUS={self._state_line()}")
+            await pings
+        finally:
+            pings.cancel()
+
+    def _state_line(self) -> str:
+        if not self.ready.is_set():
+            return "starting: waiting for Zenoh"
+        link = self.link
+        if link.connected:
+            return f"connected to the MCU on {link.device}, prefix {self.prefix!r}"
+        return f"no MCU ({link.last_error or 'waiting for the port'}), prefix {self.prefix!r}"
+
     # --- the serial link's state ------------------------------------------
 
     def _on_link_state(self, up: bool) -> None:
@@ -297,6 +324,7 @@ class Bridge:
 
     async def _shutdown(self) -> None:
         log.info("shutting down")
+        self.notifier.send("STOPPING=1", "STATUS=stopping: the robot is being stopped")
         if self.router is not None:
             # First, before any await: from here on nothing that moves is
             # accepted or written, so the stop below is the last word.
@@ -335,6 +363,7 @@ class Bridge:
             with contextlib.suppress(Exception):
                 await self._sim.stop()
             self._sim = None
+        self.notifier.close()
         log.info("stopped")
 
     async def _final_stop(self) -> None:

@@ -21,6 +21,10 @@ from collections.abc import Callable, Mapping
 
 log = logging.getLogger(__name__)
 
+#: Seconds each EXTEND_TIMEOUT_USEC message buys while the start goes on
+#: (the loop sends one at least every second).
+EXTEND_START = 5.0
+
 
 class Notifier:
     """One datagram per message to systemd's socket; never raises."""
@@ -75,16 +79,21 @@ def _watchdog_period(env: Mapping[str, str]) -> float | None:
     return value / 2e6 if value > 0 else None
 
 
-async def keep_alive(notifier: Notifier, describe: Callable[[], str]) -> None:
+async def keep_alive(notifier: Notifier, describe: Callable[[], str], *, starting: Callable[[], bool] = lambda: False) -> None:
     """Until cancelled: WATCHDOG=1 every half period (when systemd set one)
     and a STATUS= line whenever `describe()` changes. It runs on the event
-    loop on purpose: pings stop when the loop stops."""
+    loop on purpose: pings stop when the loop stops. While `starting()`
+    (a client-mode bridge waits for its router as long as it takes), it
+    extends systemd's start timeout a few seconds at a time: a start that
+    makes progress is never killed, a loop that hangs in it is."""
     period = notifier.watchdog_period
     step = min(period, 1.0) if period else 1.0  # STATUS= lines at least once a second
     loop = asyncio.get_running_loop()
     next_ping = loop.time()
     while True:
         notifier.status(describe())
+        if starting():
+            notifier.send(f"EXTEND_TIMEOUT_USEC={int(EXTEND_START * 1e6)}")
         now = loop.time()
         if period and now >= next_ping:
             notifier.send("WATCHDOG=1")

@@ -189,6 +189,8 @@ class SerialLink:
         self.connected = False
         self.reconnects = 0  # successful connects after the first
         self.connects = 0
+        #: Set once the first open was tried, whatever came of it (systemd's READY).
+        self.tried = asyncio.Event()
         self.bytes_in = 0
         self.commands_written = 0
         self.last_error: str | None = None
@@ -381,6 +383,7 @@ class SerialLink:
                     if msg != self.last_error:
                         log.warning("cannot open %s: %s (retrying)", self.port, msg)
                     self.last_error = msg
+                    self.tried.set()
                     await asyncio.sleep(backoff)
                     backoff = min(backoff * 2, self.max_backoff)
                     continue
@@ -403,6 +406,7 @@ class SerialLink:
         frames_before = sum(self.decoder.frames.values())
         self._data_at_connect = self.decoder.frames["D"]
         self.connected = True
+        self.tried.set()
         self.connected_since = time.monotonic()
         self.last_frame_time = None
         self.last_error = None
