@@ -202,8 +202,8 @@ def test_port_checks(tmp_path):
 
     with pytest.raises(serial.SerialException) as missing:
         serial.Serial(str(tmp_path / "ttyACM-absent"))
-    line = describe_open_error(str(tmp_path / "ttyACM-absent"), missing.value)
-    assert line == "No such file or directory", line
+    absent = str(tmp_path / "ttyACM-absent")
+    assert describe_open_error(absent, missing.value) == f"{absent}: No such file or directory"
 
 
 # --- live view ----------------------------------------------------------------------

@@ -73,9 +73,9 @@ def describe_open_error(port: str, exc: BaseException) -> str:
     """The message for a failed open, with who holds the port where that can be found."""
     code = getattr(exc, "errno", None)
     # pyserial's message repeats the errno and the path ("[Errno 2] could not
-    # open port P: [Errno 2] No such file or directory: 'P'"): the caller
-    # names the port already, so the OS's words are enough.
-    msg = os.strerror(code) if isinstance(code, int) and code > 0 else str(exc)
+    # open port P: [Errno 2] No such file or directory: 'P'"): the path and
+    # the OS's words, once each, say it all.
+    msg = f"{port}: {os.strerror(code)}" if isinstance(code, int) and code > 0 else str(exc)
     busy = "exclusively lock" in str(exc) or code in (errno.EBUSY, errno.EAGAIN)
     if busy and port != "auto":
         held = holders(port)

@@ -381,7 +381,7 @@ class SerialLink:
                 except (OSError, serial.SerialException, ValueError) as e:
                     msg = await asyncio.to_thread(ports.describe_open_error, self.port, e)
                     if msg != self.last_error:
-                        log.warning("cannot open %s: %s (retrying)", self.port, msg)
+                        log.warning("cannot open the port: %s (retrying)", msg)
                     self.last_error = msg
                     self.tried.set()
                     await asyncio.sleep(backoff)
