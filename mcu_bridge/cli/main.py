@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_parser(sub)
     _add_dashboard(sub)
     _add_exporter(sub)
+    _add_foxglove(sub)
     _add_fleet_tools(sub)  # certs, router
     schema.add_parser(sub)
     return parser
@@ -67,6 +68,19 @@ def _add_exporter(sub) -> None:
         p, prefix_help="key pattern of the bridges (default: *, every one-level prefix)", default_prefix="*", timeout=False
     )
     p.set_defaults(func=exporter.run)
+
+
+def _add_foxglove(sub) -> None:
+    from .. import foxglove
+
+    p = sub.add_parser("foxglove", help="serve live telemetry and commands to Foxglove (its WebSocket protocol)")
+    foxglove.add_arguments(p)
+    add_client_arguments(
+        p,
+        prefix_help="key prefix of the robot, or a pattern such as 'fleet/*' for several "
+        "(default: $MCU_BRIDGE_PREFIX, the config file's, or mcu)",
+    )
+    p.set_defaults(func=foxglove.run)
 
 
 def _add_fleet_tools(sub) -> None:
