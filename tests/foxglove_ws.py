@@ -7,11 +7,15 @@
   `advertise` / `unadvertise` (channels), `advertiseServices` /
   `unadvertiseServices`, `serviceCallFailure`, `status`; from the client
   `subscribe` / `unsubscribe`;
+- text frames from the client with `clientPublish`: `advertise`
+  (channels: id, topic, encoding, schemaName) and `unadvertise`
+  (channelIds);
 - binary frames start with an opcode byte; integers are little-endian:
   server `messageData` 0x01 (u32 subscription id, u64 log time ns,
   payload) and `serviceCallResponse` 0x03 (u32 service id, u32 call id,
-  u32 encoding length, encoding, payload); client `serviceCallRequest`
-  0x02 with the same layout as the response.
+  u32 encoding length, encoding, payload); client `messageData` 0x01 (u32
+  client channel id, payload) and `serviceCallRequest` 0x02 with the same
+  layout as the response.
 
 Also a decoder of `foxglove.FrameTransform` in protobuf (its field numbers
 from Foxglove's schema), enough to read a pose.
@@ -33,6 +37,7 @@ import websockets
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 
 OP_MESSAGE_DATA = 0x01  # server -> client
+OP_CLIENT_MESSAGE_DATA = 0x01  # client -> server
 OP_SERVICE_CALL_REQUEST = 0x02  # client -> server
 OP_SERVICE_CALL_RESPONSE = 0x03  # server -> client
 
@@ -166,6 +171,25 @@ class FoxgloveClient:
     async def unsubscribe(self, sub: Subscription) -> None:
         await self.ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [sub.id]}))
         self._subs.pop(sub.id, None)
+
+    async def advertise(self, topic: str, *, encoding: str = "json", schema_name: str = "") -> int:
+        """A client channel (the server must have `clientPublish`); its id."""
+        channel_id = next(self._ids)
+        channel = {"id": channel_id, "topic": topic, "encoding": encoding, "schemaName": schema_name}
+        await self.ws.send(json.dumps({"op": "advertise", "channels": [channel]}))
+        return channel_id
+
+    async def publish(self, channel_id: int, payload: bytes | dict) -> None:
+        if isinstance(payload, dict):
+            payload = json.dumps(payload).encode()
+        await self.ws.send(struct.pack("<BI", OP_CLIENT_MESSAGE_DATA, channel_id) + payload)
+
+    async def unadvertise(self, channel_id: int) -> None:
+        await self.ws.send(json.dumps({"op": "unadvertise", "channelIds": [channel_id]}))
+
+    def abort(self) -> None:
+        """Drop the TCP connection without a closing handshake (a crash, a pulled cable)."""
+        self.ws.transport.abort()
 
     async def call(self, name: str, payload: bytes | dict, *, encoding: str = "json", timeout: float = 10.0) -> bytes:
         """The response payload, or ServiceCallFailed with the server's message."""

@@ -288,6 +288,54 @@ async def test_commands_are_services_that_reach_the_mcu(tmp_path):
                     assert time.monotonic() < deadline, "the robot was not stopped when the foxglove server ended"
 
 
+async def test_teleop_drives_and_a_client_that_goes_away_stops_the_robot():
+    # No watchdog: a stop the robot gets is the foxglove server's own.
+    async with Daemon("--simulate", "--motion-timeout", "0") as d:
+        await d.connect()
+        await d.wait_state("connected")
+        p = d.prefix
+        async with FoxgloveServer(d.zport, p) as fx:
+            assert "clientPublish" in fx.client.server_info["capabilities"]
+            with Subscription(d.session, f"{p}/data", maxlen=1000) as zsub:
+
+                async def wheels(pred, what: str, timeout: float = 5.0, each=None) -> list[float]:
+                    """The wheel targets of the first frame where `pred` holds (`each()` between frames)."""
+                    deadline = time.monotonic() + timeout
+                    while True:
+                        if each is not None:
+                            await each()
+                        with contextlib.suppress(asyncio.TimeoutError):
+                            targets = json.loads((await zsub.next(0.2)).payload.to_bytes())["motors_target_velocity"]
+                            if pred(targets):
+                                return targets
+                        assert time.monotonic() < deadline, f"{what}: not within {timeout} s"
+
+                # What the wheels do for x 0.3, y 0.1, rotation 0.5, asked directly.
+                velocity = {"x": 0.3, "y": 0.1, "rotation": 0.5}
+                ok, _ = await query(d.session, f"{p}/cmd/inverse_kinematics", velocity)
+                assert ok
+                expected = await wheels(any, "driven directly")
+                await query(d.session, f"{p}/cmd/inverse_kinematics", {"x": 0.0, "y": 0.0, "rotation": 0.0})
+                await wheels(lambda t: not any(t), "stopped directly")
+
+                twist = {"linear": {"x": 0.3, "y": 0.1, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": 0.5}}
+                for ending in ("unadvertises its channel", "disconnects without a word"):
+                    async with await FoxgloveClient.connect(fx.url) as teleop:
+                        channel = await teleop.advertise(f"{p}/cmd_vel", schema_name="geometry_msgs/Twist")
+                        # As the Teleop panel does: publish at its rate while a button is held.
+                        got = await wheels(any, "driven by teleop", each=lambda: teleop.publish(channel, twist))
+                        assert got == pytest.approx(expected), (got, expected)
+                        if ending == "disconnects without a word":
+                            teleop.abort()
+                        else:
+                            await teleop.unadvertise(channel)
+                        await wheels(lambda t: not any(t), f"stopped when the teleop client {ending}")
+
+            code, err = await fx.stop(signal.SIGTERM)
+            assert code == 0, err
+            assert "Traceback" not in err, err
+
+
 async def test_a_pattern_serves_every_robot_of_a_fleet():
     group = unique_prefix("fox")
     async with Router() as router:

@@ -6,7 +6,9 @@ exporter; the daemon stays lean.
 - every key a bridge publishes is a channel whose topic is the Zenoh key,
   with the JSON payload passed through and the project's JSON Schema;
 - the odometry is also a `foxglove.FrameTransform` on `<prefix>/tf`;
-- every command is a Foxglove service `<prefix>/cmd/<name>`.
+- every command is a Foxglove service `<prefix>/cmd/<name>`;
+- a client publishing a `geometry_msgs/Twist` on `<prefix>/cmd_vel` (the
+  Teleop panel) drives the robot, which is stopped when it goes away.
 
 Needs the optional extra: `pip install 'mcu-bridge[foxglove]'` (the
 official foxglove-sdk). This module does not import it, so `--help` and

@@ -5,7 +5,7 @@ is one plain line and exit 1, or 2 for a listen address that cannot be).
 
 Zenoh's callbacks only hand each sample to the SDK (topics.py) and each new
 robot to the loop; the SDK's own threads serve the sockets. The event loop
-runs the service calls and waits for the signal.
+runs the service calls and the teleop commands, and waits for the signal.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from ..common.session import ConfigError
 from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
 from .catalog import KEY_SCHEMAS, Catalog
 from .services import CommandServices
+from .teleop import Teleop
 from .topics import Topics, log_time
 
 log = logging.getLogger("mcu_bridge.foxglove")
@@ -88,7 +89,7 @@ def _where(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
-def listen(host: str, port: int, prefix: str, context: foxglove.Context) -> WebSocketServer:
+def listen(host: str, port: int, prefix: str, context: foxglove.Context, teleop: Teleop) -> WebSocketServer:
     """The SDK's server on exactly `host`. Raises ListenError with the line to print."""
     where = _where(host, port)
     try:
@@ -96,8 +97,9 @@ def listen(host: str, port: int, prefix: str, context: foxglove.Context) -> WebS
             name=f"mcu-bridge {prefix}",
             host=host,
             port=port,
-            capabilities=[Capability.Services],
+            capabilities=[Capability.Services, Capability.ClientPublish],
             supported_encodings=["json"],
+            server_listener=teleop,
             context=context,
         )
     except RuntimeError as e:  # the SDK's FoxgloveError: a message, no errno attribute
@@ -121,8 +123,9 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
         loop.add_signal_handler(sig, stop.set)
 
     context = foxglove.Context()
+    teleop = Teleop(loop)  # the server's listener: it exists before the robots' clients do
     try:
-        server = await asyncio.to_thread(listen, host, port, args.prefix, context)  # a host name may need DNS
+        server = await asyncio.to_thread(listen, host, port, args.prefix, context, teleop)  # a host name may need DNS
     except ListenError as e:
         print(f"mcu-bridge: {e.line}", file=sys.stderr)
         return e.code
@@ -145,6 +148,7 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
             services = CommandServices(server, catalog, client.session, timeout=args.timeout)
             if not is_pattern(args.prefix):
                 services.add_robot(args.prefix)  # the robot named: its services before it is up
+            teleop.attach(services.client)
 
             def on_robot(robot: str) -> None:  # on a Zenoh thread
                 with contextlib.suppress(RuntimeError):  # the loop has closed
@@ -157,6 +161,7 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
                 await stop.wait()
             finally:
                 await asyncio.to_thread(feed.close)
+                await teleop.close()  # a stop just handed over goes out first
                 await services.close()
         finally:
             await client.close()

@@ -72,6 +72,10 @@ class CommandServices:
         self._server.add_services([self._service(robot, name, client) for name in COMMANDS])
         log.info("services of %s: %s/cmd/*", robot, robot)
 
+    def client(self, robot: str) -> McuClient | None:
+        """The client of a robot served here (teleop drives through it too)."""
+        return self._clients.get(robot)
+
     def _service(self, robot: str, name: str, client: McuClient) -> Service:
         request, reply = request_schema_name(name), reply_schema_name(name)
         schema = ServiceSchema(
