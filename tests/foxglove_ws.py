@@ -115,7 +115,11 @@ class FoxgloveClient:
                     raise
                 await asyncio.sleep(0.1)
         client = cls(ws)
-        await client.until(lambda: client.server_info is not None, timeout, "serverInfo")
+        try:
+            await client.until(lambda: client.server_info is not None, timeout, "serverInfo")
+        except BaseException:
+            await client.close()
+            raise
         return client
 
     async def close(self) -> None:
