@@ -88,20 +88,36 @@ def _attachment(sample) -> dict:
     return json.loads(sample.attachment.to_bytes())
 
 
-async def _zenoh_frames_until(zsub: Subscription, last, timeout: float = 5.0) -> list[tuple[int, int, bytes]]:
-    """(seq, rx_ns, payload) of every sample, up to the one equal to the
-    Foxglove message `last` (same payload, rx_ns its log time)."""
-    frames = []
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            sample = await zsub.next(max(deadline - time.monotonic(), 0.01))
-        except asyncio.TimeoutError:
-            raise AssertionError(f"no Zenoh frame has log time {last.log_time} and payload {last.payload[:120]!r}") from None
+class ZenohFrames:
+    """The test's own Zenoh subscriber of one key: (seq, rx_ns, payload) of
+    every sample it got, in order."""
+
+    def __init__(self, session, key: str) -> None:
+        self._sub = Subscription(session, key, maxlen=5000)
+        self.seen: list[tuple[int, int, bytes]] = []
+
+    def __enter__(self) -> ZenohFrames:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._sub.__exit__(*exc)
+
+    async def next(self, timeout: float = 5.0) -> tuple[int, int, bytes]:
+        sample = await self._sub.next(timeout)
         att = _attachment(sample)
-        frames.append((att["seq"], att["rx_ns"], sample.payload.to_bytes()))
-        if (att["rx_ns"], frames[-1][2]) == (last.log_time, last.payload):
-            return frames
+        self.seen.append((att["seq"], att["rx_ns"], sample.payload.to_bytes()))
+        return self.seen[-1]
+
+    async def until(self, last, timeout: float = 5.0) -> list[tuple[int, int, bytes]]:
+        """Every frame, up to the one the Foxglove message `last` is (same
+        payload, rx_ns its log time)."""
+        deadline = time.monotonic() + timeout
+        while not self.seen or self.seen[-1][1:] != (last.log_time, last.payload):
+            try:
+                await self.next(max(deadline - time.monotonic(), 0.01))
+            except asyncio.TimeoutError:
+                raise AssertionError(f"no Zenoh frame has log time {last.log_time} and payload {last.payload[:120]!r}") from None
+        return self.seen
 
 
 def _seqs_of(messages, frames) -> list[int]:
@@ -133,10 +149,17 @@ async def test_every_key_is_a_channel_with_the_bridges_payload_schema_and_rx_ns(
         async with FoxgloveServer(d.zport, p) as fx:
             c = fx.client
             assert c.ws.subprotocol == "foxglove.sdk.v1"
-            # A get's reply frame is published under its key: that key's channel opens with it.
-            for name in REPLIES:
-                ok, body = await query(d.session, f"{p}/cmd/{name}")
-                assert ok, body
+            # A get's reply frame is published under its key: that key's channel opens
+            # with it (asked again while the server's Zenoh subscriptions may not be live yet).
+            for name, schema in REPLIES.items():
+                key = schema.removeprefix("message.")
+                deadline = time.monotonic() + 15
+                while c.channel_by_topic(f"{p}/{key}") is None:
+                    assert time.monotonic() < deadline, f"no channel {p}/{key}"
+                    ok, body = await query(d.session, f"{p}/cmd/{name}")
+                    assert ok, body
+                    with contextlib.suppress(AssertionError):
+                        await c.channel(f"{p}/{key}", timeout=1.0)
             for key, schema in KEYS.items():
                 ch = await c.channel(f"{p}/{key}")
                 assert (ch.encoding, ch.schema_encoding, ch.schema_name) == ("json", "jsonschema", schema), ch
@@ -146,10 +169,11 @@ async def test_every_key_is_a_channel_with_the_bridges_payload_schema_and_rx_ns(
             assert sorted(ch.topic for ch in c.channels.values()) == sorted([f"{p}/{k}" for k in KEYS] + [f"{p}/tf"])
 
             # Telemetry: each message is a frame of the bridge, byte for byte, logged at its rx_ns, none left out.
-            with Subscription(d.session, f"{p}/data", maxlen=5000) as zsub:
+            with ZenohFrames(d.session, f"{p}/data") as zf:
+                await zf.next()  # from here on the bridge sends the test every frame too
                 sub = await c.subscribe(await c.channel(f"{p}/data"))
                 messages = [await sub.next() for _ in range(60)]
-                frames = await _zenoh_frames_until(zsub, messages[-1])
+                frames = await zf.until(messages[-1])
             seqs = _seqs_of(messages, frames)
             assert seqs == list(range(seqs[0], seqs[0] + len(messages))), seqs
             by_seq = {s: payload for s, _, payload in frames}
@@ -158,21 +182,29 @@ async def test_every_key_is_a_channel_with_the_bridges_payload_schema_and_rx_ns(
             await c.unsubscribe(sub)
 
             # The status and a get's reply, the same way.
-            with Subscription(d.session, f"{p}/status") as zsub:
+            with ZenohFrames(d.session, f"{p}/status") as zf:
+                await zf.next()
                 sub = await c.subscribe(await c.channel(f"{p}/status"))
                 m = await sub.next(5)
-                frames = await _zenoh_frames_until(zsub, m)
+                await zf.until(m)
                 assert json.loads(m.payload)["state"] == "connected"
-            with Subscription(d.session, f"{p}/pid") as zsub:
-                sub = await c.subscribe(await c.channel(f"{p}/pid"))
-                m, deadline = None, time.monotonic() + 10
-                while m is None:  # no reply says when the server has read the subscribe: ask until one comes
-                    assert time.monotonic() < deadline, "no pid frame on the Foxglove channel"
-                    _, gains = await query(d.session, f"{p}/cmd/get_pid")
+
+            async def a_pid_frame(more):
+                """get_pid until `more()` has one (no reply says when a subscription is live)."""
+                deadline = time.monotonic() + 10
+                while True:
+                    assert time.monotonic() < deadline, "no pid frame"
+                    await query(d.session, f"{p}/cmd/get_pid")
                     with contextlib.suppress(asyncio.TimeoutError):
-                        m = await sub.next(1)
-                frames = await _zenoh_frames_until(zsub, m)
-                assert json.loads(m.payload) == gains
+                        return await more()
+
+            with ZenohFrames(d.session, f"{p}/pid") as zf:
+                await a_pid_frame(lambda: zf.next(1))
+                sub = await c.subscribe(await c.channel(f"{p}/pid"))
+                m = await a_pid_frame(lambda: sub.next(1))
+                await zf.until(m)
+            _, gains = await query(d.session, f"{p}/cmd/get_pid")
+            assert json.loads(m.payload) == gains
 
             # The odometry: driven forward while turning, the transform moves as the frames say.
             tsub = await c.subscribe(tf)
@@ -358,10 +390,11 @@ async def test_a_pattern_serves_every_robot_of_a_fleet():
 
                 # Each robot's frames on its own channels, in its own frames of reference.
                 for d in (r1, r2):
-                    with Subscription(r1.session, f"{d.prefix}/data", maxlen=1000) as zsub:
+                    with ZenohFrames(r1.session, f"{d.prefix}/data") as zf:
+                        await zf.next()
                         sub = await c.subscribe(await c.channel(f"{d.prefix}/data"))
                         m = await sub.next()
-                        _seqs_of([m], await _zenoh_frames_until(zsub, m))
+                        _seqs_of([m], await zf.until(m))
                         await c.unsubscribe(sub)
                     tsub = await c.subscribe(await c.channel(f"{d.prefix}/tf"))
                     t = decode_frame_transform((await tsub.next()).payload)
