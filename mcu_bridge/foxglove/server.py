@@ -160,13 +160,16 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
             try:
                 await stop.wait()
             finally:
+                # No client can call or drive from here on; a teleop client
+                # the server drops is stopped like one that left.
+                await asyncio.to_thread(server.stop)
                 await asyncio.to_thread(feed.close)
-                await teleop.close()  # a stop just handed over goes out first
-                await services.close()
+                await teleop.close()
+                await services.close()  # and each robot driven from here gets its stop
         finally:
             await client.close()
     finally:
-        await asyncio.to_thread(server.stop)
+        await asyncio.to_thread(server.stop)  # again, on the early returns: a no-op when stopped
     return 0
 
 

@@ -66,6 +66,7 @@ class Teleop:
         self._pending: dict[str, tuple[float, float, float]] = {}
         self._senders: dict[str, asyncio.Task] = {}
         self._warned: set[tuple[str, str]] = set()  # (robot, error code): said once, not at the panel's rate
+        self._closed = False
 
     def attach(self, robot_client: Callable[[str], McuClient | None]) -> None:
         """Where a robot's client comes from (None: not a robot this server serves)."""
@@ -103,7 +104,7 @@ class Teleop:
 
     def _drive(self, key: tuple[int, int], velocity: tuple[float, float, float]) -> None:
         robot = self._channels.get(key)
-        if robot is not None:
+        if robot is not None and not self._closed:
             self._send(robot, velocity)
 
     def _gone(self, key: tuple[int, int]) -> None:
@@ -134,7 +135,9 @@ class Teleop:
                 log.log(logging.WARNING if first else logging.DEBUG, "teleop of %s: %s", robot, e)
 
     async def close(self) -> None:
-        """Let the commands already handed over (a last stop) go out."""
+        """Drive no more; let the commands already handed over (a last stop) go out."""
+        self._closed = True
+        await asyncio.sleep(0)  # the callbacks the SDK handed over before it stopped
         tasks = [t for t in self._senders.values() if not t.done()]
         if tasks:
             await asyncio.wait(tasks, timeout=5.0)
