@@ -67,7 +67,9 @@ class FoxgloveServer:
     async def stop(self, sig: int = signal.SIGTERM) -> tuple[int, str]:
         self.proc.send_signal(sig)
         code = await reap(self.proc, 15)
-        return code, (await self.proc.stderr.read()).decode()
+        err = (await self.proc.stderr.read()).decode()
+        _clean_log(err)
+        return code, err
 
     async def __aexit__(self, *exc) -> None:
         if self.client is not None:
@@ -76,6 +78,14 @@ class FoxgloveServer:
             self.proc.send_signal(signal.SIGTERM)
         if self.proc is not None:
             await reap(self.proc)
+            if exc[0] is None and not self.proc.stderr.at_eof():
+                _clean_log((await self.proc.stderr.read()).decode())
+
+
+def _clean_log(err: str) -> None:
+    # A callback the SDK cannot find, or an exception, is a bug even when the
+    # data still flows.
+    assert "Callback failed" not in err and "Traceback" not in err, err[-3000:]
 
 
 async def _schema_files(tmp_path) -> dict[str, dict]:

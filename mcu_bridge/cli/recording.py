@@ -218,7 +218,8 @@ async def record(client, args) -> int:
             session.declare_subscriber(selector, on_sample),
             session.liveliness().declare_subscriber(selector, on_token, history=True),
         ]
-        print(f"mcu-bridge record: recording {selector} into {path} (Ctrl-C ends)", file=sys.stderr)
+        ends = f"for {args.duration:g} s, or until Ctrl-C" if args.duration else "until Ctrl-C"
+        print(f"mcu-bridge record: recording {selector} into {path} {ends}", file=sys.stderr)
         try:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(stop.wait(), args.duration)

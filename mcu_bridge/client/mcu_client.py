@@ -175,8 +175,12 @@ class McuClient:
                 raise McuError("internal", body.decode("utf-8", "replace")) from None
             raise McuError(err.error, err.message)
         if time.monotonic() - started < self.timeout * 0.9:
-            # Zenoh ended the query early: no queryable matches it at all.
-            raise McuError("no_reply", f"no bridge serves {selector} (none with prefix {self.prefix!r} is reachable)")
+            # Zenoh ended the query early: no queryable matches it at all, or
+            # a secure router's policy let none see it.
+            raise McuError(
+                "no_reply",
+                f"no bridge serves {selector} (none with prefix {self.prefix!r} is reachable, or this identity may not send it)",
+            )
         raise McuError("no_reply", f"no bridge answered {selector} within {self.timeout:g} s")
 
     async def software_emergency_stop(self, enabled: bool) -> None:

@@ -87,6 +87,14 @@ class Teleop:
         # Also called for each of a client's channels when it disconnects.
         self._hand(self._gone, (client.id, client_channel_id))
 
+    # The SDK calls these for every listener, whatever it serves: a missing
+    # one is an ERROR line in the log at each subscription.
+    def on_subscribe(self, client, channel) -> None:
+        pass
+
+    def on_unsubscribe(self, client, channel) -> None:
+        pass
+
     def _hand(self, fn, *args) -> None:
         try:
             self._loop.call_soon_threadsafe(fn, *args)
