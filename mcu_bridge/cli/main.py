@@ -1,10 +1,12 @@
 """The `mcu-bridge` command: the parser, and the dispatch to a subcommand.
 
 Each subcommand lives in a module of its own with `add_parser(sub)`, which
-registers it and the function that runs it; the simulator, the dashboard
-and the fleet tools bring their own `add_arguments` and `run`. Nothing
-imports this module back. Heavy imports (Zenoh, NiceGUI) wait until a
-subcommand runs, so `--help` and usage errors stay quick.
+registers it and the function that runs it; the simulator, the dashboard,
+the Foxglove server, the exporter and the fleet tools bring their own
+`add_arguments` and `run`. Nothing imports this module back. The heaviest
+parts (the daemon, NiceGUI, foxglove-sdk, prometheus_client, rosbags) are
+imported only by the subcommand that runs them; Zenoh itself comes with the
+client helpers.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Where the client commands (call, watch, status, list, teleop, record,
-replay, dashboard) find the bridge: the same sources as `mcu-bridge run`.
+replay, dashboard, foxglove, exporter) find the bridge: the same sources as `mcu-bridge run`.
 
 `--config FILE` / `MCU_BRIDGE_CONFIG`, `MCU_BRIDGE_PREFIX`,
 `MCU_BRIDGE_CONNECT`, `MCU_BRIDGE_ZENOH_CONFIG`, then the flags, in the

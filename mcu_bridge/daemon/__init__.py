@@ -9,6 +9,7 @@ Zenoh.
 - `prefix_guard`: one bridge per prefix (the alive check, the start race)
 - `status_reporter`: the status document, its loop, stall and link watching
 - `zenoh_glue`: the small Zenoh helpers those share
+- `notify`: systemd's notify protocol (READY, STATUS, WATCHDOG, STOPPING)
 - `bridge`: composes them and owns the start and shutdown order
 
 It imports `protocol/` and `common/`; `ros2/` and `sim/` only when asked for.

@@ -11,15 +11,33 @@ and owns what must happen in order, here in one place: the start and the
 shutdown. Zenoh calls back on its own threads; every callback only hands
 the object to the event loop (`call_soon_threadsafe`) and returns.
 
-Start order is chosen for safety: the serial link opens first (it writes a
-stop before anything else, so a bridge restarted after a crash stops the
-robot even while its Zenoh router is unreachable), then the Zenoh session
-(retried in client mode until a router answers), then the check that no
-other bridge serves the prefix, and only then the queryables.
+Start order (`_start`), chosen for safety:
 
-Shutdown order too: first the closing state (nothing that moves is
-accepted or written any more), then the final stop, the last command
-written, and only then the Zenoh side goes.
+1. the simulator, with `--simulate`;
+2. the serial link and the command router: the link writes a stop before
+   anything else on every connect (a read-only bridge only watches), so a
+   bridge restarted after a crash stops the robot even while its Zenoh
+   router is unreachable;
+3. systemd's notify task, under `Type=notify` (notify.py);
+4. the Zenoh session, retried in client mode until a router answers;
+5. the check that no other bridge serves the prefix (prefix_guard.py);
+6. the publishers, the alive and connected tokens, the queryables, the
+   ROS 2 side with `--ros2`, the status loop; then `ready`.
+
+Shutdown order (`_shutdown`):
+
+1. the closing state: from here nothing that moves is accepted or written;
+2. the ROS 2 side, so no ROS command arrives any more;
+3. the final stop, the last command written (waiting briefly for a link
+   that is down to come back, since its reconnect writes the stop first);
+4. the queryables and the tokens go, queries in flight are cancelled;
+5. the router and the link close, the tasks are cancelled;
+6. puts and replies drain off the loop, bounded; the session closes.
+
+Three things here are called a watchdog: the motion watchdog (router.py:
+a motion command holds for `motion_timeout`, then a stop), systemd's
+(notify.py: pings from this event loop), and the link's silence watch
+(serial_link.py: no frame for `silence_timeout` resets the port).
 """
 
 from __future__ import annotations
@@ -313,8 +331,7 @@ class Bridge:
         await self.ready.wait()
         if self.cfg.reset_transform_on_connect:
             with contextlib.suppress(RequestError):
-                # An operator setting, not a user command: read-only does not apply.
-                await router._write(ResetTransform())
+                await router.write_setting(ResetTransform())
         try:
             await router.execute(GetSerialNumber())
         except RequestError as e:

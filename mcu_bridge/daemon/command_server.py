@@ -30,7 +30,7 @@ from .reply_sender import ReplySender
 from .zenoh_glue import JSON, on_loop
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
-log = logging.getLogger(f"{__package__}.bridge")
+log = logging.getLogger(__name__)
 
 OK_JSON = msgspec.json.encode(OkReply())
 #: Commands being executed at once; beyond this a query is answered `busy`

@@ -29,7 +29,7 @@ from ..common.zenoh_async import get_replies
 from .zenoh_glue import on_loop, zenoh_links
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
-log = logging.getLogger(f"{__package__}.bridge")
+log = logging.getLogger(__name__)
 
 #: How long the start waits for an answer to "is another bridge alive here?".
 ALIVE_CHECK_TIMEOUT = 2.0

@@ -28,7 +28,7 @@ from ..protocol import FRAME_KEY, McuData, McuSerialNumber
 from .zenoh_glue import JSON, attachment
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
-log = logging.getLogger(f"{__package__}.bridge")
+log = logging.getLogger(__name__)
 
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 #: Puts waiting for a blocked subscriber ("block" congestion) before new ones are dropped.

@@ -222,6 +222,13 @@ class CommandRouter:
             "timeout", f"{cmd.name}: not written within motion_timeout ({self.motion_timeout:g} s); dropped as stale"
         )
 
+    async def write_setting(self, cmd: Command) -> None:
+        """An operator's setting the daemon itself sends (reset_transform_on_
+        connect), not a user's command: through the same encoder and the same
+        closing check, but not refused in read-only mode and not counted as a
+        client's command."""
+        await self._write(cmd)
+
     async def _write(self, cmd: Command) -> None:
         if self.closing:  # a get's retry, or a command that raced the shutdown
             raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")

@@ -412,7 +412,7 @@ class SerialLink:
         self.last_error = None
         log.info("serial link up on %s", device)
         writer = asyncio.create_task(self._writer(transport, protocol), name="serial-writer")
-        watchdog = asyncio.create_task(self._silence_watch(transport), name="serial-silence")
+        silence = asyncio.create_task(self._silence_watch(transport), name="serial-silence")
         try:
             self.on_state(True)
             # The writer only returns once the link is lost or reset; if it
@@ -430,9 +430,9 @@ class SerialLink:
         finally:
             self.connected = False
             self.connected_since = None
-            for task in (writer, watchdog):
+            for task in (writer, silence):
                 task.cancel()
-            for task in (writer, watchdog):
+            for task in (writer, silence):
                 # A failed writer was raised above already; here only wait.
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task

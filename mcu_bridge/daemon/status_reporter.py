@@ -25,7 +25,7 @@ from ..common.status import BridgeStatus, RateMeter
 from .zenoh_glue import JSON, attachment, zenoh_links
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
-log = logging.getLogger(f"{__package__}.bridge")
+log = logging.getLogger(__name__)
 
 #: A connected link with no frame for this long is reported as stalled.
 STALL_AFTER = 0.5

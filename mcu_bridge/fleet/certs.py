@@ -4,7 +4,7 @@ for each identity a Zenoh client config that uses them.
 `mcu-bridge certs init DIR` makes the CA; `mcu-bridge certs issue DIR NAME
 --role ROLE` makes an identity and records it in DIR/fleet.json, the registry
 from which `mcu-bridge router --secure DIR` builds its access-control policy
-(see zenoh_router.py). Keys are ECDSA P-256, written 0600.
+(see router.py here). Keys are ECDSA P-256, written 0600.
 
 Zenoh's TLS stack (rustls/webpki) rejects certificates without v3 extensions,
 so every certificate here carries basic constraints, key usage, extended key
