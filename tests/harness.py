@@ -1,13 +1,18 @@
 """Shared test plumbing: free loopback ports, unique key prefixes, Zenoh
 sessions with multicast scouting off, and a bridge running in-process on a
-real pty with the simulator behind it."""
+real pty with the simulator behind it.
+
+The bridge helper hides nothing: leaving its block re-raises what ended
+the bridge's task, and a shutdown that does not finish within
+`SHUTDOWN_WITHIN` fails the test."""
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import itertools
 import json
 import os
+import random
 import socket
 import time
 import tty
@@ -20,6 +25,12 @@ from mcu_bridge.common.config import build_config
 from mcu_bridge.common.session import zenoh_config
 from mcu_bridge.common.zenoh_async import Subscription, get_replies
 from mcu_bridge.daemon.bridge import Bridge
+from mcu_bridge.protocol import GetMagCalibration, GetSerialNumber
+
+#: Seconds a bridge has to shut down once told to. Its own steps are bounded
+#: (a final stop, queries in flight, the session close), and an idle bridge
+#: on the simulator takes well under a second; 5 s holds on a loaded machine.
+SHUTDOWN_WITHIN = 5.0
 
 
 async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
@@ -31,10 +42,31 @@ async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
         await asyncio.sleep(0.01)
 
 
+def _port_block() -> range:
+    """Ports this process hands out: below the kernel's ephemeral range (so no
+    outgoing connection takes one between `free_port` and its bind), and one
+    block per pytest-xdist worker (so two workers never pick the same)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    n = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
+    base = 20000 + (n % 6) * 2000
+    return range(base, base + 2000)
+
+
+_PORTS = _port_block()
+_next_port = itertools.count(random.randrange(len(_PORTS)))
+
+
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback TCP port nobody listens on (nor lingers on, in TIME_WAIT)."""
+    for _ in range(len(_PORTS)):
+        port = _PORTS[next(_next_port) % len(_PORTS)]
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in {_PORTS}")
 
 
 def unique_prefix(tag: str = "t") -> str:
@@ -68,11 +100,18 @@ async def query(session, selector: str, payload: bytes | dict | None = None, tim
 
 
 class RunningBridge:
-    """A Bridge in this event loop, listening on a free loopback port."""
+    """A Bridge in this event loop, listening on a free loopback port.
 
-    def __init__(self, port_path: str, *, prefix: str | None = None, zport: int | None = None, **options):
+    `async with` starts it and waits until it serves; leaving the block stops
+    it and fails the test if the shutdown takes longer than `shutdown_within`
+    or if `Bridge.run` raised (unless `expect_failure` said which exception
+    is the point of the test, and then it must be that one)."""
+
+    def __init__(self, port_path: str, *, prefix: str | None = None, zport: int | None = None,
+                 shutdown_within: float = SHUTDOWN_WITHIN, **options):
         self.prefix = prefix or unique_prefix()
         self.zport = zport or free_port()
+        self.shutdown_within = shutdown_within
         values = {
             "port": str(port_path),
             "prefix": self.prefix,
@@ -87,15 +126,26 @@ class RunningBridge:
         self.stop = asyncio.Event()
         self.task: asyncio.Task | None = None
         self.session: zenoh.Session | None = None
+        self._expected: type[BaseException] | None = None
+
+    def expect_failure(self, exc_type: type[BaseException]) -> None:
+        """This bridge is meant to end with `exc_type`: leaving the block then
+        checks that it did, instead of failing because it did."""
+        self._expected = exc_type
 
     async def __aenter__(self) -> RunningBridge:
         self.task = asyncio.create_task(self.bridge.run(self.stop))
         # Wait for the Zenoh side to be up before connecting a client to it.
         ready = asyncio.ensure_future(self.bridge.ready.wait())
         await asyncio.wait({ready, self.task}, timeout=10, return_when=asyncio.FIRST_COMPLETED)
+        ready.cancel()
         if self.task.done():
-            ready.cancel()
-            self.task.result()
+            self.task.result()  # raises what ended it
+            raise AssertionError("Bridge.run returned before it served")
+        if not self.bridge.ready.is_set():
+            self.stop.set()
+            await asyncio.wait({self.task}, timeout=self.shutdown_within)
+            raise AssertionError("the bridge did not serve within 10 s")
         self.session = await open_session(self.zport)
         return self
 
@@ -120,13 +170,84 @@ class RunningBridge:
     def subscribe(self, key: str, **kw) -> Subscription:
         return Subscription(self.session, f"{self.prefix}/{key}", **kw)
 
-    async def __aexit__(self, *exc) -> None:
+    async def finish(self) -> BaseException | None:
+        """Stop the bridge and wait for `run` to end: what it raised, or None.
+        AssertionError if it does not end within `shutdown_within`."""
         self.stop.set()
-        if self.task is not None:
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self.task, 10)
-        if self.session is not None:
-            await asyncio.to_thread(self.session.close)
+        done, _ = await asyncio.wait({self.task}, timeout=self.shutdown_within)
+        if not done:
+            self.task.cancel()
+            await asyncio.wait({self.task}, timeout=self.shutdown_within)
+            raise AssertionError(f"the bridge's shutdown hung: still running {self.shutdown_within:g} s after the stop")
+        return None if self.task.cancelled() else self.task.exception()
+
+    async def __aexit__(self, exc_type, exc, tb) -> None:
+        try:
+            if self.task is None:
+                return
+            if exc is not None:
+                # The test failed already: its error is the one to see; what
+                # the bridge did on the way out goes along with it.
+                try:
+                    ended = await self.finish()
+                except AssertionError as hung:
+                    exc.add_note(str(hung))
+                else:
+                    if ended is not None and not isinstance(ended, self._expected or ()):
+                        exc.add_note(f"and Bridge.run raised {type(ended).__name__}: {ended}")
+                return
+            ended = await self.finish()
+            if self._expected is not None:
+                assert isinstance(ended, self._expected), (
+                    f"Bridge.run was expected to raise {self._expected.__name__}, but "
+                    + (f"raised {type(ended).__name__}: {ended}" if ended is not None else "it ended cleanly")
+                )
+            elif ended is not None:
+                raise ended
+        finally:
+            if self.session is not None:
+                await asyncio.to_thread(self.session.close)
+
+
+#: The command `written_so_far` writes: no reply on 2025-11 firmware, no state.
+MARKER = GetMagCalibration()
+
+
+async def written_so_far(mcu, timeout: float = 5.0) -> int:
+    """How many commands the simulator had received before a marker written
+    now to its port from a file descriptor of our own; the marker is left
+    out. The pty keeps the order of writes, so `mcu.commands[:n]` holds all
+    that any process wrote to the port before this call, however late the
+    simulator reads it: a "nothing more was written" check waits for this
+    positive marker instead of sleeping and hoping. (For a writer that has
+    ended: a live bridge may write more at any time; see `via_bridge`.)"""
+    start = len(mcu.commands)
+    fd = os.open(mcu.path, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        os.write(fd, MARKER.encode())
+    finally:
+        os.close(fd)
+    deadline = time.monotonic() + timeout
+    while True:
+        for i in range(start, len(mcu.commands)):
+            if mcu.commands[i][1] == MARKER:
+                return i
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the marker written to {mcu.path} did not reach the simulator within {timeout} s")
+        await asyncio.sleep(0.005)
+
+
+async def via_bridge(rb: RunningBridge, mcu, since: int) -> list:
+    """The commands the simulator received from index `since` on, up to (not
+    including) a get_serial_number sent through the bridge now and answered:
+    the bridge writes in order, so whatever it was going to write before
+    that is in the list. The positive marker a "nothing reached the MCU"
+    check waits for."""
+    ok, body = await rb.call("get_serial_number")
+    assert ok, body
+    marker = max(i for i, (_, c) in enumerate(mcu.commands) if isinstance(c, GetSerialNumber))
+    assert marker >= since
+    return [c for _, c in mcu.commands[since:marker]]
 
 
 async def fill_pty(fd: int) -> None:

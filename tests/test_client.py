@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from harness import RunningBridge, endpoint, until
+from harness import RunningBridge, endpoint, unique_prefix, until
 
 from mcu_bridge.client import McuClient, McuError
 from mcu_bridge.protocol import InverseKinematics, McuData, McuPid, McuSerialNumber
@@ -53,7 +53,7 @@ async def test_client_errors(rig):
         with pytest.raises(McuError) as e:
             await robot.call("motor", motor=4, velocity=1.0)  # refused by the bridge
         assert e.value.code == "invalid_request"
-    async with McuClient("mcub-test/nobody-here", connect=[endpoint(rb.zport)], timeout=1) as robot:
+    async with McuClient(unique_prefix("nobody"), connect=[endpoint(rb.zport)], timeout=1) as robot:
         with pytest.raises(McuError) as e:
             await robot.get_pid()
         assert e.value.code == "no_reply"

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 import zenoh
-from harness import endpoint, free_port, query, unique_prefix
+from harness import endpoint, free_port, query, unique_prefix, until, written_so_far
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.common.zenoh_async import Subscription
@@ -18,6 +18,12 @@ from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
 
 pytestmark = pytest.mark.timeout(90)
+
+
+STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
+#: The watchdog of test_controller_killed_mid_drive_is_stopped_by_the_watchdog,
+#: and the bounds of its stop at the MCU (see test_bridge's watchdog tests).
+WATCHDOG = 1.0
 
 
 def is_stop(c) -> bool:
@@ -30,7 +36,8 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
     async with VirtualMcu(link=link, seed=5) as mcu, Daemon("--motion-timeout", "0", port=link) as d:
         await d.connect()
         await d.wait_state("connected")
-        ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
+        moved = len(mcu.commands)
+        ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.25, "y": 0, "rotation": 0})
         assert ok
         with Subscription(d.session, f"{d.prefix}/*", liveliness=True) as tokens:
             alive = set()
@@ -38,15 +45,15 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
                 s = await tokens.next(3)
                 alive.add(str(s.key_expr))
             assert alive == {f"{d.prefix}/alive", f"{d.prefix}/connected"}
-            n = len(mcu.commands)
-            d.signal(sig)
-            assert await reap(d.proc, 15) == 0
+            assert await d.stop(sig) == 0, d.log.tail()
             gone = set()
             while len(gone) < 2:
                 s = await tokens.next(5)
                 assert s.kind == zenoh.SampleKind.DELETE
                 gone.add(str(s.key_expr))
-        assert [c for _, c in mcu.commands[n:] if is_stop(c)], "no inverse_kinematics 0,0,0 before exit"
+        end = await written_so_far(mcu)  # all the daemon wrote before it exited has arrived
+        # The motion, then the stop: the last word before exit.
+        assert [c for _, c in mcu.commands[moved:end]] == [InverseKinematics(x=0.25, y=0, rotation=0), STOP]
 
 
 async def test_bad_config_is_one_line_and_exit_2(tmp_path):
@@ -120,7 +127,7 @@ async def test_fleet_topology_through_a_router(tmp_path):
             n = len(mcu.commands)
             ok, reply = await query(d.session, f"{prefix}/cmd/motor", {"motor": 2, "velocity": 1.5})
             assert ok and reply == {"ok": True}
-            await asyncio.sleep(0.05)
+            await until(lambda: any(c.name == "motor" for _, c in mcu.commands[n:]), 5, "the motor command at the MCU")
             motors = [c for _, c in mcu.commands[n:] if c.name == "motor"]
             assert motors and motors[0].motor == 2 and motors[0].velocity == 1.5
             ok, pid = await query(d.session, f"{prefix}/cmd/get_pid")
@@ -130,7 +137,7 @@ async def test_fleet_topology_through_a_router(tmp_path):
 async def test_controller_killed_mid_drive_is_stopped_by_the_watchdog(tmp_path):
     """A controller process dies with SIGKILL while driving: the bridge stops the robot."""
     link = tmp_path / "tty"
-    async with VirtualMcu(link=link, seed=7) as mcu, Daemon("--motion-timeout", "0.4", port=link) as d:
+    async with VirtualMcu(link=link, seed=7) as mcu, Daemon("--motion-timeout", str(WATCHDOG), port=link) as d:
         await d.connect()
         await d.wait_state("connected")
         script = (
@@ -139,20 +146,24 @@ async def test_controller_killed_mid_drive_is_stopped_by_the_watchdog(tmp_path):
             "async def main():\n"
             f"    async with McuClient({d.prefix!r}, connect=[{endpoint(d.zport)!r}]) as c:\n"
             "        while True:\n"
-            "            await c.inverse_kinematics(x=0.3, y=0, rotation=0)\n"
+            "            await c.inverse_kinematics(x=0.25, y=0, rotation=0)\n"
             "            print('drive', flush=True)\n"
             "            await asyncio.sleep(0.1)\n"
             "asyncio.run(main())\n"
         )
+        n = len(mcu.commands)
         ctl = await spawn(sys.executable, "-c", script)
         try:
             for _ in range(5):
                 assert (await asyncio.wait_for(ctl.stdout.readline(), 15)).strip() == b"drive"
-            killed_at = asyncio.get_running_loop().time()
             ctl.kill()
         finally:
-            await reap(ctl)
-        await mcu.wait_for_command(is_stop, timeout=3)  # raises TimeoutError if no stop comes
-        assert asyncio.get_running_loop().time() - killed_at < 1.5
+            assert await reap(ctl) == -signal.SIGKILL
+        await mcu.wait_for_command(is_stop, timeout=5)  # raises TimeoutError if no stop comes
+        got = mcu.commands[n:]
+        *drive, (t_stop, stop) = got
+        assert len(drive) >= 5 and all(c.x == 0.25 for _, c in drive), got  # driving, then the watchdog's stop
+        # At the MCU: motion_timeout after the last command of the dead controller.
+        assert 0.9 * WATCHDOG <= t_stop - drive[-1][0] <= 1.35 * WATCHDOG, t_stop - drive[-1][0]
         ok, status = await query(d.session, f"{d.prefix}/status")
         assert status["watchdog_stops"] == 1

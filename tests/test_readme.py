@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from harness import RunningBridge, endpoint, free_port, unique_prefix
-from procs import reap, run_cli, spawn
+from procs import reap, run, run_cli, spawn
 
 from mcu_bridge.sim import VirtualMcu
 
@@ -69,12 +69,8 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
             if argv[0] in ("record", "replay"):
                 # Files in a scratch folder; the replay on a port of its own, under a prefix of its own.
                 extra = conn if argv[0] == "record" else ["--listen", endpoint(free_port()), "--prefix", unique_prefix()]
-                proc = await asyncio.create_subprocess_exec(
-                    sys.executable, "-m", "mcu_bridge", *argv, *extra, cwd=tmp_path,
-                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-                )  # fmt: skip
-                out, err = await asyncio.wait_for(proc.communicate(), 60)
-                assert proc.returncode == 0, (argv, err.decode())
+                code, out, err = await run_cli(*argv, *extra, cwd=tmp_path, timeout=60)
+                assert code == 0, (argv, err)
                 ran += 1
                 continue
             if argv[0] == "run":
@@ -106,7 +102,6 @@ async def test_readme_python_examples_run_against_a_bridge():
             code = code.replace("tcp/127.0.0.1:7447", endpoint(rb.zport))
             code = code.replace('McuClient("mcu"', f'McuClient("{rb.prefix}"')
             code = code.replace('"mcu/cmd/', f'"{rb.prefix}/cmd/')
-            proc = await spawn(sys.executable, "-c", code)
-            out, err = await asyncio.wait_for(proc.communicate(), 60)
-            assert proc.returncode == 0, err.decode()
+            rc, out, err = await run(sys.executable, "-c", code, timeout=60)
+            assert rc == 0, err
             assert out.strip(), code

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -17,7 +18,7 @@ import zenoh
 from harness import endpoint, free_port, open_session, query, unique_prefix, until
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from procs import Daemon, reap, run_cli, spawn
+from procs import Daemon, reap, run, run_cli, spawn
 
 from mcu_bridge.common.schemas import schemas
 from mcu_bridge.common.status import BridgeStatus
@@ -40,7 +41,7 @@ async def _record(tmp_path, seconds: float = 3.0):
         with Subscription(d.session, f"{d.prefix}/data") as sub:
             rec = await spawn(*CLI, "record", str(path), "--duration", str(seconds), *c)
             try:
-                assert b"recording" in await asyncio.wait_for(rec.stderr.readline(), 15)
+                await rec.log.expect("recording", 15)
                 for name in ("get_pid", "get_serial_number"):
                     code, _, err = await run_cli("call", name, *c)
                     assert code == 0, err
@@ -53,7 +54,7 @@ async def _record(tmp_path, seconds: float = 3.0):
                     seen[att["seq"]] = att["rx_ns"]
             finally:
                 assert await reap(rec, 20) == 0
-        err = (await rec.stderr.read()).decode()
+        err = await rec.log.closed()
         assert "messages on" in err
     return path, d.prefix, seen
 
@@ -67,11 +68,8 @@ async def _read_with_mcap_core(path) -> dict:
     if not (JS / "node_modules" / "@mcap" / "core").is_dir():
         npm = await asyncio.create_subprocess_exec("npm", "ci", "--no-audit", "--no-fund", cwd=JS)
         assert await asyncio.wait_for(npm.wait(), 300) == 0, "npm ci in tests/js failed"
-    node = await asyncio.create_subprocess_exec(
-        "node", str(JS / "read_mcap.mjs"), str(path), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE
-    )
-    out, err = await asyncio.wait_for(node.communicate(), 60)
-    assert node.returncode == 0, err.decode()
+    code, out, err = await run("node", str(JS / "read_mcap.mjs"), str(path), timeout=60)
+    assert code == 0, err
     return json.loads(out)
 
 
@@ -117,7 +115,10 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
     data = sorted(by_key["data"], key=lambda m: m.sequence)
     seqs = [m.sequence for m in data]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no sample lost
-    assert len(seqs) > 250  # about 3 s at 100 Hz
+    # 3 s of telemetry: every sample of it (above); how many the simulator
+    # makes in 3 s is the loaded machine's business, but the replay below
+    # needs a hundred or so.
+    assert len(seqs) > 150
     # Log time is the attachment's rx_ns, sample for sample.
     log_time = {m.sequence: m.log_time for m in data}
     common = set(log_time) & set(seen)
@@ -154,7 +155,7 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
                 try:
                     session = await open_session(port)
                 except Exception:
-                    assert rp.returncode is None, (await rp.stderr.read()).decode()
+                    assert rp.returncode is None, rp.log.text()
                     await asyncio.sleep(0.05)
             # Receive times are taken in Zenoh's callback, not when the test gets round to it.
             got: list[tuple[int, int]] = []  # (seq, receive time)
@@ -189,11 +190,14 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
         assert {f"{new}/alive", f"{new}/connected"} <= tokens
         assert len(got) > 100 and all(s in log_time for s, _ in got)
         assert [s for s, _ in got] == sorted(s for s, _ in got)
-        (s0, t0), (s1, t1) = got[0], got[-1]
-        recorded = (log_time[s1] - log_time[s0]) / speed
-        replayed = t1 - t0
-        print(f"replay --speed {speed:g}: {replayed / 1e9:.4f} s for {recorded / 1e9:.4f} s recorded ({(replayed / recorded - 1) * 100:+.2f} %)")
-        assert abs(replayed - recorded) <= 0.05 * recorded, (speed, replayed / 1e9, recorded / 1e9)
+        # The pace: receive time against recorded time, fitted over every
+        # sample (a late first or last one on a loaded machine moves the fit
+        # little), is the recording's, divided by the speed, within 5 %.
+        t0 = log_time[got[0][0]]
+        pace = statistics.linear_regression([(log_time[s] - t0) / 1e9 for s, _ in got], [t / 1e9 for _, t in got]).slope
+        span = (got[-1][1] - got[0][1]) / 1e9
+        print(f"replay --speed {speed:g}: {pace * speed:.4f} s per recorded second / speed, over {span:.2f} s")
+        assert abs(pace * speed - 1) <= 0.05, (speed, pace)
 
 
 async def test_replay_refuses_what_is_not_a_recording(tmp_path):

@@ -17,7 +17,7 @@ import tty
 
 import pytest
 import zenoh
-from harness import RunningBridge, endpoint, query, until
+from harness import RunningBridge, endpoint, query, until, via_bridge, written_so_far
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from procs import Daemon, reap, spawn
@@ -86,12 +86,22 @@ async def test_unplug_replug_cycles_with_the_real_daemon(tmp_path):
                 times.append(time.monotonic() - t0)
                 while (await tokens.next(5)).kind != zenoh.SampleKind.PUT:
                     pass
-            await asyncio.sleep(0.5)
-        ok, st1 = await query(d.session, f"{d.prefix}/status")
+        # The last cycle's after-connect work ends a moment after its token:
+        # wait (boundedly) for the counts to come back; a leak never does.
+        settled = {}
+
+        async def back_to_start() -> bool:
+            ok, settled["status"] = await query(d.session, f"{d.prefix}/status")
+            settled["fds"] = proc_fds(d.proc.pid)
+            return settled["fds"] <= fds_before and settled["status"]["tasks"] <= tasks_before
+
+        deadline = time.monotonic() + 5
+        while not await back_to_start() and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)
+        st1, fds_after = settled["status"], settled["fds"]
         assert st1["state"] == "connected"
         assert st1["reconnects"] == CYCLES
         assert d.proc.returncode is None
-        fds_after = proc_fds(d.proc.pid)
         assert fds_after <= fds_before, (fds_before, fds_after)
         assert st1["tasks"] <= tasks_before, (tasks_before, st1["tasks"])
         report(
@@ -301,8 +311,8 @@ async def test_query_flood_every_query_answered_commands_in_order(monkeypatch):
                     break
         total = lanes * per_lane
         assert answered["ok"] + answered["err"] == total
-        await asyncio.sleep(0.2)
-        cmds = [c for _, c in mcu.commands[start_cmds:]]
+        end = await written_so_far(mcu)  # every command answered has reached the MCU
+        cmds = [c for _, c in mcu.commands[start_cmds:end]]
         # One command per write, each a whole command.
         dec = CommandDecoder()
         assert len(writes) >= n_expected_writes(lanes, per_lane)
@@ -390,10 +400,7 @@ async def test_bad_inputs_never_reach_the_mcu_and_the_daemon_keeps_going():
             name, _, params = sel.partition("?")
             ok, err = await rb.call(name, None, params=params)
             assert not ok and err["error"] == "invalid_request"
-        await asyncio.sleep(0.1)
-        assert len(mcu.commands) == before
-        ok, _ = await rb.call("inverse_kinematics", {"x": 0, "y": 0, "rotation": 0})
-        assert ok
+        assert await via_bridge(rb, mcu, before) == []
         report("bad_input", payloads=len(bad), selectors=5, reached_mcu=0)
 
 
@@ -401,7 +408,7 @@ async def test_bad_inputs_never_reach_the_mcu_and_the_daemon_keeps_going():
 
 
 SLOW_SUBSCRIBER = """
-import sys, time, zenoh
+import os, sys, time, zenoh
 conf = zenoh.Config()
 conf.insert_json5("mode", '"client"')
 conf.insert_json5("connect/endpoints", '["%s"]')
@@ -410,6 +417,7 @@ s = zenoh.open(conf)
 sub = s.declare_subscriber("%s/data", lambda sample: time.sleep(1.0))
 print("subscribed", flush=True)
 sys.stdin.read()
+os._exit(0)  # at once: a clean exit would sit through its backlog, a second per sample
 """
 
 
@@ -432,13 +440,16 @@ async def test_slow_subscriber_does_not_slow_others_or_grow_memory(tmp_path):
                 t0 = time.monotonic()
                 await asyncio.sleep(4.0)
                 sent = mcu.frames_sent - sent0
-                await asyncio.sleep(0.2)  # in flight
+                # The last of them may still be in flight: wait for them (boundedly)
+                # rather than guess how long that takes.
+                with contextlib.suppress(AssertionError):
+                    await until(lambda: len(sub._items) >= sent, 3)
                 n = len(sub._items)
                 rate = n / (time.monotonic() - t0)
             rss1 = proc_rss_kb(d.proc.pid)
         finally:
             slow.stdin.close()
-            await reap(slow)
+            assert await reap(slow) == 0, slow.log.tail()
         # The fast subscriber got what the MCU sent while the slow one lagged.
         assert n >= 0.97 * sent, (n, sent)
         assert rss1 - rss0 < 10_000, (rss0, rss1)

@@ -15,6 +15,7 @@ import math
 import os
 import random
 import signal
+import sys
 import time
 
 import msgspec
@@ -29,6 +30,8 @@ from harness import (
     raw_pty,
     unique_prefix,
     until,
+    via_bridge,
+    written_so_far,
 )
 from procs import Daemon, Router, reap, run_cli, spawn
 
@@ -66,20 +69,6 @@ def is_stop(c) -> bool:
     return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
 
 
-async def read_stderr_until(proc, needle: str, timeout: float) -> str:
-    """stderr lines of a child until one contains `needle`."""
-    seen = []
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        assert left > 0, f"{needle!r} not logged; got: {''.join(seen)[-2000:]}"
-        line = await asyncio.wait_for(proc.stderr.readline(), left)
-        assert line, f"process ended before logging {needle!r}: {''.join(seen)[-2000:]}"
-        seen.append(line.decode())
-        if needle in seen[-1]:
-            return "".join(seen)
-
-
 # --- 1. SIGTERM while controllers are still driving ---------------------------
 
 
@@ -115,15 +104,14 @@ async def test_sigterm_under_a_motion_flood_writes_nothing_that_moves_after_the_
                 drivers = [asyncio.create_task(_drive(s, sel, stop, counts)) for s in sessions for _ in range(3)]
                 start = len(mcu.commands)
                 await until(lambda: sum(moving(c) for _, c in mcu.commands[start:]) >= 20, 10, "driving")
-                d.signal(signal.SIGTERM)
-                code = await reap(d.proc, 15)
+                code = await d.stop(signal.SIGTERM)
                 stop.set()
                 await asyncio.wait(drivers, timeout=5)
                 for s in sessions:
                     await asyncio.to_thread(s.close)
-                assert code == 0, (await d.proc.stderr.read()).decode()[-2000:]
-                await asyncio.sleep(0.05)  # the last bytes in the pty reach the MCU
-                after = [c for _, c in mcu.commands[start:]]
+                assert code == 0, d.log.tail()
+                end = await written_so_far(mcu)  # everything the daemon wrote has arrived
+                after = [c for _, c in mcu.commands[start:end]]
                 assert after and is_stop(after[-1]), f"round {round_}: last command {after[-1:]}"
                 assert counts["ok"] > 0
 
@@ -135,7 +123,7 @@ async def test_restart_after_sigkill_stops_the_robot_first(tmp_path):
     link = tmp_path / "tty"
     async with VirtualMcu(link=link, seed=2) as mcu:
         zport = free_port()
-        async with Daemon("--motion-timeout", "0.5", port=link, zport=zport) as d:
+        async with Daemon("--motion-timeout", "0.5", port=link, zport=zport, expect_exit=-signal.SIGKILL) as d:
             await d.connect()
             await d.wait_state("connected")
             ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.3, "y": 0, "rotation": 0})
@@ -146,7 +134,7 @@ async def test_restart_after_sigkill_stops_the_robot_first(tmp_path):
         killed = len(mcu.commands)
         assert moving(mcu.commands[-1][1]), "the killed bridge's last word must be the motion"
         async with Daemon("--motion-timeout", "0.5", port=link, zport=free_port(), prefix=d.prefix) as d2:
-            await read_stderr_until(d2.proc, "serial link up on", 20)
+            await d2.log.expect("serial link up on", 20)
             opened_at = time.monotonic()  # a little after the port opened
             await until(lambda: len(mcu.commands) > killed, 1.0, "a command within 1 s of opening the port")
             first_at, first = mcu.commands[killed]
@@ -231,6 +219,7 @@ async def test_two_bridges_that_meet_as_their_router_appears_leave_exactly_one()
             router = await _router(free_port(), connect=(b1.zport, b2.zport))
             try:
                 loser, winner = sorted((b1, b2), key=lambda b: b.bridge.zid, reverse=True)
+                loser.expect_failure(PrefixInUse)
                 await asyncio.wait({loser.task}, timeout=15)
                 assert loser.task.done()
                 with pytest.raises(PrefixInUse, match=prefix):
@@ -255,7 +244,10 @@ async def test_a_conflict_after_the_start_is_logged_shown_and_reported_to_client
             async with RunningBridge(m1.path, prefix=prefix, zenoh__connect=[endpoint(r1)]) as b1, RunningBridge(
                 m2.path, prefix=prefix, zenoh__connect=[endpoint(r2)]
             ) as b2:
-                await asyncio.sleep(1.0)  # both past their start window, each with its own router
+                await until(  # both past their start window, each with its own router
+                    lambda: all(b.bridge._had_links and time.monotonic() > b.bridge._start_window_until for b in (b1, b2)),
+                    10, "both past their start window",
+                )
                 joiner = await _router(connect=(r1, r2))
                 try:
                     await until(lambda: b1.bridge.conflicts() and b2.bridge.conflicts(), 10, "conflict seen")
@@ -301,10 +293,9 @@ async def test_bad_float_settings_exit_2_with_one_line(tmp_path, args, env, toml
     if toml is not None:
         (tmp_path / "c.toml").write_text(toml)
         extra += ["--config", str(tmp_path / "c.toml")]
-    proc = await spawn("python", "-m", "mcu_bridge", "run", "--port", str(tmp_path / "none"), *extra, env=env)
-    out, err = await asyncio.wait_for(proc.communicate(), 30)
-    lines = err.decode().strip().splitlines()
-    assert proc.returncode == 2, err
+    code, out, err = await run_cli("run", "--port", str(tmp_path / "none"), *extra, env=env)
+    lines = err.strip().splitlines()
+    assert code == 2, err
     assert len(lines) == 1 and needle in lines[0], lines
     if needle.startswith("MCU_BRIDGE_"):
         assert "unknown environment variable" in lines[0]
@@ -328,12 +319,12 @@ async def test_client_mode_waits_for_its_router_then_serves_and_survives_a_route
     link = tmp_path / "tty"
     async with VirtualMcu(link=link, seed=10) as mcu:
         async with Daemon("--mode", "client", "--connect", endpoint(rport), "--motion-timeout", "0", port=link) as d:
-            await read_stderr_until(d.proc, "no Zenoh router reachable", 20)
+            await d.log.expect("no Zenoh router reachable", 20)
             # The serial side is up meanwhile: the connect stop was written.
             await until(lambda: any(is_stop(c) for _, c in mcu.commands), 5, "connect stop")
             assert d.proc.returncode is None
             async with Router(rport):
-                await read_stderr_until(d.proc, "Zenoh router reachable", 20)
+                await d.log.expect("Zenoh router reachable", 20)
                 status = await d.connect(rport)
                 assert status["zenoh_connected"] is True
                 ok, _ = await query(d.session, f"{d.prefix}/cmd/motor", {"motor": 2, "velocity": 3})
@@ -341,9 +332,9 @@ async def test_client_mode_waits_for_its_router_then_serves_and_survives_a_route
                 await until(lambda: any(isinstance(c, Motor) and c.velocity == 3 for _, c in mcu.commands), 3)
                 await asyncio.to_thread(d.session.close)
                 d.session = None
-            await read_stderr_until(d.proc, "lost every Zenoh router", 20)
+            await d.log.expect("lost every Zenoh router", 20)
             async with Router(rport):
-                await read_stderr_until(d.proc, "Zenoh router reachable again", 20)
+                await d.log.expect("Zenoh router reachable again", 20)
                 status = await d.connect(rport)
                 assert status["state"] == "connected"
                 ok, _ = await query(d.session, f"{d.prefix}/cmd/motor", {"motor": 2, "velocity": 4})
@@ -399,18 +390,17 @@ async def _watch_survives_nan(rb) -> None:
     assert code == 0, err
     values = [json.loads(line)["value"] for line in out.splitlines()]
     assert values and all(v["battery1"]["voltage"] is None and v["transform"]["x"] is None for v in values)
-    proc = await spawn("python", "-m", "mcu_bridge", "watch", "data", "--live", *conn)
+    proc = await spawn(sys.executable, "-m", "mcu_bridge", "watch", "data", "--live", *conn)
     try:
         chunk = await asyncio.wait_for(proc.stdout.read(4000), 10)
-        while b"battery1" not in chunk:
+        while chunk.count(b"battery1") < 3:  # the view drew NaN telemetry three times and lives on
             chunk += await asyncio.wait_for(proc.stdout.read(4000), 10)
-        await asyncio.sleep(0.3)
-        assert proc.returncode is None, (await proc.stderr.read()).decode()
+        assert proc.returncode is None, proc.log.text()
         proc.send_signal(signal.SIGINT)
         code = await reap(proc, 10)
     finally:
         await reap(proc, 1)
-    err = (await proc.stderr.read()).decode()
+    err = await proc.log.closed()
     assert "Traceback" not in err and code == 0, err
     assert b"nan" in chunk
     code, out, err = await run_cli("status", *conn)
@@ -430,7 +420,7 @@ async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer(
         # Nobody reads the master: the pty fills, and a write stops draining.
         big = b"\xaa" * 65536
         caller = asyncio.create_task(link.send(big))
-        await asyncio.sleep(0.1)
+        await until(lambda: not link._protocol.drained.is_set(), 5, "the write waiting to drain")
         caller.cancel()  # the caller gives up while its write waits to drain
         with contextlib.suppress(asyncio.CancelledError):
             await caller
@@ -595,14 +585,13 @@ async def test_mcu_client_stops_the_robot_on_exit_if_it_moved_it():
         n = len(mcu.commands)
         async with McuClient(rb.prefix, connect=[endpoint(rb.zport)], stop_on_exit=False) as robot:
             await robot.motor(1, 2.0)
-        await until(lambda: any(isinstance(c, Motor) for _, c in mcu.commands[n:]), 3)
-        await asyncio.sleep(0.2)
-        assert not any(is_stop(c) for _, c in mcu.commands[n:])
+        got = await via_bridge(rb, mcu, n)  # a client's exit stop is answered before it leaves: it would be here
+        assert got == [Motor(motor=1, velocity=2.0)], got
         n = len(mcu.commands)
         async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as robot:
             await robot.get_pid()
-        await asyncio.sleep(0.2)
-        assert not any(is_stop(c) for _, c in mcu.commands[n:]), "a client that never moved it sends no stop"
+        got = await via_bridge(rb, mcu, n)
+        assert [c.name for c in got] == ["get_pid"], "a client that never moved it sends no stop"
 
 
 # --- bounded work, and a daemon that dies whole -----------------------------------------
@@ -647,6 +636,7 @@ async def test_queries_beyond_the_in_flight_bound_are_answered_busy():
 async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
     async with VirtualMcu(seed=13) as mcu:
         rb = RunningBridge(mcu.path, motion_timeout=0)
+        rb.expect_failure(RuntimeError)
         async with rb:
             await rb.wait_connected()
             await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
@@ -659,7 +649,8 @@ async def test_a_dead_long_lived_task_stops_the_robot_and_ends_the_daemon():
             await asyncio.wait({rb.task}, timeout=10)  # run() ends by itself
         with pytest.raises(RuntimeError, match="a bug in the status loop"):
             rb.task.result()
-        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "stop before exit")
+        end = await written_so_far(mcu)
+        assert is_stop(mcu.commands[end - 1][1]), mcu.commands[n:end]  # the stop, last, before exit
         assert rb.bridge._alive_token is None
 
 
@@ -668,6 +659,7 @@ async def test_a_writer_that_dies_ends_the_serial_link_with_its_error(monkeypatc
 
     async with VirtualMcu(seed=14) as mcu:
         rb = RunningBridge(mcu.path, motion_timeout=0)
+        rb.expect_failure(RuntimeError)
         async with rb:
             await rb.wait_connected()
 
@@ -719,10 +711,12 @@ async def test_save_pid_is_refused_while_the_2026_02_firmware_boots(tmp_path):
             assert rb.bridge.link.connects == 1
             ok, _ = await rb.call("save_pid")
             assert ok
+            saved = time.monotonic()
             await until(lambda: mcu.flash_writes == 1, 3)
-            await asyncio.sleep(2.0)  # the ~1 s flash write is over, and telemetry back
+            # Telemetry again, well after the ~1 s flash write (past the 1 s
+            # silence timeout it would have tripped) and on the same link.
+            await until(lambda: (rb.bridge.link.last_frame_time or 0) > saved + 2.0, 10, "telemetry after the flash write")
             assert rb.bridge.link.connects == 1, "the silence timeout fired during the flash write"
-            assert rb.bridge.link.last_frame_time is not None
 
 
 # --- the stop itself: written even when nobody waits for it any more ---------------------
@@ -739,7 +733,8 @@ async def test_the_shutdown_stop_is_written_even_after_its_wait_gave_up():
         await until(lambda: link.connected, 5)
         await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
         moving = [asyncio.create_task(router.execute(Motor(motor=1, velocity=float(v)))) for v in (1, 2, 3)]
-        await asyncio.sleep(0.1)
+        # The first one is being written (waiting for the full pty), the others queue behind it.
+        await until(lambda: not link._protocol.drained.is_set() and len(link._queue) == 2, 5, "one written, two queued")
         with pytest.raises(asyncio.TimeoutError):
             await asyncio.wait_for(router.stop_robot(), 0.3)  # the caller gives up
         received, dec = [], CommandDecoder()
@@ -779,10 +774,11 @@ async def test_shutdown_with_the_link_down_waits_for_the_reconnect_and_its_stop(
             await until(lambda: not rb.bridge.link.connected, 5)
             n = len(mcu.commands)
             rb.stop.set()  # shut down while the MCU is away...
-            await asyncio.sleep(0.3)
+            await until(lambda: rb.bridge.router.closing, 5, "the shutdown under way")
             await mcu.replug()  # ...and it comes back before the bridge gives up
-            await asyncio.wait({rb.task}, timeout=10)
-        await until(lambda: any(is_stop(c) for _, c in mcu.commands[n:]), 3, "the reconnect's stop")
+        end = await written_so_far(mcu)
+        after = [c for _, c in mcu.commands[n:end]]
+        assert after and is_stop(after[0]) and is_stop(after[-1]), after  # the reconnect's stop, and the last word
 
 
 async def test_a_peer_whose_connect_endpoint_is_down_says_so_and_recovers(caplog):

@@ -32,6 +32,9 @@ from mcu_bridge.fleet import certs
 ROOT = Path(__file__).resolve().parent.parent
 MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
 
+#: The TLS fleet below is module-scoped: its tests share one worker (see addopts).
+pytestmark = pytest.mark.xdist_group("security-fleet")
+
 
 # --- processes ---------------------------------------------------------------------
 
@@ -158,11 +161,13 @@ class Fleet:
         return p
 
     def close(self) -> None:
-        """Sessions first, then the processes, newest first (the router last)."""
+        """Sessions first, then the processes, newest first (the router
+        last); each must exit 0 on its SIGTERM."""
         for s in self.sessions:
             s.close()
-        for p in reversed(self.procs):
-            p.stop()
+        codes = {p.err.name: p.stop() for p in reversed(self.procs)}
+        for p in self.procs:
+            assert codes[p.err.name] == 0, f"{p.err.name}: exit code {codes[p.err.name]}: {p.text()[-2000:]}"
 
     def bridge_status(self, prefix: str | None = None) -> dict:
         bodies = ok_bodies(replies(self.alice, f"{prefix or self.p1}/status"))
@@ -362,7 +367,8 @@ def test_second_robot_cannot_serve_the_first_robots_prefix(fleet):
     finally:
         sub.undeclare()
         own.q.undeclare()
-        impostor.stop()
+        code = impostor.stop()
+    assert code == 0, impostor.text()[-2000:]
 
 
 # --- who cannot connect -----------------------------------------------------------
@@ -573,8 +579,8 @@ def test_secure_example_is_what_print_config_writes_and_it_runs(tmp_path):
     finally:
         for s in sessions:
             s.close()
-        router.stop(signal.SIGINT)
-    assert "Traceback" not in router.text()
+        code = router.stop(signal.SIGINT)
+    assert code == 0 and "Traceback" not in router.text(), router.text()[-2000:]
 
 
 def test_controller_and_monitor_cannot_publish_or_serve(fleet):
@@ -632,7 +638,8 @@ def test_expiring_certificate_is_cut_off_when_it_expires(fleet, tmp_path):
     finally:
         for s in sessions:
             s.close()
-        router.stop(signal.SIGINT)
+        code = router.stop(signal.SIGINT)
+    assert code == 0, router.text()[-2000:]
 
 
 # --- the README's recipe, as written ------------------------------------------------------
@@ -676,10 +683,9 @@ def test_readme_security_recipe_runs_as_written(tmp_path):
                 if argv[0] == "watch":
                     assert len(r.stdout.splitlines()) == 2
     finally:
-        for p in reversed(procs):
-            p.stop(signal.SIGINT)
-    for p in procs:
-        assert "Traceback" not in p.text(), p.text()
+        codes = [p.stop(signal.SIGINT) for p in reversed(procs)][::-1]
+    for p, code in zip(procs, codes):
+        assert code == 0 and "Traceback" not in p.text(), p.text()[-2000:]
 
 
 def test_a_second_bridge_with_the_same_identity_is_refused(fleet):

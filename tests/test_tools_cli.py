@@ -13,7 +13,7 @@ import time
 
 import pytest
 from harness import RunningBridge, endpoint, free_port, query, unique_prefix, until
-from procs import Daemon, reap, run_cli, spawn
+from procs import Daemon, reap, run, run_cli, spawn
 
 from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
@@ -82,7 +82,7 @@ async def test_call_rate_killed_mid_drive_is_stopped_by_the_watchdog():
             assert not wheels_still(mcu)
             proc.kill()  # SIGKILL: no chance to send its own stop
         finally:
-            await reap(proc)
+            assert await reap(proc) == -signal.SIGKILL
         await mcu.wait_for_command(is_stop, timeout=5)  # the CLI is dead: this stop is the watchdog's
         await until(lambda: wheels_still(mcu))
         assert rb.bridge.router.watchdog_stops >= 1
@@ -100,7 +100,7 @@ async def test_call_rate_ended_by_a_signal_sends_a_stop(sig):
             proc.send_signal(sig)
         finally:
             assert await reap(proc) == 0
-        err = (await proc.stderr.read()).decode()
+        err = await proc.log.closed()
         assert clean(err) and "then a stop" in err
         await until(lambda: wheels_still(mcu))
         assert rb.bridge.router.watchdog_stops == 0  # the CLI stopped it, not the watchdog
@@ -165,12 +165,11 @@ async def test_watch_into_head_exits_0_quietly():
     async with VirtualMcu(seed=67) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         args = " ".join([*CLI, "watch", "data", *conn(rb)])
-        proc = await spawn("bash", "-c", f"{args} | head -n 2; echo rc=${{PIPESTATUS[0]}}")
-        out, err = await asyncio.wait_for(proc.communicate(), 60)
-        lines = out.decode().splitlines()
-        assert len(lines) == 3 and all(json.loads(x)["key"] == f"{rb.prefix}/data" for x in lines[:2])
+        code, out, err = await run("bash", "-c", f"{args} | head -n 2; echo rc=${{PIPESTATUS[0]}}", timeout=60)
+        lines = out.splitlines()
+        assert code == 0 and len(lines) == 3 and all(json.loads(x)["key"] == f"{rb.prefix}/data" for x in lines[:2])
         assert lines[2] == "rc=0"
-        assert err.decode() == ""
+        assert err == ""
 
 
 # --- status and the config sources ----------------------------------------------------
@@ -180,19 +179,17 @@ async def test_client_commands_take_env_and_config_file(tmp_path):
     async with VirtualMcu(seed=68) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         env = {"MCU_BRIDGE_PREFIX": rb.prefix, "MCU_BRIDGE_CONNECT": endpoint(rb.zport)}
-        proc = await spawn(*CLI, "status", env=env)
-        out, err = await asyncio.wait_for(proc.communicate(), 30)
-        assert proc.returncode == 0, err
-        assert out.count(b"\n") == 1  # piped: one compact line
+        code, out, err = await run_cli("status", env=env)
+        assert code == 0, err
+        assert out.count("\n") == 1  # piped: one compact line
         assert json.loads(out)["prefix"] == rb.prefix
         # The robot's own config file: its prefix, and its listen endpoint to reach it.
         toml = tmp_path / "robot.toml"
         toml.write_text(f'prefix = "{rb.prefix}"\n[zenoh]\nlisten = ["tcp/0.0.0.0:{rb.zport}"]\n')
         code, out, err = await run_cli("call", "get_serial_number", "--config", str(toml))
         assert code == 0 and len(json.loads(out)["serial_number"]) == 24, err
-        proc = await spawn(*CLI, "watch", "data", "--count", "1", env={"MCU_BRIDGE_CONFIG": str(toml)})
-        out, err = await asyncio.wait_for(proc.communicate(), 30)
-        assert proc.returncode == 0 and json.loads(out)["key"] == f"{rb.prefix}/data", err
+        code, out, err = await run_cli("watch", "data", "--count", "1", env={"MCU_BRIDGE_CONFIG": str(toml)})
+        assert code == 0 and json.loads(out)["key"] == f"{rb.prefix}/data", err
 
 
 async def test_errors_in_plain_words():
@@ -227,9 +224,8 @@ async def test_messages_say_what_happened():
 
 
 async def test_run_config_and_schema_errors(tmp_path):
-    proc = await spawn(*CLI, "run", env={"MCU_BRIDGE_MODE": "bogus"})
-    _, err = await asyncio.wait_for(proc.communicate(), 30)
-    assert proc.returncode == 2 and b"choices: peer, client, router" in err
+    code, _, err = await run_cli("run", env={"MCU_BRIDGE_MODE": "bogus"})
+    assert code == 2 and "choices: peer, client, router" in err
     code, _, err = await run_cli("run", "--port", "/etc/passwd", "--listen", endpoint(free_port()))
     assert code == 2 and "/etc/passwd is a regular file, not a serial device" in err
     f = tmp_path / "file"
@@ -259,7 +255,7 @@ async def test_ctrl_c_in_the_first_moments_of_run_is_quiet():
         await asyncio.sleep(delay)
         proc.send_signal(signal.SIGINT)
         code = await reap(proc, 15)
-        err = (await proc.stderr.read()).decode()
+        err = await proc.log.closed()
         assert "Traceback" not in err and "KeyboardInterrupt" not in err, (delay, err)
         assert code in (0, 130, -signal.SIGINT), (delay, code, err)
 
@@ -273,9 +269,8 @@ async def test_run_without_a_robot_hints_once():
             await asyncio.sleep(0.2)
             _, status = await query(d.session, f"{d.prefix}/status")
         await asyncio.sleep(2.5)  # several retries at the 2 s backoff
-        d.signal(signal.SIGTERM)
-        await reap(d.proc)
-        err = (await d.proc.stderr.read()).decode()
+        assert await d.stop() == 0
+        err = await d.log.closed()
         assert err.count("no LGDXRobot2 found") == 1 and "try --simulate or --port PATH" in err
 
 
@@ -307,7 +302,7 @@ async def test_a_port_held_by_another_process_names_it(tmp_path):
                 assert status["state"] == "disconnected"
         finally:
             locker.stdin.close()
-            await reap(locker)
+            assert await reap(locker) == 0
 
 
 async def test_mcu_client_raises_mcu_error_not_zerror():
