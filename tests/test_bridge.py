@@ -11,7 +11,7 @@ import time
 import msgspec
 import pytest
 import zenoh
-from harness import RunningBridge, query, until
+from harness import RunningBridge, query, until, via_bridge, written_so_far
 
 from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import (
@@ -23,8 +23,11 @@ from mcu_bridge.protocol import (
     McuImuData,
     McuMagCalibrationData,
     McuPid,
+    Motor,
 )
 from mcu_bridge.sim import VirtualMcu
+
+STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -218,8 +221,7 @@ async def test_invalid_arguments_are_refused_before_the_wire(bridge, mcu, name, 
     assert not ok
     assert err["error"] == "invalid_request"
     assert field in err["message"]
-    await asyncio.sleep(0.05)
-    assert len(mcu.commands) == before
+    assert await via_bridge(bridge, mcu, before) == []
 
 
 @pytest.mark.parametrize(
@@ -241,7 +243,7 @@ async def test_bad_payloads_get_invalid_request(bridge, mcu, payload, needle):
     ok, err = await bridge.call("inverse_kinematics", payload)
     assert not ok and err["error"] == "invalid_request"
     assert needle in err["message"]
-    assert len(mcu.commands) == before
+    assert await via_bridge(bridge, mcu, before) == []
 
 
 async def test_bad_selector_parameters(bridge, mcu):
@@ -257,8 +259,7 @@ async def test_unknown_command_and_wildcards(bridge, mcu):
     replies = await asyncio.wait_for(_all_replies(bridge, f"{bridge.prefix}/cmd/*"), 10)
     assert len(replies) == 1 and replies[0].err is not None
     assert json.loads(replies[0].err.payload.to_bytes())["error"] == "invalid_request"
-    await asyncio.sleep(0.05)
-    assert len(mcu.commands) == before
+    assert await via_bridge(bridge, mcu, before) == []
 
 
 async def _all_replies(rb, selector):
@@ -276,8 +277,8 @@ async def test_concurrent_gets_share_one_request(bridge, mcu):
     mcu.faults.stalled = True
     since = time.monotonic()
     gets = asyncio.gather(*(bridge.call("get_pid") for _ in range(12)))
-    await until(lambda: bridge.bridge.router._pending, 2)
-    await asyncio.sleep(0.15)
+    # Every query is in the bridge, waiting on the one request, before a reply may come.
+    await until(lambda: len(bridge.bridge._queries) == 12 and bridge.bridge.router._pending, 5, "12 queries in")
     mcu.faults.stalled = False
     results = await gets
     assert all(ok for ok, _ in results), results
@@ -355,47 +356,83 @@ async def test_bridge_starts_without_a_port_and_connects_when_it_appears(tmp_pat
 
 
 # --- watchdog -----------------------------------------------------------------
+#
+# Measured where it matters, at the MCU: from the last motion command the
+# simulator received to the stop it received. With motion_timeout 1 s the
+# bounds (0.9 s, 1.35 s) leave the scheduling noise of a loaded machine and
+# still tell the timeout from 1.5 times it.
+
+WATCHDOG = 1.0
+EARLIEST, LATEST = 0.9 * WATCHDOG, 1.35 * WATCHDOG
 
 
-async def test_watchdog_stops_the_robot_when_commands_stop(mcu):
-    async with RunningBridge(mcu.path, motion_timeout=0.3) as rb:
+def is_stop(c) -> bool:
+    return isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0)
+
+
+def moving(c) -> bool:
+    return (isinstance(c, InverseKinematics) and not is_stop(c)) or (isinstance(c, Motor) and c.velocity != 0)
+
+
+async def test_watchdog_stops_the_robot_motion_timeout_after_the_last_motion(mcu):
+    async with RunningBridge(mcu.path, motion_timeout=WATCHDOG) as rb:
         await rb.wait_connected()
-        t0 = time.monotonic()
+        n = len(mcu.commands)
         ok, _ = await rb.call("inverse_kinematics", {"x": 0.3, "y": 0, "rotation": 0.1})
         assert ok
-        stop = await mcu.wait_for_command(
-            lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=3
-        )
-        elapsed = time.monotonic() - t0
-        assert stop.name == "inverse_kinematics"
-        assert 0.25 <= elapsed < 1.0
+        await mcu.wait_for_command(is_stop, timeout=5)
+        (t_move, move), (t_stop, stop) = mcu.commands[n:]  # nothing else in between
+        assert moving(move) and is_stop(stop)
+        assert EARLIEST <= t_stop - t_move <= LATEST, t_stop - t_move
         assert rb.bridge.router.watchdog_stops == 1
         ok, status = await query(rb.session, f"{rb.prefix}/status")
         assert status["watchdog_stops"] == 1
 
 
-async def test_watchdog_kept_alive_by_motion_and_disarmed_by_zero(mcu):
-    async with RunningBridge(mcu.path, motion_timeout=0.3) as rb:
+async def test_watchdog_is_rearmed_by_each_motion_command(mcu):
+    """Driving twice as long as the timeout, a command every quarter of it:
+    no stop meanwhile, then one, motion_timeout after the last command."""
+    async with RunningBridge(mcu.path, motion_timeout=WATCHDOG) as rb:
         await rb.wait_connected()
-        for _ in range(8):  # 0.8 s of driving, commands every 0.1 s
+        n = len(mcu.commands)
+        loop = asyncio.get_running_loop()
+        end = loop.time() + 2 * WATCHDOG
+        while loop.time() < end:
             ok, _ = await rb.call("motor", {"motor": 0, "velocity": 3.0})
             assert ok
-            await asyncio.sleep(0.1)
-        assert rb.bridge.router.watchdog_stops == 0
-        ok, _ = await rb.call("motor", {"motor": 0, "velocity": 0})
-        await asyncio.sleep(0.6)
-        assert rb.bridge.router.watchdog_stops == 0
+            await asyncio.sleep(WATCHDOG / 4)
+        await mcu.wait_for_command(is_stop, timeout=5)
+        got = mcu.commands[n:]
+        *drive, (t_stop, stop) = got
+        assert all(moving(c) for _, c in drive) and len(drive) >= 5, got
+        assert is_stop(stop) and rb.bridge.router.watchdog_stops == 1
+        assert EARLIEST <= t_stop - drive[-1][0] <= LATEST, t_stop - drive[-1][0]
+
+
+async def test_watchdog_disarmed_by_zero_and_armed_while_any_wheel_moves(mcu):
+    async with RunningBridge(mcu.path, motion_timeout=WATCHDOG) as rb:
+        await rb.wait_connected()
+        router = rb.bridge.router
+        n = len(mcu.commands)
+        await rb.call("motor", {"motor": 0, "velocity": 3.0})
+        assert router.watchdog_armed
+        await rb.call("motor", {"motor": 0, "velocity": 0})
+        assert not router.watchdog_armed  # nothing moves: no timer left to fire
         # A wheel still moving keeps it armed even if another is set to 0.
         await rb.call("motor", {"motor": 1, "velocity": 2.0})
         await rb.call("motor", {"motor": 2, "velocity": 0.0})
-        await until(lambda: rb.bridge.router.watchdog_stops == 1, 2)
+        assert router.watchdog_armed
+        await mcu.wait_for_command(is_stop, timeout=5)
+        assert router.watchdog_stops == 1 and not router.watchdog_armed
+        sent = [Motor(motor=0, velocity=3.0), Motor(motor=0, velocity=0.0), Motor(motor=1, velocity=2.0), Motor(motor=2, velocity=0.0)]
+        assert [c for _, c in mcu.commands[n:]] == [*sent, STOP]
 
 
 async def test_watchdog_disabled_with_zero_timeout(mcu):
     async with RunningBridge(mcu.path, motion_timeout=0.0) as rb:
         await rb.wait_connected()
         await rb.call("inverse_kinematics", {"x": 0.3, "y": 0, "rotation": 0})
-        await asyncio.sleep(0.8)
+        assert not rb.bridge.router.watchdog_armed  # no timer: it can never stop the robot
         assert rb.bridge.router.watchdog_stops == 0
 
 
@@ -453,26 +490,50 @@ async def test_status_document_published_and_queryable(bridge, mcu):
         "last_frame_age_s",
     ):
         assert field in published
-    await asyncio.sleep(1.2)
+    # The rate once the meter has a window of telemetry behind it; its
+    # arithmetic is pinned by test_rate_meter (the simulator's own pace
+    # is the loaded machine's, so no band around 100 Hz is asserted here).
+    with bridge.subscribe("status") as sub:
+        while not (published["frames"]["D"] >= 100 and published["data_rate_hz"] > 0):
+            published = json.loads((await sub.next(2.5)).payload.to_bytes())
     ok, status = await query(bridge.session, f"{bridge.prefix}/status")
     assert ok and status["state"] == "connected"
     assert status["port"] == str(mcu.path)
-    assert 80 <= status["data_rate_hz"] <= 120
-    assert status["frames"]["D"] > 50
+    assert 0 < status["data_rate_hz"] <= 120  # the simulator never bursts above its rate
     assert status["last_frame_age_s"] < 0.5
     assert status["stalled"] is False
 
 
+def test_rate_meter():
+    from mcu_bridge.common.status import RateMeter
+
+    meter = RateMeter(window=2.0)
+    assert meter.rate() == 0.0
+    meter.sample(10.0, 0)
+    assert meter.rate() == 0.0  # one sample is no rate
+    for k in range(1, 9):  # 100 events per second, sampled every 0.5 s
+        meter.sample(10.0 + k / 2, 50 * k)
+    assert meter.rate() == 100.0
+    meter.sample(14.5, 400)  # then nothing for 0.5 s: the last 2 s show it
+    assert meter.rate() == (400 - 250) / (14.5 - 12.5)
+    meter.sample(15.0, 10)  # a count that went back (a reset decoder): no nonsense rate
+    assert meter.rate() == 0.0
+    meter.reset()
+    assert meter.rate() == 0.0
+
+
 async def test_status_reports_a_stalled_stream(bridge, mcu):
+    from mcu_bridge.daemon.bridge import STALL_AFTER
+
     mcu.faults.stalled = True
     with bridge.subscribe("status") as sub:
-        t0 = time.monotonic()
         while True:
             st = json.loads((await sub.next(2)).payload.to_bytes())
             if st["stalled"]:
                 break
-        assert time.monotonic() - t0 < 1.0
-        assert st["last_frame_age_s"] >= 0.5
+        # Published as the stall began, by the bridge's own clock (a wake-up
+        # late by a loaded machine included), not at the next 1 s publication.
+        assert STALL_AFTER <= st["last_frame_age_s"] < STALL_AFTER + 0.45, st["last_frame_age_s"]
         mcu.faults.stalled = False
         while True:
             st = json.loads((await sub.next(2)).payload.to_bytes())
@@ -492,19 +553,16 @@ async def test_alive_token_follows_the_daemon(mcu):
             assert (await sub.next(5)).kind == zenoh.SampleKind.DELETE
 
 
-async def test_shutdown_stops_the_robot(mcu):
+async def test_a_clean_end_of_run_writes_the_stop_last(mcu):
     rb = RunningBridge(mcu.path, motion_timeout=0)
     async with rb:
         await rb.wait_connected()
-        await rb.call("inverse_kinematics", {"x": 0.2, "y": 0, "rotation": 0})
-        since = time.monotonic()
+        n = len(mcu.commands)
+        await rb.call("inverse_kinematics", {"x": 0.25, "y": 0, "rotation": 0})
         rb.stop.set()
         await asyncio.wait_for(rb.task, 10)
-    def stops():
-        return [c for c in commands_of(mcu, InverseKinematics, since) if (c.x, c.y, c.rotation) == (0, 0, 0)]
-
-    await until(stops)  # written before run() returned; the MCU reads it a moment later
-    assert len(stops()) == 1
+    end = await written_so_far(mcu)  # all the bridge wrote has arrived, however late the simulator read it
+    assert [c for _, c in mcu.commands[n:end]] == [InverseKinematics(x=0.25, y=0, rotation=0), STOP]
 
 
 async def test_reset_transform_on_connect(mcu):
@@ -530,7 +588,7 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
                 st = json.loads((await sub.next(3)).payload.to_bytes())
                 if st["stalled"]:
                     break
-            assert st["last_frame_age_s"] < STALL_AFTER + 0.3, st["last_frame_age_s"]
+            assert st["last_frame_age_s"] < STALL_AFTER + 1.0, st["last_frame_age_s"]  # not the 10 s interval
         wakes = []
         real = rb.bridge._watch_zenoh_links
 
@@ -539,5 +597,5 @@ async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():
             real()
 
         rb.bridge._watch_zenoh_links = counting
-        await asyncio.sleep(3.0)
-        assert len(wakes) <= 1, wakes  # 12 with the old 0.25 s tick
+        await asyncio.sleep(1.5)
+        assert len(wakes) <= 1, wakes  # 6 with the old 0.25 s tick
