@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -90,6 +91,18 @@ class Client:
             f = await asyncio.wait_for(self.queue.get(), remaining)
             if isinstance(f, cls) and (pred is None or pred(f)):
                 return f
+
+    async def take(self, n: int, timeout: float = 10.0) -> list:
+        """The next n frames, whatever the pace of a loaded machine."""
+        return [await asyncio.wait_for(self.queue.get(), timeout) for _ in range(n)]
+
+    async def through(self, cls, timeout: float = 5.0) -> list:
+        """The frames up to and including the next one of type cls: a reply
+        asked for now marks the end of everything written before it."""
+        out = []
+        while not (out and isinstance(out[-1], cls)):
+            out.append(await asyncio.wait_for(self.queue.get(), timeout))
+        return out
 
     async def collect(self, duration: float) -> list:
         frames = []
@@ -178,22 +191,24 @@ async def test_2025_11_ignores_w_and_x(mcu, client):
 async def test_frame_rate_is_100_hz_without_drift():
     # sequence mode: every frame must arrive exactly once and in order.
     async with VirtualMcu(sequence_mode=True, seed=3) as mcu:
+        loop = asyncio.get_running_loop()
+        made: list[tuple[float, int]] = []  # (loop time the tick ran, ticks skipped before it)
+        mcu.on_frame.append(lambda f: made.append((loop.time(), mcu.ticks_skipped)))
         c = Client(mcu.path)
         try:
             first = await c.frame()
-            t0 = time.monotonic()
-            skipped0 = mcu.ticks_skipped
             frames = await c.collect(3.0)
-            elapsed = time.monotonic() - t0
-            skipped = mcu.ticks_skipped - skipped0
         finally:
             c.close()
     s = [first.response_time, *seqs(frames)]
     assert s == list(range(s[0], s[0] + len(s)))
-    # Ticks the loop skipped when it was far behind (a loaded machine) still
-    # count: the schedule is what must not drift.
-    rate = (len(s) - 1 + skipped) / elapsed
-    assert 95 <= rate <= 105, (rate, skipped)
+    # The schedule, fitted over every tick: when the k-th tick ran against k
+    # (ticks the loop skipped when it was far behind count, as a loaded
+    # machine makes some). Each tick runs late by the loop's delay, never
+    # early, and the delay does not add up: the period stays 10 ms.
+    ks = [i + skipped for i, (_, skipped) in enumerate(made)]
+    period = statistics.linear_regression(ks, [t for t, _ in made]).slope
+    assert len(made) > 200 and abs(period - 0.01) <= 0.0005, (period, len(made), mcu.ticks_skipped)
 
 
 # --- replies -------------------------------------------------------------------
@@ -411,14 +426,19 @@ async def test_dropped_replies(mcu, client):
     mcu.faults.drop_reply_ratio = 1.0
     await send(mcu, client, encode_command("get_serial_number"))
     await send(mcu, client, encode_command("get_pid"))
-    frames = await client.collect(0.2)
-    assert frames and all(isinstance(f, McuData) for f in frames)
     assert mcu.replies_dropped == 2
+    # A reply let through now comes after anything the two could have written.
+    mcu.faults.drop_reply_ratio = 0.0
+    client.write(encode_command("get_pid"))
+    frames = await client.through(McuPid)
+    assert all(isinstance(f, McuData) for f in frames[:-1])
 
     mcu.faults.drop_reply_ratio = 0.5
     for _ in range(20):
         await send(mcu, client, encode_command("get_serial_number"))
-    frames = await client.collect(0.2)
+    mcu.faults.drop_reply_ratio = 0.0
+    client.write(encode_command("get_pid"))
+    frames = await client.through(McuPid)
     answered = sum(isinstance(f, McuSerialNumber) for f in frames)
     assert 0 < answered < 20
     assert answered + mcu.replies_dropped - 2 == 20
@@ -429,10 +449,10 @@ async def test_garbage_bytes_between_frames(mcu, client):
     mcu.faults.garbage_max = 40
     await client.frame()
     client.drain()
-    frames = await client.collect(0.5)
+    frames = await client.take(50)
     s = seqs(frames)
     # The decoder skips the garbage and still gets every frame, in order.
-    assert len(s) >= 40 and s == list(range(s[0], s[0] + len(s)))
+    assert len(s) == 50 and s == list(range(s[0], s[0] + len(s)))
     assert client.decoder.bytes_discarded > 40
     assert client.decoder.resyncs >= 40
 
@@ -442,9 +462,9 @@ async def test_split_writes(mcu, client):
     await client.frame()
     client.drain()
     start = len(client.chunks)
-    frames = await client.collect(0.5)
+    frames = await client.take(50)
     s = seqs(frames)
-    assert len(s) >= 40 and s == list(range(s[0], s[0] + len(s)))
+    assert len(s) == 50 and s == list(range(s[0], s[0] + len(s)))
     chunks = client.chunks[start:]
     assert sum(len(c) % 116 != 0 for c in chunks) > len(s) // 2  # pieces, not whole frames
     assert client.decoder.bytes_discarded == 0
@@ -459,9 +479,13 @@ async def test_stalled_stream_keeps_ticking_and_accepting_commands(mcu, client):
     await send(mcu, client, encode_command("motor", {"motor": 2, "velocity": 3.0}))
     client.write(encode_command("get_serial_number"))
     await mcu.wait_for_command(lambda c: isinstance(c, GetSerialNumber), timeout=2)
-    assert await client.collect(0.3) == []
+    # The model keeps ticking while stalled; 25 ticks on, still nothing came.
+    deadline = time.monotonic() + 5
+    while mcu.model.ticks - stalled_at < 25:
+        assert time.monotonic() < deadline, "the model stopped ticking"
+        await asyncio.sleep(0.01)
+    assert client.queue.empty()
     ticks = mcu.model.ticks
-    assert ticks - stalled_at >= 25  # the model kept ticking while stalled (~0.35 s)
     mcu.faults.stalled = False
     f = await client.frame()
     assert f.response_time >= ticks  # the first frame after the stall is a new one

@@ -478,9 +478,9 @@ async def test_row12_frames_and_replies_are_dropped_while_the_transmitter_is_bus
         c.write(encode_command("get_pid"))
         await mcu.wait_for_command(timeout=2)
         assert mcu.replies_dropped == 1
-        frames = await c.collect(0.3)
-        assert frames == []  # neither the reply nor the frames of 30 ticks
-        assert mcu.usb_busy_drops >= 20 and mcu.frames_dropped >= 20
+        # 20 ticks later, neither the reply nor their frames came.
+        await until(lambda: mcu.usb_busy_drops >= 20 and mcu.frames_dropped >= 20, 10)
+        assert c.queue.empty()
 
 
 @BOTH
