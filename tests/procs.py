@@ -122,10 +122,12 @@ async def reap(proc: asyncio.subprocess.Process, timeout: float = 10.0) -> int:
         return await proc.wait()
 
 
-async def end(proc: asyncio.subprocess.Process, expect_exit: int, what: str) -> None:
-    """SIGTERM the child if it still runs; AssertionError (with its stderr's
+async def end(proc: asyncio.subprocess.Process, expect_exit: int, what: str, *, terminate: bool = True) -> None:
+    """SIGTERM the child if it still runs (unless `terminate` is False: the
+    test signalled it already, and a second SIGTERM, which systemd never
+    sends, would only race its exit); AssertionError (with its stderr's
     tail) unless it exits with `expect_exit` within SHUTDOWN_WITHIN."""
-    if proc.returncode is None:
+    if proc.returncode is None and terminate:
         with contextlib.suppress(ProcessLookupError):
             os.kill(proc.pid, signal.SIGTERM)
     try:
@@ -170,6 +172,7 @@ class Daemon:
         self.proc: asyncio.subprocess.Process | None = None
         self.out: Output | None = None
         self.session = None
+        self.signalled = False  # the test sent a signal itself: leaving the block sends none
 
     @property
     def log(self) -> Output:
@@ -222,6 +225,7 @@ class Daemon:
             raise AssertionError(f"mcu-bridge run still ran {SHUTDOWN_WITHIN:g} s after signal {sig}: {self.log.tail()}") from None
 
     def signal(self, sig: int) -> None:
+        self.signalled = True
         os.kill(self.proc.pid, sig)
 
     async def __aexit__(self, exc_type, exc, tb) -> None:
@@ -230,7 +234,7 @@ class Daemon:
         if self.proc is None:
             return
         try:
-            await end(self.proc, self.expect_exit, "mcu-bridge run")
+            await end(self.proc, self.expect_exit, "mcu-bridge run", terminate=not self.signalled)
         except AssertionError as e:
             if exc is None:
                 raise
