@@ -68,7 +68,9 @@ async def test_call_rate_duration_of_a_get_sends_no_stop():
         code, out, err = await run_cli("call", "get_serial_number", "--rate", "5", "--duration", "1", *conn(rb))
         assert code == 0, err
         replies = [json.loads(line) for line in out.splitlines()]
-        assert len(replies) == 5 and all(len(r["serial_number"]) == 24 for r in replies)
+        # 5 at most (a late reply makes the schedule skip, not burst: see
+        # test_tools_units), however slow the machine.
+        assert 1 <= len(replies) <= 5 and all(len(r["serial_number"]) == 24 for r in replies)
         assert not any(isinstance(c, InverseKinematics) for _, c in mcu.commands[n:])
 
 
