@@ -565,13 +565,18 @@ async def test_a_clean_end_of_run_writes_the_stop_last(mcu):
     assert [c for _, c in mcu.commands[n:end]] == [InverseKinematics(x=0.25, y=0, rotation=0), STOP]
 
 
+async def test_the_stop_is_the_first_command_on_connect(mcu):
+    async with RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()  # the serial number request after the connect is done too
+        assert [c for _, c in mcu.commands] == [STOP, GetSerialNumber()]
+
+
 async def test_reset_transform_on_connect(mcu):
     async with RunningBridge(mcu.path, reset_transform_on_connect=True) as rb:
         await rb.wait_connected()
-        names = [c.name for _, c in mcu.commands]
-        assert "reset_transform" in names
-        # Sent before the serial number request, right after the link came up.
-        assert names.index("reset_transform") < names.index("get_serial_number")
+        # The connect stop first; then, before the serial number request, the reset.
+        assert [c.name for _, c in mcu.commands] == ["inverse_kinematics", "reset_transform", "get_serial_number"]
+        assert mcu.commands[0][1] == STOP
 
 
 async def test_the_status_loop_wakes_for_deadlines_not_on_a_tick():

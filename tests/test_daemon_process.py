@@ -36,6 +36,7 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
     async with VirtualMcu(link=link, seed=5) as mcu, Daemon("--motion-timeout", "0", port=link) as d:
         await d.connect()
         await d.wait_state("connected")
+        assert mcu.commands[0][1] == STOP  # the first word on the first connect
         moved = len(mcu.commands)
         ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.25, "y": 0, "rotation": 0})
         assert ok

@@ -684,12 +684,12 @@ async def test_save_pid_is_refused_while_moving_and_gets_after_it_wait_for_the_f
         await rb.wait_connected()
         # save_pid also needs a telemetry frame since the connect (the boot rule, tested below).
         await until(lambda: rb.bridge.link.telemetry_since_connect, 5, "telemetry")
+        n = len(mcu.commands)
         ok, _ = await rb.call("motor", {"motor": 0, "velocity": 2.0})
         assert ok
-        n = len(mcu.commands)
         ok, err = await rb.call("save_pid")
         assert not ok and err["error"] == "invalid_request" and "moves" in err["message"]
-        assert not any(c.name == "save_pid" for _, c in mcu.commands[n:])
+        assert [c.name for c in await via_bridge(rb, mcu, n)] == ["motor"]  # the motor command only: no save_pid
         ok, _ = await rb.call("motor", {"motor": 0, "velocity": 0.0})
         ok, err = await rb.call("save_pid")
         assert ok, err
