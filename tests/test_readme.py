@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from harness import RunningBridge, endpoint, free_port, unique_prefix
-from procs import reap, run_cli, spawn
+from procs import reap, run, run_cli, spawn
 
 from mcu_bridge.sim import VirtualMcu
 
@@ -100,14 +100,10 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
                     argv = retarget(argv, **conn)
                 else:
                     argv = retarget(argv, listen=endpoint(free_port()), prefix=unique_prefix())
-                proc = await asyncio.create_subprocess_exec(
-                    sys.executable, "-m", "mcu_bridge", *argv, cwd=tmp_path,
-                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-                )  # fmt: skip
-                out, err = await asyncio.wait_for(proc.communicate(), 60)
-                assert proc.returncode == 0, (argv, err.decode())
+                code, out, err = await run_cli(*argv, cwd=tmp_path, timeout=60)
+                assert code == 0, (argv, err)
                 if argv[0] == "replay":
-                    assert re.search(rb"published [1-9]\d* samples", err), err.decode()
+                    assert re.search(r"published [1-9]\d* samples", err), err
                 ran += 1
                 continue
             if argv[0] == "run":
@@ -139,7 +135,6 @@ async def test_readme_python_examples_run_against_a_bridge():
             code = code.replace("tcp/127.0.0.1:7447", endpoint(rb.zport))
             code = code.replace('McuClient("mcu"', f'McuClient("{rb.prefix}"')
             code = code.replace('"mcu/cmd/', f'"{rb.prefix}/cmd/')
-            proc = await spawn(sys.executable, "-c", code)
-            out, err = await asyncio.wait_for(proc.communicate(), 60)
-            assert proc.returncode == 0, err.decode()
+            rc, out, err = await run(sys.executable, "-c", code, timeout=60)
+            assert rc == 0, err
             assert out.strip(), code
