@@ -4,15 +4,18 @@ RobotLink and DrivePad against a real bridge on the simulator."""
 
 from __future__ import annotations
 
+import ast
 import asyncio
 import math
 import random
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from harness import RunningBridge, endpoint
 
+import mcu_bridge.dashboard
 from mcu_bridge.client import McuClient
 from mcu_bridge.common.status import BridgeStatus
 from mcu_bridge.dashboard import INSTALL_HINT, parse_http
@@ -183,6 +186,21 @@ def test_header_state_rules():
     assert bridge_state(**{**ok, "status": status(stalled=True)}).state == "stalled"
     stale = bridge_state(**{**ok, "data_age": DATA_STALE_S + 0.1})
     assert stale.state == "stalled" and not stale.live
+
+
+def test_every_dashboard_module_says_what_it_is_for_and_fits_in_a_readers_head():
+    """One module per panel: each opens with a docstring, none is over 600
+    lines, no class over 350 (the page was one 589-line class)."""
+    modules = sorted(Path(mcu_bridge.dashboard.__file__).parent.glob("*.py"))
+    assert {"app.py", "header.py", "values.py", "drive_panel.py", "plots.py", "pid.py", "step.py", "mag.py"} <= {p.name for p in modules}
+    for path in modules:
+        text = path.read_text()
+        tree = ast.parse(text)
+        assert ast.get_docstring(tree), f"{path.name} opens with no docstring"
+        assert len(text.splitlines()) <= 600, path.name
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                assert node.end_lineno - node.lineno + 1 <= 350, f"{path.name}: class {node.name}"
 
 
 def test_http_option():

@@ -1,0 +1,74 @@
+"""The live plots: each wheel's target and actual velocity and both
+batteries over the last HISTORY_S seconds. RobotLink keeps every sample;
+only the drawing is thinned (min/max per bucket, so spikes stay visible)."""
+
+from __future__ import annotations
+
+from nicegui import Client, ui
+
+from .analysis import decimate_minmax
+from .live import HISTORY_S, BridgeState, RobotLink
+from .widgets import MOTORS, WHEEL_COLORS, line_chart
+
+PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
+#: Messages still waiting for the socket above which a plot redraw is skipped.
+OUTBOX_BACKLOG = 40
+
+
+class Plots:
+    def __init__(self, link: RobotLink, client: Client) -> None:
+        self.link = link
+        self.client = client
+        self._drawn_newest: float | None = None
+        self.skipped = 0  # redraws skipped for a backlog
+
+    def build(self) -> None:
+        with ui.card().classes("w-full"):
+            with ui.grid(columns=2).classes("w-full gap-2"):
+                self.wheel_charts = []
+                for m in range(MOTORS):
+                    c = line_chart(f"wheel {m + 1}", [("target", WHEEL_COLORS[0]), ("actual", WHEEL_COLORS[1])], y_name="rad/s")
+                    c.props(f'data-plot="wheel{m}"')
+                    self.wheel_charts.append(c)
+            self.battery_chart = line_chart("batteries", [("battery 1", "#2ca02c"), ("battery 2", "#9467bd")], y_name="V", height="160px")
+            self.battery_chart.props('data-plot="batteries"')
+            self.note = ui.label("").classes("text-xs text-gray-600").props('data-testid="plot-note"')
+
+    def refresh(self, st: BridgeState) -> None:
+        if not st.live:
+            self._not_live(st)
+        elif self._backlog() > OUTBOX_BACKLOG:
+            # The browser (or this process) is not keeping up: skip this
+            # redraw rather than queue it; the next one shows the same data.
+            self.skipped += 1
+        else:
+            self._draw()
+
+    def _backlog(self) -> int:
+        outbox = getattr(self.client, "outbox", None)
+        return len(getattr(outbox, "messages", ()))
+
+    def _draw(self) -> None:
+        wheels, batt = self.link.wheels, self.link.batteries
+        newest = wheels.last_time()
+        if newest is None or newest == self._drawn_newest:
+            return
+        self._drawn_newest = newest
+        t, cols = wheels.window(newest - HISTORY_S)
+        x = [round(ti - newest, 3) for ti in t]  # fewer bytes on the websocket
+        for m, chart in enumerate(self.wheel_charts):
+            series = [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)]} for c in (m, m + 4)]
+            chart.run_chart_method("setOption", {"series": series})
+        bt, bcols = batt.window(newest - HISTORY_S)
+        bx = [round(ti - newest, 3) for ti in bt]
+        self.battery_chart.run_chart_method(
+            "setOption", {"series": [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(bx, bcols[c], PLOT_BUCKETS)]} for c in (0, 1)]}
+        )
+        lost = self.link.samples_lost
+        self.note.text = f"plot buffer: {len(t)} samples in the last {HISTORY_S:g} s, {self.link.samples} received, {lost} lost"
+
+    def _not_live(self, st: BridgeState) -> None:
+        # The curves stay for reading, but say they are history.
+        text = f"NOT LIVE ({st.detail}): the plots show the last data received"
+        if self.note.text != text:
+            self.note.text = text

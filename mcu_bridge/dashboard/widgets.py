@@ -1,0 +1,71 @@
+"""What every panel of the dashboard page uses: the robot's shape (motors,
+PID levels), the line chart, and the Messages panel, through which every
+command a panel sends reports how it went."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from nicegui import Client, ui
+
+from ..client import McuError
+from .live import HISTORY_S
+
+MOTORS, LEVELS = 4, 3
+DASH = "—"
+WHEEL_COLORS = ("#1f77b4", "#d62728")  # target, actual
+
+
+def line_chart(title: str, series: list[tuple[str, str]], *, y_name: str, x_name: str = "s", height: str = "190px") -> ui.echart:
+    chart = ui.echart(
+        {
+            "animation": False,
+            "title": {"text": f"{title} ({y_name})", "left": 4, "textStyle": {"fontSize": 13}},
+            "tooltip": {"trigger": "axis"},
+            "legend": {"top": 0, "right": 8, "itemWidth": 14},
+            "grid": {"left": 40, "right": 16, "top": 30, "bottom": 24},
+            "xAxis": {"type": "value", "name": x_name, "nameGap": 4, "min": -HISTORY_S, "max": 0},
+            "yAxis": {"type": "value", "scale": True},
+            "series": [
+                {"name": n, "type": "line", "showSymbol": False, "data": [], "color": c, "lineStyle": {"width": 1.5}}
+                for n, c in series
+            ],
+        }
+    ).style(f"height: {height}; width: 100%")
+    return chart
+
+
+class Messages:
+    """The Messages panel. A failed command is shown as a toast and kept
+    here: never a silent failure."""
+
+    def __init__(self, client: Client) -> None:
+        self.client = client
+        self.log: ui.log | None = None
+
+    def build(self) -> None:
+        with ui.card().classes("w-full"):
+            ui.label("Messages").classes("font-bold")
+            self.log = ui.log(max_lines=30).classes("h-28 text-xs").props('aria-label="Messages" role="log"')
+
+    def push(self, text: str, *, error: bool = True) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        self.log.push(f"{stamp} {text}")
+        with self.client:
+            ui.notify(text, type="negative" if error else "positive", position="top", timeout=4000)
+
+    async def command(self, what: str, call: Callable[[], Awaitable[Any]], *, done: str | None = None) -> Any:
+        """`call()`'s result (True for None), or None when it failed (and said so)."""
+        try:
+            result = await call()
+        except McuError as e:
+            self.push(f"{what} failed: {e.code}: {e.message}")
+            return None
+        except Exception as e:  # the session closing under us, for one
+            self.push(f"{what} failed: {type(e).__name__}: {e}")
+            return None
+        if done:
+            self.push(done, error=False)
+        return result if result is not None else True
