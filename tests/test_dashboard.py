@@ -10,10 +10,11 @@ import math
 import random
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
-from harness import RunningBridge, endpoint
+from harness import RunningBridge, endpoint, free_port
 
 import mcu_bridge.dashboard
 from mcu_bridge.client import McuClient
@@ -28,6 +29,7 @@ from mcu_bridge.dashboard.analysis import (
 )
 from mcu_bridge.dashboard.drive import DrivePad
 from mcu_bridge.dashboard.live import (
+    CONNECT_TIMEOUT_S,
     DATA_STALE_S,
     STATUS_STALE_S,
     RobotLink,
@@ -201,6 +203,38 @@ def test_every_dashboard_module_says_what_it_is_for_and_fits_in_a_readers_head()
         for node in ast.walk(tree):
             if isinstance(node, ast.ClassDef):
                 assert node.end_lineno - node.lineno + 1 <= 350, f"{path.name}: class {node.name}"
+
+
+def test_connecting_until_the_first_word_from_the_bridge_or_a_timeout():
+    """The header says "connecting" until the bridge has said how it is
+    (status, tokens, a first sample), or CONNECT_TIMEOUT_S has passed: not
+    a "disconnected" or "stalled" that the next second takes back."""
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))  # never opened
+    t0 = time.monotonic()
+    assert link.state(now=t0).state == "connecting" and not link.state(now=t0).live
+    link.session_error = None  # the session is open ...
+    link.alive, link.status, link.status_time = True, status(), t0  # ... the status is in
+    assert link.state(now=t0 + 0.1).state == "connecting"  # the tokens and a first sample are on the way
+    link.connected, link.data_time = True, t0 + 0.1
+    assert link.state(now=t0 + 0.2).state == "connected"
+    # From then on, the rules of bridge_state alone: no "connecting" again.
+    link.data_time = None
+    assert link.state(now=t0 + 0.3).state == "stalled"
+
+    # The bridge's own word is shown at once: its serial link is down.
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))
+    t0 = time.monotonic()
+    link.session_error = None
+    link.alive, link.status, link.status_time = True, status(state="disconnected", last_error="no such port"), t0
+    down = link.state(now=t0 + 0.1)
+    assert down.state == "disconnected" and "no such port" in down.detail
+
+    # Nobody answers: "disconnected" after the timeout, and it says why.
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))
+    t0 = time.monotonic()
+    assert link.state(now=t0 + CONNECT_TIMEOUT_S - 0.1).state == "connecting"
+    gone = link.state(now=t0 + CONNECT_TIMEOUT_S + 0.1)
+    assert gone.state == "disconnected" and "cannot reach Zenoh" in gone.detail
 
 
 def test_http_option():

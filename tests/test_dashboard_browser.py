@@ -11,16 +11,18 @@ import os
 import re
 import shlex
 import struct
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import pytest_asyncio
 from browser import CHROMIUM, CHROMIUM_FLAGS, Browser, Dashboard
-from harness import endpoint, free_port, query
+from harness import endpoint, free_port, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, reap
 
+from mcu_bridge.dashboard.live import CONNECT_TIMEOUT_S
 from mcu_bridge.protocol import (
     InverseKinematics,
     Motor,
@@ -59,6 +61,17 @@ class Stack:
         ok, status = await query(self.daemon.session, f"{self.daemon.prefix}/status")
         assert ok
         return status
+
+
+async def wait_connected(page, dashboard: Dashboard, timeout: float = 30.0) -> None:
+    """The header says "connected"; if it does not, the failure says what it
+    said instead, and why (its detail line), and what the dashboard logged."""
+    state = page.get_by_test_id("bridge-state")
+    try:
+        await expect(state).to_have_text("connected", timeout=timeout * 1000)
+    except AssertionError as e:
+        detail = await page.get_by_test_id("bridge-detail").inner_text()
+        raise AssertionError(f"{e}\nheader detail: {detail!r}\ndashboard log:\n{dashboard.output()[-3000:]}") from None
 
 
 def is_stop(c) -> bool:
@@ -101,6 +114,24 @@ async def plot_data(page, plot: str) -> list[list[list[float]]]:
     return await page.evaluate(
         "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getOption().series.map(s => s.data)", plot
     )
+
+
+#: Every text the header's state badge shows, from the first paint on (an
+#: init script: it runs before the page's own scripts).
+BADGE_HISTORY_JS = """
+window.__badge = [];
+new MutationObserver(() => {
+  const e = document.querySelector('[data-testid="bridge-state"]');
+  const t = e ? e.textContent.trim() : null;
+  if (t !== null && window.__badge[window.__badge.length - 1] !== t) window.__badge.push(t);
+}).observe(document, {subtree: true, childList: true, characterData: true});
+"""
+
+async def page_with_badge_history(browser: Browser, url: str):
+    page = await browser.context.new_page()
+    await page.add_init_script(BADGE_HISTORY_JS)
+    await page.goto(url)
+    return page
 
 
 async def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
@@ -167,6 +198,42 @@ async def test_header_serial_number_live_battery_and_plots(stack: Stack):
     # Every sample reaches the plot buffer: ~1,000 in 10 s at 100 Hz, none lost.
     await expect(page.get_by_test_id("plot-note")).to_contain_text(re.compile(r"plot buffer: \d{3,4} samples .* 0 lost"))
     await page.close()
+
+
+async def test_a_new_page_paints_the_links_state_not_disconnected(stack: Stack):
+    """The first paint of the header says what the dashboard knows: with the
+    bridge live, "connected" from the start, never a red "disconnected" that
+    the first refresh takes back."""
+    page = await page_with_badge_history(stack.browser, stack.dashboard.url)
+    await wait_connected(page, stack.dashboard)
+    history = await page.evaluate("window.__badge")
+    # ("stalled" may be true for a moment: this machine's load can delay the simulator.)
+    assert "disconnected" not in history and history[-1] == "connected", history
+    await page.close()
+
+
+async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
+    """A dashboard just started says "connecting" until its bridge has
+    answered, then "connected": never a "disconnected" it takes back. With
+    no bridge to answer, "disconnected" after CONNECT_TIMEOUT_S, saying why."""
+    async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
+        page = await page_with_badge_history(stack.browser, dash.url)
+        await wait_connected(page, dash)
+        history = await page.evaluate("window.__badge")
+        assert history[0] in ("connecting", "connected") and "disconnected" not in history, history
+        await page.close()
+
+    async with Dashboard(unique_prefix("dash"), free_port()) as dash:  # nothing listens there
+        up = time.monotonic()
+        page = await page_with_badge_history(stack.browser, dash.url)
+        loaded = time.monotonic()
+        await expect(page.get_by_test_id("bridge-state")).to_have_text("disconnected", timeout=(CONNECT_TIMEOUT_S + 30) * 1000)
+        await expect(page.get_by_test_id("bridge-detail")).to_contain_text("cannot reach Zenoh")
+        history = await page.evaluate("window.__badge")
+        assert history[-1] == "disconnected" and set(history) <= {"connecting", "disconnected"}, history
+        if loaded - up < CONNECT_TIMEOUT_S - 3:  # built well within the wait (which starts just before HTTP is up)
+            assert history == ["connecting", "disconnected"], history
+        await page.close()
 
 
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):

@@ -11,8 +11,12 @@ from nicegui import ui
 from .live import BridgeState, RobotLink
 from .widgets import DASH
 
-STATE_COLORS = {"connected": "bg-green-700", "stalled": "bg-amber-600"}  # anything else: red
+STATE_COLORS = {"connected": "bg-green-700", "stalled": "bg-amber-600", "connecting": "bg-slate-500"}  # else red
 BADGE = "px-2 py-1 rounded font-bold"
+
+
+def _color(state: str) -> str:
+    return STATE_COLORS.get(state, "bg-red-700")
 
 
 class Header:
@@ -22,9 +26,12 @@ class Header:
     def build(self, *, estop_on: Callable[[], Awaitable[None]], estop_off: Callable[[], Awaitable[None]]) -> None:
         with ui.header().classes("bg-slate-800 items-center gap-4 py-2 px-4 flex-wrap"):
             ui.label(f"mcu-bridge · {self.link.prefix}").classes("text-lg font-bold")
+            # The first paint already says what the link knows (at first,
+            # "connecting"), not a "disconnected" that the first refresh takes back.
+            st = self.link.state()
             with ui.column().classes("gap-0 items-start"):
-                self.state_badge = ui.label("disconnected").classes(f"{BADGE} bg-red-700").props('data-testid="bridge-state" role="status"')
-                self.state_detail = ui.label("").classes("text-xs text-gray-300 truncate max-w-[16rem]")
+                self.state_badge = ui.label(st.state).classes(f"{BADGE} {_color(st.state)}").props('data-testid="bridge-state" role="status"')
+                self.state_detail = ui.label(st.detail).classes("text-xs text-gray-300 truncate max-w-[16rem]").props('data-testid="bridge-detail"')
             with ui.column().classes("gap-0 text-xs"):
                 self.serial = ui.label("serial —").props('data-testid="serial-number"')
                 self.firmware = ui.label("firmware —")
@@ -39,12 +46,12 @@ class Header:
         link = self.link
         if self.state_badge.text != st.state:
             self.state_badge.text = st.state
-            self.state_badge.classes(replace=f"{BADGE} {STATE_COLORS.get(st.state, 'bg-red-700')}")
+            self.state_badge.classes(replace=f"{BADGE} {_color(st.state)}")
         self.state_detail.text = st.detail
         status = link.status
         self.serial.text = f"serial {link.serial_number or DASH}"
         self.firmware.text = f"firmware {status.firmware_revision if status and status.firmware_revision else DASH}"
-        if status is not None and st.state != "disconnected":
+        if status is not None and st.state in ("connected", "stalled"):
             self.rate.text = f"data {status.data_rate_hz:.1f} Hz" if st.live else "data 0 Hz (no telemetry)"
             armed = "armed" if status.watchdog_armed else "idle"
             wd = "off" if status.motion_timeout == 0 else f"{armed}, {status.motion_timeout:g} s, {status.watchdog_stops} stops"

@@ -34,12 +34,17 @@ DATA_STALE_S = 0.5
 #: No status publication for this long (the bridge sends one at least every
 #: second): the bridge is gone even if no liveliness change arrived.
 STATUS_STALE_S = 1.8
+#: From the start, how long the link may still be "connecting" (waiting for
+#: the bridge's first status, its tokens and a first sample) before a bridge
+#: that has not answered is called "disconnected".
+CONNECT_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
 class BridgeState:
     """What the header shows. `state` is "connected", "stalled" or
-    "disconnected"; `detail` says why in words."""
+    "disconnected" ("connecting" before the first word from the bridge);
+    `detail` says why in words."""
 
     state: str
     detail: str
@@ -56,6 +61,9 @@ def bridge_state(
     if status.stalled or data_age is None or data_age > DATA_STALE_S:
         return BridgeState("stalled", "serial link up, but no telemetry arrives", False)
     return BridgeState("connected", "live", True)
+
+
+CONNECTING = BridgeState("connecting", "waiting for the bridge's first status", False)
 
 
 class RobotLink:
@@ -76,6 +84,8 @@ class RobotLink:
         self.serial_number: str | None = None
         self.alive = False
         self.connected = False
+        self._started = time.monotonic()  # of start(), or of this object until then
+        self._settled = False  # past "connecting", for good
         #: Why there is no Zenoh session yet (None once it is open).
         self.session_error: str | None = "opening the Zenoh session"
         self.samples = 0
@@ -92,6 +102,7 @@ class RobotLink:
         """Returns at once; the session is opened (and retried every second
         while no endpoint answers) in the background, so the page is up
         before the bridge and says what it waits for."""
+        self._started = time.monotonic()
         self._tasks.append(asyncio.create_task(self._open(), name="dashboard open"))
 
     async def _open(self) -> None:
@@ -187,8 +198,24 @@ class RobotLink:
 
     # --- for the pages ------------------------------------------------------------------
 
+    def _connecting(self, now: float) -> bool:
+        """Before the first complete word from the bridge (its status, its
+        tokens, a first sample), for at most CONNECT_TIMEOUT_S from the start:
+        the page says so rather than guess "disconnected" or "stalled"."""
+        if self._settled or now - self._started >= CONNECT_TIMEOUT_S:
+            return False
+        status = self.status
+        if status is None or not self.alive:
+            return True
+        if status.state != "connected" or status.stalled:
+            return False  # the bridge's own word: its serial link is down or stalled
+        return not self.connected or self.data_time is None  # its token and first sample are on the way
+
     def state(self, now: float | None = None) -> BridgeState:
         now = time.monotonic() if now is None else now
+        if self._connecting(now):
+            return CONNECTING
+        self._settled = True
         if self.session_error is not None:
             return BridgeState("disconnected", f"cannot reach Zenoh, retrying: {self.session_error}", False)
         return bridge_state(
