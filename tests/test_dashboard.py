@@ -26,6 +26,7 @@ from mcu_bridge.dashboard.analysis import (
     decimate_minmax,
     fit_magnetometer,
     step_metrics,
+    velocity_axis,
 )
 from mcu_bridge.dashboard.drive import DrivePad
 from mcu_bridge.dashboard.live import (
@@ -74,6 +75,19 @@ def test_decimate_minmax_keeps_spikes_and_order():
     assert (t[437], 9.0) in pts and (t[812], -7.0) in pts
     assert [p[0] for p in pts] == sorted(p[0] for p in pts)
     assert decimate_minmax(t[:100], v[:100], 150) == list(zip(t[:100], v[:100]))
+
+
+def test_a_wheel_velocity_axis_spans_at_least_2_rad_s_and_holds_the_target():
+    # A steady wheel: a target of 2.5 and an actual that wobbles by the
+    # encoder's quantum. Fitted to the data, the axis would be 2.45..2.55.
+    lo, hi = velocity_axis([2.5] * 50 + [2.45, 2.55, 2.48, 2.52] * 20)
+    assert hi - lo >= 2 and lo <= 1.5 and hi >= 3.5
+    assert (lo, hi) == (1.0, 4.0)  # whole numbers: ECharts puts its ticks on them
+    assert velocity_axis([0.0] * 10) == (-1.0, 1.0)  # at rest
+    assert velocity_axis([]) == (-1.0, 1.0)
+    # A step: all of the data, no more than it needs.
+    assert velocity_axis([0.0, 0.0, 5.33, 5.24]) == (0.0, 6.0)
+    assert velocity_axis([-7.2, 0.1], min_half_span=0.5) == (-8.0, 1.0)
 
 
 # --- step metrics ---------------------------------------------------------------

@@ -6,6 +6,7 @@ page lets go of it."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import re
@@ -127,6 +128,9 @@ new MutationObserver(() => {
 }).observe(document, {subtree: true, childList: true, characterData: true});
 """
 
+#: [lo, hi] of a chart's y axis as drawn.
+Y_EXTENT_JS = "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getModel().getComponent('yAxis', 0).axis.scale.getExtent()"
+
 async def page_with_badge_history(browser: Browser, url: str):
     page = await browser.context.new_page()
     await page.add_init_script(BADGE_HISTORY_JS)
@@ -234,6 +238,41 @@ async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
         if loaded - up < CONNECT_TIMEOUT_S - 3:  # built well within the wait (which starts just before HTTP is up)
             assert history == ["connecting", "disconnected"], history
         await page.close()
+
+
+async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_view(stack: Stack):
+    """A wheel held at 2.5 rad/s: its plot's y axis spans at least 2 rad/s
+    and holds the target well inside, so the encoder's quantisation noise
+    stays a small ripple, not an oscillation over the whole plot."""
+    page = await stack.open()
+    session, prefix = stack.daemon.session, stack.daemon.prefix
+
+    async def hold() -> None:  # repeated: the stack's bridge has a 2 s motion watchdog
+        while True:
+            await query(session, f"{prefix}/cmd/motor", {"motor": 3, "velocity": 2.5})
+            await asyncio.sleep(0.5)
+
+    holder = asyncio.create_task(hold())
+    try:
+        async def steady():  # the whole 10 s window at the target, the response settled
+            target, actual = await plot_data(page, "wheel3")
+            return len(target) > 50 and all(p[1] == 2.5 for p in target) and all(abs(p[1] - 2.5) < 0.3 for p in actual)
+
+        await wait_for(steady, timeout=60, what="10 s of wheel 4 at 2.5 rad/s in its plot")
+        lo, hi = await page.evaluate(Y_EXTENT_JS, "wheel3")
+        _, actual = await plot_data(page, "wheel3")
+    finally:
+        holder.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await holder
+        ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 3, "velocity": 0})
+        assert ok
+    values = [p[1] for p in actual]
+    assert hi - lo >= 2.0, (lo, hi)
+    assert lo + 0.5 <= 2.5 <= hi - 0.5, (lo, hi)  # the target line well inside, not on an edge
+    assert lo <= min(values) and max(values) <= hi
+    assert (max(values) - min(values)) / (hi - lo) < 0.2, (min(values), max(values), lo, hi)
+    await page.close()
 
 
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):

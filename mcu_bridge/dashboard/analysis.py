@@ -1,5 +1,5 @@
-"""What the dashboard computes, without any UI or I/O: plot ring buffers,
-step-response metrics for the PID tuner, and the magnetometer fit.
+"""What the dashboard computes, without any UI or I/O: plot ring buffers
+and axes, step-response metrics for the PID tuner, and the magnetometer fit.
 
 Everything here is plain Python over lists of floats so it can be tested on
 its own and runs the same with or without the dashboard extra installed."""
@@ -7,7 +7,7 @@ its own and runs the same with or without the dashboard extra installed."""
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 
@@ -103,6 +103,26 @@ def decimate_minmax(t: Sequence[float], v: list[float], buckets: int) -> list[tu
             out.append((t[a], v[a]))
             out.append((t[b_], v[b_]))
     return out
+
+
+#: A wheel-velocity plot spans at least this much either side of its data's middle (rad/s).
+WHEEL_MIN_HALF_SPAN = 1.0
+
+
+def velocity_axis(values: Iterable[float], *, min_half_span: float = WHEEL_MIN_HALF_SPAN) -> tuple[float, float]:
+    """(min, max) of a wheel-velocity plot's y axis: every value (target and
+    actual alike), at least +-min_half_span around their middle, on whole
+    numbers. An axis fitted to the data alone zooms in on a steady wheel
+    until quantisation noise of a few hundredths fills the plot like an
+    oscillation, and the target line sits on its edge."""
+    lo = hi = None
+    for v in values:
+        lo = v if lo is None or v < lo else lo
+        hi = v if hi is None or v > hi else hi
+    if lo is None:
+        lo = hi = 0.0
+    mid = (lo + hi) / 2
+    return float(math.floor(min(lo, mid - min_half_span))), float(math.ceil(max(hi, mid + min_half_span)))
 
 
 # --- step response --------------------------------------------------------------

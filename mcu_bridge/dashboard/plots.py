@@ -1,12 +1,13 @@
 """The live plots: each wheel's target and actual velocity and both
 batteries over the last HISTORY_S seconds. RobotLink keeps every sample;
-only the drawing is thinned (min/max per bucket, so spikes stay visible)."""
+only the drawing is thinned (min/max per bucket, so spikes stay visible).
+A wheel's y axis spans at least +-1 rad/s (analysis.velocity_axis)."""
 
 from __future__ import annotations
 
 from nicegui import Client, ui
 
-from .analysis import decimate_minmax
+from .analysis import decimate_minmax, velocity_axis
 from .live import HISTORY_S, BridgeState, RobotLink
 from .widgets import MOTORS, WHEEL_COLORS, line_chart
 
@@ -57,8 +58,9 @@ class Plots:
         t, cols = wheels.window(newest - HISTORY_S)
         x = [round(ti - newest, 3) for ti in t]  # fewer bytes on the websocket
         for m, chart in enumerate(self.wheel_charts):
-            series = [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)]} for c in (m, m + 4)]
-            chart.run_chart_method("setOption", {"series": series})
+            series = [[[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)] for c in (m, m + 4)]
+            lo, hi = velocity_axis(p[1] for data in series for p in data)
+            chart.run_chart_method("setOption", {"yAxis": {"min": lo, "max": hi}, "series": [{"data": data} for data in series]})
         bt, bcols = batt.window(newest - HISTORY_S)
         bx = [round(ti - newest, 3) for ti in bt]
         self.battery_chart.run_chart_method(
