@@ -131,6 +131,38 @@ new MutationObserver(() => {
 #: [lo, hi] of a chart's y axis as drawn.
 Y_EXTENT_JS = "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getModel().getComponent('yAxis', 0).axis.scale.getExtent()"
 
+#: [text, x0, y0, x1, y1] of every text a chart draws (titles, legend, tick
+#: labels, axis names), in the chart's pixels. The box is measured here, not
+#: taken from zrender, whose line height is the width of a CJK glyph (which
+#: this machine's fonts may lack): font size high, measured text wide,
+#: placed by the text's own alignment, through its transform.
+TEXT_BOXES_JS = """
+(p) => {
+  const chart = getElement(document.querySelector(`[data-plot=${p}]`)).chart;
+  const ctx = document.createElement('canvas').getContext('2d');
+  const out = [];
+  for (const el of chart.getZr().storage.getDisplayList(true)) {
+    const s = el.style;
+    if (el.type !== 'tspan' || el.invisible || !s || !s.text) continue;
+    ctx.font = s.font;
+    const w = ctx.measureText(s.text).width;
+    const h = parseFloat(/([0-9.]+)px/.exec(s.font)[1]);
+    let x = s.x || 0, y = s.y || 0;
+    if (s.textAlign === 'center') x -= w / 2; else if (s.textAlign === 'right' || s.textAlign === 'end') x -= w;
+    if (s.textBaseline === 'middle') y -= h / 2; else if (s.textBaseline !== 'top' && s.textBaseline !== 'hanging') y -= h;
+    const m = el.getComputedTransform() || [1, 0, 0, 1, 0, 0];
+    const xs = [], ys = [];
+    for (const [px, py] of [[x, y], [x + w, y], [x, y + h], [x + w, y + h]]) {
+      xs.push(m[0] * px + m[2] * py + m[4]);
+      ys.push(m[1] * px + m[3] * py + m[5]);
+    }
+    out.push([s.text, Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys)]);
+  }
+  return out;
+}
+"""
+
+
 async def page_with_badge_history(browser: Browser, url: str):
     page = await browser.context.new_page()
     await page.add_init_script(BADGE_HISTORY_JS)
@@ -272,6 +304,31 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
     assert lo + 0.5 <= 2.5 <= hi - 0.5, (lo, hi)  # the target line well inside, not on an edge
     assert lo <= min(values) and max(values) <= hi
     assert (max(values) - min(values)) / (hi - lo) < 0.2, (min(values), max(values), lo, hi)
+    await page.close()
+
+
+async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
+    """Every chart's texts (title, legend, tick labels, axis name) are drawn
+    apart: the top tick label used to sit on the chart's title."""
+    page = await stack.open()
+
+    async def drawn():
+        return all([(await plot_data(page, p))[0] for p in ("wheel0", "batteries")])
+
+    await wait_for(drawn, what="data in the plots")
+    for plot in ("wheel0", "wheel1", "wheel2", "wheel3", "batteries", "step"):
+        boxes = await page.evaluate(TEXT_BOXES_JS, plot)
+        texts = [b[0] for b in boxes]
+        assert any(t.endswith(")") for t in texts), (plot, texts)  # the title, e.g. "wheel 1 (rad/s)"
+        if plot != "step":  # (no data yet: no ticks on its y axis)
+            assert sum(re.fullmatch(r"-?\d+(\.\d+)?", t) is not None for t in texts) >= 6, (plot, texts)
+        overlaps = [
+            (a[0], b[0])
+            for i, a in enumerate(boxes)
+            for b in boxes[i + 1 :]
+            if min(a[3], b[3]) - max(a[1], b[1]) > 0.5 and min(a[4], b[4]) - max(a[2], b[2]) > 0.5
+        ]
+        assert overlaps == [], (plot, overlaps, boxes)
     await page.close()
 
 

@@ -9,7 +9,7 @@ from nicegui import ui
 from ..protocol import McuData, McuMagCalibrationData
 from .analysis import MagFit, fit_magnetometer
 from .live import RobotLink
-from .widgets import Messages
+from .widgets import GRID_TOP, Messages
 
 MAG_MAX_SAMPLES = 20_000
 MAG_DRAWN = 600
@@ -40,9 +40,9 @@ class MagPanel:
                 c = ui.echart(
                     {
                         "animation": False,
-                        "title": {"text": f"{a.upper()}{b.upper()} µT", "textStyle": {"fontSize": 12}},
-                        "grid": {"left": 40, "right": 8, "top": 26, "bottom": 24},
-                        "xAxis": {"type": "value", "scale": True},
+                        "title": {"text": f"{a.upper()}{b.upper()} µT", "top": 4, "textStyle": {"fontSize": 12}},
+                        "grid": {"left": 40, "right": 8, "top": GRID_TOP, "bottom": 24},
+                        "xAxis": {"type": "value", "scale": True, "axisLabel": {"margin": 10}},
                         "yAxis": {"type": "value", "scale": True},
                         "series": [{"type": "scatter", "symbolSize": 3, "data": []}],
                     }

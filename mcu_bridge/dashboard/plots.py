@@ -32,6 +32,7 @@ class Plots:
                     c.props(f'data-plot="wheel{m}"')
                     self.wheel_charts.append(c)
             self.battery_chart = line_chart("batteries", [("battery 1", "#2ca02c"), ("battery 2", "#9467bd")], y_name="V", height="160px")
+            self.battery_chart.options["yAxis"]["splitNumber"] = 3  # 160 px: 5 labels, not 9 touching ones
             self.battery_chart.props('data-plot="batteries"')
             self.note = ui.label("").classes("text-xs text-gray-600").props('data-testid="plot-note"')
 

@@ -16,17 +16,23 @@ from .live import HISTORY_S
 MOTORS, LEVELS = 4, 3
 DASH = "—"
 WHEEL_COLORS = ("#1f77b4", "#d62728")  # target, actual
+#: Pixels above a chart's plot area: the title's line (up to 26 px), then
+#: room for the top tick label, which is centred on the plot area's edge.
+GRID_TOP = 38
 
 
 def line_chart(title: str, series: list[tuple[str, str]], *, y_name: str, x_name: str = "s", height: str = "190px") -> ui.echart:
     chart = ui.echart(
         {
             "animation": False,
-            "title": {"text": f"{title} ({y_name})", "left": 4, "textStyle": {"fontSize": 13}},
+            "title": {"text": f"{title} ({y_name})", "left": 4, "top": 4, "textStyle": {"fontSize": 13}},
             "tooltip": {"trigger": "axis"},
             "legend": {"top": 0, "right": 8, "itemWidth": 14},
-            "grid": {"left": 40, "right": 16, "top": 30, "bottom": 24},
-            "xAxis": {"type": "value", "name": x_name, "nameGap": 4, "min": -HISTORY_S, "max": 0},
+            # The top tick label sits half its height above the grid: the
+            # grid starts clear of the title's line, so the two never overlap.
+            "grid": {"left": 40, "right": 16, "top": GRID_TOP, "bottom": 24},
+            # Its labels a little lower than by default: clear of the y axis's lowest.
+            "xAxis": {"type": "value", "name": x_name, "nameGap": 4, "min": -HISTORY_S, "max": 0, "axisLabel": {"margin": 10}},
             "yAxis": {"type": "value", "scale": True},
             "series": [
                 {"name": n, "type": "line", "showSymbol": False, "data": [], "color": c, "lineStyle": {"width": 1.5}}
