@@ -27,6 +27,7 @@ from mcu_bridge.dashboard.analysis import (
     fit_magnetometer,
     step_metrics,
     velocity_axis,
+    wrap_angle,
 )
 from mcu_bridge.dashboard.drive import DrivePad
 from mcu_bridge.dashboard.live import (
@@ -88,6 +89,18 @@ def test_a_wheel_velocity_axis_spans_at_least_2_rad_s_and_holds_the_target():
     # A step: all of the data, no more than it needs.
     assert velocity_axis([0.0, 0.0, 5.33, 5.24]) == (0.0, 6.0)
     assert velocity_axis([-7.2, 0.1], min_half_span=0.5) == (-8.0, 1.0)
+
+
+def test_the_heading_is_wrapped_into_minus_pi_to_pi():
+    assert wrap_angle(12.27) == pytest.approx(12.27 - 4 * math.pi)
+    assert f"{wrap_angle(12.27):.3f}" == "-0.296"
+    assert wrap_angle(math.pi) == math.pi and wrap_angle(-math.pi) == math.pi  # (-pi, pi]
+    assert wrap_angle(3 * math.pi) == pytest.approx(math.pi) and wrap_angle(-3 * math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-0.1) == -0.1 and wrap_angle(0.0) == 0.0
+    for k in range(-400, 400):
+        a = k * 0.1
+        w = wrap_angle(a)
+        assert -math.pi < w <= math.pi and math.remainder(w - a, math.tau) == pytest.approx(0.0, abs=1e-9)
 
 
 # --- step metrics ---------------------------------------------------------------

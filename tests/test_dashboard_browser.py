@@ -332,6 +332,20 @@ async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
     await page.close()
 
 
+async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
+    """Odometry counts turns (12.27 rad is two turns less 0.30 rad); the
+    page shows the heading in (-pi, pi]."""
+    mcu = stack.mcu
+    page = await stack.open()
+    heading = mcu.model.transform[2]
+    try:
+        mcu.model.transform[2] = 12.27
+        await expect(page.locator('[data-value="tr"]')).to_have_text(re.compile(r"^-0\.29\d$"))
+    finally:
+        mcu.model.transform[2] = heading
+    await page.close()
+
+
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
     mcu = stack.mcu
     page = await stack.open()

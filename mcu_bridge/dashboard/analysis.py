@@ -1,5 +1,6 @@
 """What the dashboard computes, without any UI or I/O: plot ring buffers
-and axes, step-response metrics for the PID tuner, and the magnetometer fit.
+and axes, the heading as shown, step-response metrics for the PID tuner,
+and the magnetometer fit.
 
 Everything here is plain Python over lists of floats so it can be tested on
 its own and runs the same with or without the dashboard extra installed."""
@@ -123,6 +124,13 @@ def velocity_axis(values: Iterable[float], *, min_half_span: float = WHEEL_MIN_H
         lo = hi = 0.0
     mid = (lo + hi) / 2
     return float(math.floor(min(lo, mid - min_half_span))), float(math.ceil(max(hi, mid + min_half_span)))
+
+
+def wrap_angle(rad: float) -> float:
+    """The angle in (-pi, pi]: the odometry's heading keeps counting turns
+    (12.27 rad is two turns and -0.30 rad)."""
+    w = math.remainder(rad, math.tau)
+    return w + math.tau if w <= -math.pi else w
 
 
 # --- step response --------------------------------------------------------------

@@ -1,12 +1,13 @@
 """The Live values panel: the newest telemetry sample as numbers (pose,
-forward kinematics, each wheel, batteries, emergency stops, IMU), or a dash
-in every field when the data is not current."""
+with the heading in (-pi, pi], forward kinematics, each wheel, batteries,
+emergency stops, IMU), or a dash in every field when the data is not current."""
 
 from __future__ import annotations
 
 from nicegui import ui
 
 from ..protocol import McuData
+from .analysis import wrap_angle
 from .widgets import DASH, MOTORS
 
 
@@ -74,7 +75,7 @@ class LiveValues:
                 s(key, DASH)
             return
         t, f = d.transform, d.forward_kinematic
-        s("tx", f"{t.x:.3f}"), s("ty", f"{t.y:.3f}"), s("tr", f"{t.rotation:.3f}")
+        s("tx", f"{t.x:.3f}"), s("ty", f"{t.y:.3f}"), s("tr", f"{wrap_angle(t.rotation):.3f}")
         s("fx", f"{f.x:.3f}"), s("fy", f"{f.y:.3f}"), s("fr", f"{f.rotation:.3f}")
         for m in range(MOTORS):
             s(f"wt{m}", f"{d.motors_target_velocity[m]:.2f}")
