@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 from harness import RunningBridge, endpoint, free_port
+from procs import Daemon
 
 import mcu_bridge.dashboard
 from mcu_bridge.client import McuClient
@@ -329,6 +330,31 @@ async def test_robot_link_keeps_every_sample_and_follows_the_bridge():
             assert not link.state().live
             mcu.faults.stalled = False
             await until(lambda: link.state().state == "connected", "connected again")
+        finally:
+            await link.close()
+
+
+@pytest.mark.timeout(60)
+async def test_a_busy_loop_is_not_a_stalled_robot():
+    """A loaded machine delays the dashboard's loop; the bridge and its
+    data are fine. The data's age counts from when it reached this process
+    (on Zenoh's thread), so the page says "connected", not "stalled"."""
+    async with Daemon("--simulate") as daemon:  # its own process: it keeps publishing
+        await daemon.connect()
+        await daemon.wait_state("connected")
+        link = RobotLink(McuClient(daemon.prefix, connect=[endpoint(daemon.zport)]))
+        await link.start()
+        try:
+            for _ in range(800):
+                if link.state().state == "connected":
+                    break
+                await asyncio.sleep(0.025)
+            assert link.state().state == "connected"
+            samples = link.samples
+            time.sleep(DATA_STALE_S + 0.5)  # the loop busy elsewhere (blocking on purpose): no sample is handled
+            assert link.samples == samples
+            st = link.state()
+            assert st.state == "connected" and st.live, st
         finally:
             await link.close()
 

@@ -3,7 +3,11 @@ the newest telemetry, the bridge's status and liveliness, and the plot
 buffers. No UI in here; every page of the dashboard reads the same RobotLink.
 
 Every McuData sample goes into the buffers (100 Hz, 10 s of history); the
-pages only thin them when they draw."""
+pages only thin them when they draw.
+
+How old the data and the status are is measured from when they reached this
+process (on Zenoh's thread), not from when the loop got round to them: a
+busy machine delays the page, but the robot is not "stalled" for that."""
 
 from __future__ import annotations
 
@@ -66,6 +70,23 @@ def bridge_state(
 CONNECTING = BridgeState("connecting", "waiting for the bridge's first status", False)
 
 
+class _StampedSubscription(Subscription):
+    """A Subscription that also notes when its newest sample arrived, on
+    Zenoh's thread (a float stored there; read on the loop)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.arrived: float | None = None  # time.monotonic()
+        super().__init__(*args, **kwargs)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.arrived = time.monotonic()
+        super()._on_sample(sample)
+
+
+def _newest(*times: float | None) -> float | None:
+    return max((t for t in times if t is not None), default=None)
+
+
 class RobotLink:
     """Subscriptions to one bridge's key space, plus its McuClient for commands."""
 
@@ -94,6 +115,7 @@ class RobotLink:
         #: Called with (rx time in s, McuData) for every sample (step test, magnetometer capture).
         self.listeners: list[Callable[[float, McuData], None]] = []
         self._subs: list[Subscription] = []
+        self._arrivals: dict[str, _StampedSubscription] = {}  # "data", "status", ...
         self._tasks: list[asyncio.Task] = []
         self._decode_data = msgspec.json.Decoder(McuData).decode
         self._decode_status = msgspec.json.Decoder(BridgeStatus).decode
@@ -124,8 +146,9 @@ class RobotLink:
             (f"{p}/connected", True, self._on_connected),
         ]
         for key, liveliness, handler in specs:
-            sub = Subscription(session, key, maxlen=2000, liveliness=liveliness)
+            sub = _StampedSubscription(session, key, maxlen=2000, liveliness=liveliness)
             self._subs.append(sub)
+            self._arrivals[key.rsplit("/", 1)[1]] = sub
             self._tasks.append(asyncio.create_task(self._pump(sub, handler), name=f"dashboard {key}"))
         self._tasks.append(asyncio.create_task(self._first_status(), name="dashboard first status"))
 
@@ -198,6 +221,10 @@ class RobotLink:
 
     # --- for the pages ------------------------------------------------------------------
 
+    def _arrived(self, name: str) -> float | None:
+        sub = self._arrivals.get(name)
+        return None if sub is None else sub.arrived
+
     def _connecting(self, now: float) -> bool:
         """Before the first complete word from the bridge (its status, its
         tokens, a first sample), for at most CONNECT_TIMEOUT_S from the start:
@@ -218,12 +245,14 @@ class RobotLink:
         self._settled = True
         if self.session_error is not None:
             return BridgeState("disconnected", f"cannot reach Zenoh, retrying: {self.session_error}", False)
+        status_time = _newest(self.status_time, self._arrived("status"))
+        data_time = None if self.data_time is None else _newest(self.data_time, self._arrived("data"))
         return bridge_state(
             alive=self.alive,
             connected=self.connected,
             status=self.status,
-            status_age=None if self.status_time is None else now - self.status_time,
-            data_age=None if self.data_time is None else now - self.data_time,
+            status_age=None if status_time is None else now - status_time,
+            data_age=None if data_time is None else now - data_time,
         )
 
     async def get_pid(self) -> McuPid:
