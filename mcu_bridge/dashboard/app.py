@@ -12,6 +12,7 @@ the page loads nothing from the internet."""
 from __future__ import annotations
 
 import logging
+import time
 
 from nicegui import Client, app, ui
 
@@ -24,7 +25,7 @@ from .pid import PidPanel
 from .plots import Plots
 from .step import StepPanel
 from .values import LiveValues
-from .widgets import Messages
+from .widgets import ChartUpdates, Messages
 
 log = logging.getLogger("mcu_bridge.dashboard")
 
@@ -57,10 +58,11 @@ class Page:
         self.drive = DrivePanel(self._drive_send, self._drive_error)
         self.pad = self.drive.pad
         self.values = LiveValues()
-        self.plots = Plots(link, client)
+        self.chart_updates = ChartUpdates(client)
+        self.plots = Plots(link, self.chart_updates)
         self.pid = PidPanel(link, self.messages)
-        self.step = StepPanel(link, self.messages, level_speeds=lambda: self.pid.pid_speed, before_start=self._stop_pad_if_moving)
-        self.mag = MagPanel(link, self.messages)
+        self.step = StepPanel(link, self.messages, self.chart_updates, level_speeds=lambda: self.pid.pid_speed, before_start=self._stop_pad_if_moving)
+        self.mag = MagPanel(link, self.messages, self.chart_updates)
         self.redraws = 0
 
     async def _drive_send(self, x: float, y: float, rotation: float) -> None:
@@ -94,7 +96,7 @@ class Page:
                     with ui.tab_panel(t_mag):
                         self.mag.build()
 
-        ui.timer(REFRESH_S, self.refresh)
+        self._timer = ui.timer(REFRESH_S, self.refresh)
         ui.on("mcub_page_hidden", self._page_gone)
         ui.on("mcub_page_blur", self._page_blur)
         self.client.on_disconnect(self._page_gone)
@@ -105,6 +107,23 @@ class Page:
     # --- periodic refresh --------------------------------------------------------------
 
     def refresh(self) -> None:
+        if not self.client.has_socket_connection:
+            # A closed tab stays for reconnect_timeout, a dropped socket
+            # until it is back: nothing drawn now would reach the browser.
+            return
+        started = time.monotonic()
+        self._refresh()
+        # The timer waits out the rest of its interval after each refresh.
+        # A refresh that takes half of it or more (a machine short of CPU)
+        # gets as long again of rest: fewer redraws, instead of redraws back
+        # to back that leave the loop no time for the data, the socket and
+        # the user's clicks.
+        took = time.monotonic() - started
+        interval = REFRESH_S if took < REFRESH_S / 2 else 2 * took
+        if self._timer.interval != interval:
+            self._timer.interval = interval
+
+    def _refresh(self) -> None:
         st = self.link.state()
         self.header.refresh(st)
         self.drive.refresh()
@@ -116,6 +135,7 @@ class Page:
         self.plots.refresh(st)
         self.step.refresh()
         self.mag.refresh()
+        self.chart_updates.flush()
         self.redraws += 1
 
     # --- safety ----------------------------------------------------------------------

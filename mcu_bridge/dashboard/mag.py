@@ -9,16 +9,17 @@ from nicegui import ui
 from ..protocol import McuData, McuMagCalibrationData
 from .analysis import MagFit, fit_magnetometer
 from .live import RobotLink
-from .widgets import GRID_TOP, Messages
+from .widgets import GRID_TOP, ChartUpdates, Messages
 
 MAG_MAX_SAMPLES = 20_000
 MAG_DRAWN = 600
 
 
 class MagPanel:
-    def __init__(self, link: RobotLink, messages: Messages) -> None:
+    def __init__(self, link: RobotLink, messages: Messages, chart_updates: ChartUpdates) -> None:
         self.link = link
         self.messages = messages
+        self.chart_updates = chart_updates
         self.samples: list[tuple[float, float, float]] = []
         self.collecting = False
         self._dirty = False  # stopped since the last redraw
@@ -94,7 +95,7 @@ class MagPanel:
         step = max(1, len(s) // MAG_DRAWN)
         drawn = s[::step]
         for chart, (a, b) in zip(self.charts, ((0, 1), (1, 2), (0, 2))):
-            chart.run_chart_method("setOption", {"series": [{"data": [[round(p[a], 2), round(p[b], 2)] for p in drawn]}]})
+            self.chart_updates.set_option(chart, {"series": [{"data": [[round(p[a], 2), round(p[b], 2)] for p in drawn]}]})
         fit = self._fit()
         if fit is None:
             self.fit_label.text = f"{len(s)} samples"

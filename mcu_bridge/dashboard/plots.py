@@ -5,23 +5,21 @@ A wheel's y axis spans at least +-1 rad/s (analysis.velocity_axis)."""
 
 from __future__ import annotations
 
-from nicegui import Client, ui
+from nicegui import ui
 
 from .analysis import decimate_minmax, velocity_axis
 from .live import HISTORY_S, BridgeState, RobotLink
-from .widgets import MOTORS, WHEEL_COLORS, line_chart
+from .widgets import MOTORS, WHEEL_COLORS, ChartUpdates, line_chart
 
 PLOT_BUCKETS = 100  # per series: <= 200 points drawn out of 1,000 kept
-#: Messages still waiting for the socket above which a plot redraw is skipped.
-OUTBOX_BACKLOG = 40
 
 
 class Plots:
-    def __init__(self, link: RobotLink, client: Client) -> None:
+    def __init__(self, link: RobotLink, chart_updates: ChartUpdates) -> None:
         self.link = link
-        self.client = client
+        self.chart_updates = chart_updates
         self._drawn_newest: float | None = None
-        self.skipped = 0  # redraws skipped for a backlog
+        self.skipped = 0  # redraws skipped: the browser had not applied the last one
 
     def build(self) -> None:
         with ui.card().classes("w-full"):
@@ -39,16 +37,12 @@ class Plots:
     def refresh(self, st: BridgeState) -> None:
         if not st.live:
             self._not_live(st)
-        elif self._backlog() > OUTBOX_BACKLOG:
+        elif self.chart_updates.busy:
             # The browser (or this process) is not keeping up: skip this
             # redraw rather than queue it; the next one shows the same data.
             self.skipped += 1
         else:
             self._draw()
-
-    def _backlog(self) -> int:
-        outbox = getattr(self.client, "outbox", None)
-        return len(getattr(outbox, "messages", ()))
 
     def _draw(self) -> None:
         wheels, batt = self.link.wheels, self.link.batteries
@@ -61,11 +55,12 @@ class Plots:
         for m, chart in enumerate(self.wheel_charts):
             series = [[[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)] for c in (m, m + 4)]
             lo, hi = velocity_axis(p[1] for data in series for p in data)
-            chart.run_chart_method("setOption", {"yAxis": {"min": lo, "max": hi}, "series": [{"data": data} for data in series]})
+            self.chart_updates.set_option(chart, {"yAxis": {"min": lo, "max": hi}, "series": [{"data": data} for data in series]})
         bt, bcols = batt.window(newest - HISTORY_S)
         bx = [round(ti - newest, 3) for ti in bt]
-        self.battery_chart.run_chart_method(
-            "setOption", {"series": [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(bx, bcols[c], PLOT_BUCKETS)]} for c in (0, 1)]}
+        self.chart_updates.set_option(
+            self.battery_chart,
+            {"series": [{"data": [[a, round(b, 3)] for a, b in decimate_minmax(bx, bcols[c], PLOT_BUCKETS)]} for c in (0, 1)]},
         )
         lost = self.link.samples_lost
         self.note.text = f"plot buffer: {len(t)} samples in the last {HISTORY_S:g} s, {self.link.samples} received, {lost} lost"

@@ -15,7 +15,7 @@ from ..client import McuError
 from ..protocol import McuData
 from .analysis import decimate_minmax, step_metrics
 from .live import RobotLink
-from .widgets import LEVELS, MOTORS, WHEEL_COLORS, Messages, line_chart
+from .widgets import LEVELS, MOTORS, WHEEL_COLORS, ChartUpdates, Messages, line_chart
 
 
 class StepPanel:
@@ -26,12 +26,14 @@ class StepPanel:
         self,
         link: RobotLink,
         messages: Messages,
+        chart_updates: ChartUpdates,
         *,
         level_speeds: Callable[[], list[float] | None],
         before_start: Callable[[], Awaitable[None]],
     ) -> None:
         self.link = link
         self.messages = messages
+        self.chart_updates = chart_updates
         self._level_speeds = level_speeds
         self._before_start = before_start
         self.step: StepTest | None = None
@@ -90,14 +92,15 @@ class StepPanel:
             return
         pts_a = decimate_minmax(step.t, step.actual, 300)
         pts_t = decimate_minmax(step.t, step.target, 300)
-        self.chart.run_chart_method(
-            "setOption",
+        self.chart_updates.set_option(
+            self.chart,
             {"series": [{"data": [[round(a, 3), round(b, 3)] for a, b in pts_t]}, {"data": [[round(a, 3), round(b, 3)] for a, b in pts_a]}]},
         )
         step.drawn = len(step.t)
 
     def _show_result(self, step: StepTest, aborted: bool) -> None:
         self.refresh()
+        self.chart_updates.flush()
         if len(step.t) < 2:
             self.result.text = "step test: no telemetry for the step (is the bridge connected, the e-stop off?)"
             return

@@ -1,14 +1,18 @@
 """What every panel of the dashboard page uses: the robot's shape (motors,
-PID levels), the line chart, and the Messages panel, through which every
-command a panel sends reports how it went."""
+PID levels), the line chart, ChartUpdates, through which every panel
+redraws its charts, and the Messages panel, through which every command a
+panel sends reports how it went."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-from nicegui import Client, ui
+from nicegui import Client, background_tasks, ui
 
 from ..client import McuError
 from .live import HISTORY_S
@@ -19,6 +23,9 @@ WHEEL_COLORS = ("#1f77b4", "#d62728")  # target, actual
 #: Pixels above a chart's plot area: the title's line (up to 26 px), then
 #: room for the top tick label, which is centred on the plot area's edge.
 GRID_TOP = 38
+#: How long a redraw waits for the browser to say it has applied the last
+#: one before it sends anyway (a reply lost with a reloaded page).
+REDRAW_TIMEOUT_S = 3.0
 
 
 def line_chart(title: str, series: list[tuple[str, str]], *, y_name: str, x_name: str = "s", height: str = "190px") -> ui.echart:
@@ -41,6 +48,44 @@ def line_chart(title: str, series: list[tuple[str, str]], *, y_name: str, x_name
         }
     ).style(f"height: {height}; width: 100%")
     return chart
+
+
+#: Applies a batch [[element id, option], ...] of chart options in the browser.
+APPLY_JS = "for (const [id, o] of %s) { const e = getElement(id); if (e && e.chart) e.chart.setOption(o); }"
+
+
+class ChartUpdates:
+    """The page's chart redraws, as one message per refresh, and never more
+    than one that the browser has not applied yet. A browser (or a socket)
+    that falls behind gets fewer redraws, not a queue of them: a queue
+    grows until the socket's pings time out, and the page reloads."""
+
+    def __init__(self, client: Client) -> None:
+        self.client = client
+        self._pending: dict[int, dict] = {}
+        self._in_flight: asyncio.Task | None = None
+        self.sent = 0
+
+    @property
+    def busy(self) -> bool:
+        """The last batch is not applied yet (a panel may skip computing a redraw)."""
+        return self._in_flight is not None and not self._in_flight.done()
+
+    def set_option(self, chart: ui.echart, option: dict) -> None:
+        # A newer redraw of a chart replaces one not sent yet (each sets all its series).
+        self._pending[chart.id] = option
+
+    def flush(self) -> None:
+        if self.busy or not self._pending:
+            return
+        batch, self._pending = list(self._pending.items()), {}
+        code = APPLY_JS % json.dumps(batch, separators=(",", ":"))
+        self._in_flight = background_tasks.create(self._send(code), name="chart redraw")
+        self.sent += 1
+
+    async def _send(self, code: str) -> None:
+        with contextlib.suppress(TimeoutError):
+            await self.client.run_javascript(code, timeout=REDRAW_TIMEOUT_S)
 
 
 class Messages:
