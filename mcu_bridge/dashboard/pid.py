@@ -64,26 +64,35 @@ class PidPanel:
     async def get_pid_quietly(self) -> None:
         # Fetched on load; a bridge that is not up yet is already shown in the header.
         try:
-            self._show_pid(await self.link.get_pid())
+            pid = await self.link.get_pid()
         except Exception as e:
             self.note.text = f"PID not fetched on load ({getattr(e, 'code', type(e).__name__)}); use Get PID"
+            return
+        # On a slow machine the answer can come after the user has typed
+        # (or clicked Get PID): it fills only what is still empty.
+        self._show_pid(pid, only_empty=True)
 
     async def get_pid(self) -> None:
         pid = await self.messages.command("Get PID", self.link.get_pid)
         if isinstance(pid, McuPid):
             self._show_pid(pid)
 
-    def _show_pid(self, pid: McuPid) -> None:
+    def _show_pid(self, pid: McuPid, *, only_empty: bool = False) -> None:
+        def show(field: ui.number, value: float) -> None:
+            if not (only_empty and field.value is not None):
+                field.value = value
+
         for level in range(LEVELS):
             for m in range(MOTORS):
                 for g in ("p", "i", "d"):
-                    self.gain_inputs[(g, level, m)].value = getattr(pid, g)[level][m]
+                    show(self.gain_inputs[(g, level, m)], getattr(pid, g)[level][m])
         for lv in range(LEVELS):
-            self.speed_inputs[lv].value = pid.pid_speed[lv]
+            show(self.speed_inputs[lv], pid.pid_speed[lv])
         for m in range(MOTORS):
-            self.max_inputs[m].value = pid.motors_maximum_speed[m]
-        self.pid_speed = list(pid.pid_speed)
-        self.note.text = f"PID read from the MCU at {time.strftime('%H:%M:%S')}"
+            show(self.max_inputs[m], pid.motors_maximum_speed[m])
+        if not (only_empty and self.pid_speed is not None):
+            self.pid_speed = list(pid.pid_speed)
+            self.note.text = f"PID read from the MCU at {time.strftime('%H:%M:%S')}"
 
     async def apply_pid(self, level: int, motor: int) -> None:
         vals = [self.gain_inputs[(g, level, motor)].value for g in ("p", "i", "d")]
