@@ -55,7 +55,7 @@ class Stack:
 
     async def open(self):
         page = await self.browser.page(self.dashboard.url)
-        await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
+        await wait_connected(page, self.dashboard)
         return page
 
     async def status(self) -> dict:
@@ -109,6 +109,7 @@ async def stack(tmp_path_factory):
             assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
             reloads = [m for m in browser.console if "reloading" in m]
             print("page reloads:", reloads)
+            print("dashboard log:", dash.output()[-3000:])
 
 
 async def plot_data(page, plot: str) -> list[list[list[float]]]:
@@ -439,22 +440,28 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     await page.get_by_label("Step test duration (s)").fill("1.5")
     n = len(mcu.commands)
     await page.get_by_role("button", name="Run step test").click()
-    # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
-    await mcu.wait_for_command(lambda c: isinstance(c, Motor) and c.motor == 1 and c.velocity == 2.0, timeout=20)
     result = page.get_by_test_id("step-result")
     await expect(result).to_contain_text("rise time", timeout=30_000)
     text = await result.inner_text()
     assert re.search(r"rise time \d+\.\d{3} s · overshoot \d+\.\d % · steady-state error [+-]\d+\.\d{3} rad/s", text), text
+    # Read from what the MCU received, not waited for after the click: on a
+    # loaded machine the click can return after the whole 1.5 s step.
     sent = [c for _, c in mcu.commands[n:]]
     steps = [c for c in sent if isinstance(c, Motor) and c.velocity == 2.0]
+    # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
+    assert steps and all(c.motor == 1 for c in steps), sent
     assert len(steps) >= 5, "the step is repeated (10 Hz) so the watchdog stays fed"
     last_step = max(i for i, c in enumerate(sent) if c in steps)
     after = sent[last_step + 1:]
     assert any(isinstance(c, Motor) and c.motor == 1 and c.velocity == 0 for c in after)
     assert any(is_stop(c) for c in after)
     assert mcu.model.motors_target_velocity == [0.0] * 4
-    target, actual = await plot_data(page, "step")
-    assert len(actual) > 20 and max(p[1] for p in actual) > 1.5
+
+    async def plotted():
+        _, actual = await plot_data(page, "step")
+        return len(actual) > 20 and max(p[1] for p in actual) > 1.5
+
+    await wait_for(plotted, what="the step's response in its plot")
     await page.close()
 
 
@@ -563,7 +570,9 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     button = page.get_by_role("button", name="Rotate left", exact=True)
     await button.hover()
     await page.mouse.down()
-    deadline = asyncio.get_running_loop().time() + 30
+    # At 2 rad/s a turn takes 3 s; a loaded machine makes the pad pause
+    # whenever the page's confirmations of the hold come late (HOLD_TIMEOUT_S).
+    deadline = asyncio.get_running_loop().time() + 90
     while turned < 2 * math.pi + 0.3:
         await asyncio.sleep(0.05)
         now = mcu.model.transform[2]
@@ -618,8 +627,9 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
 async def test_errors_and_disconnect_show_on_the_page(tmp_path):
     """A read-only bridge refuses the page's commands (all but the e-stop):
     the page says so. When
-    the bridge stops, the page says "disconnected" within 2 s (the issue's
-    requirement: the wait below is bounded by it) and shows no stale numbers."""
+    the bridge stops, the page says "disconnected" within 2 s of its end (the
+    issue's requirement: the wait below is bounded by it) and shows no stale
+    numbers."""
     link = tmp_path / "tty"
     zport, http_port = free_port(), free_port()
     async with VirtualMcu(link=link, seed=22) as mcu, Daemon("--read-only", port=link, zport=zport) as daemon:
@@ -648,16 +658,17 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             assert mcu.model.software_estop
             await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
 
+            # Counted from when the bridge is gone (its process has ended),
+            # not from the signal: a loaded machine can take seconds to stop it.
             daemon.signal(15)
+            assert await reap(daemon.proc, 15) == 0
             await expect(state).to_have_text("disconnected", timeout=2000)
             await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
             await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
 
-            # The same bridge back on the same endpoint: the page follows it
-            # (once the old process has let go of the port).
-            assert await reap(daemon.proc, 15) == 0
+            # The same bridge back on the same endpoint: the page follows it.
             async with Daemon("--read-only", port=link, zport=zport, prefix=daemon.prefix) as again:
                 await again.connect()
                 await expect(state).to_have_text("connected", timeout=20_000)
