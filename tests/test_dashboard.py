@@ -82,14 +82,19 @@ def test_decimate_minmax_keeps_spikes_and_order():
 def test_a_wheel_velocity_axis_spans_at_least_2_rad_s_and_holds_the_target():
     # A steady wheel: a target of 2.5 and an actual that wobbles by the
     # encoder's quantum. Fitted to the data, the axis would be 2.45..2.55.
-    lo, hi = velocity_axis([2.5] * 50 + [2.45, 2.55, 2.48, 2.52] * 20)
-    assert hi - lo >= 2 and lo <= 1.5 and hi >= 3.5
-    assert (lo, hi) == (1.0, 4.0)  # whole numbers: ECharts puts its ticks on them
-    assert velocity_axis([0.0] * 10) == (-1.0, 1.0)  # at rest
-    assert velocity_axis([]) == (-1.0, 1.0)
-    # A step: all of the data, no more than it needs.
-    assert velocity_axis([0.0, 0.0, 5.33, 5.24]) == (0.0, 6.0)
-    assert velocity_axis([-7.2, 0.1], min_half_span=0.5) == (-8.0, 1.0)
+    assert velocity_axis([2.5] * 50 + [2.45, 2.55, 2.48, 2.52] * 20) == (1.5, 3.5, 0.5)
+    assert velocity_axis([0.0] * 10) == (-1.0, 1.0, 0.5)  # at rest
+    assert velocity_axis([]) == (-1.0, 1.0, 0.5)
+    assert velocity_axis([0.0, 0.0, 5.33, 5.24]) == (0.0, 6.0, 1.0)  # a step: all of it, no more than it needs
+    assert velocity_axis([-7.2, 0.1], min_half_span=0.5) == (-8.0, 1.0, 1.0)
+    # Whatever the data, its ends are on ticks (about 5 of them, no label
+    # of an end between two ticks to sit on its neighbour's).
+    for data in ([-9.7, 6.2], [0.0, 9.9], [0.2, 0.25], [-3.2, 0.1], [100.0, 101.0], [-0.3, 12.7], [-0.07, 0.04]):
+        lo, hi, step = velocity_axis(data)
+        n = (hi - lo) / step
+        assert lo <= min(data) and max(data) <= hi and hi - lo >= 2, (data, lo, hi)
+        assert abs(n - round(n)) < 1e-9 and 4 <= round(n) <= 10, (data, lo, hi, step)
+        assert abs(lo / step - round(lo / step)) < 1e-9, (data, lo, step)
 
 
 def test_the_heading_is_wrapped_into_minus_pi_to_pi():

@@ -304,14 +304,30 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
     assert hi - lo >= 2.0, (lo, hi)
     assert lo + 0.5 <= 2.5 <= hi - 0.5, (lo, hi)  # the target line well inside, not on an edge
     assert lo <= min(values) and max(values) <= hi
-    assert (max(values) - min(values)) / (hi - lo) < 0.2, (min(values), max(values), lo, hi)
+    # The noise a ripple: it filled the whole height of the old axis.
+    assert (max(values) - min(values)) / (hi - lo) < 0.3, (min(values), max(values), lo, hi)
     await page.close()
 
 
 async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
     """Every chart's texts (title, legend, tick labels, axis name) are drawn
-    apart: the top tick label used to sit on the chart's title."""
+    apart: the top tick label used to sit on the chart's title, and the
+    label of an axis's end between two ticks on its neighbour's."""
     page = await stack.open()
+    session, prefix = stack.daemon.session, stack.daemon.prefix
+    # Wheel 1 driven both ways, wide: the ends of its axis, too, must not get
+    # labels of their own between two ticks.
+    for velocity in (-9.7, 6.2):
+        ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 0, "velocity": velocity})
+        assert ok
+
+        async def reached(v=velocity):
+            _, actual = await plot_data(page, "wheel0")
+            return any(p[1] * v > 0.9 * v * v for p in actual)
+
+        await wait_for(reached, what=f"wheel 1 at {velocity} rad/s in its plot")
+    ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 0, "velocity": 0})
+    assert ok
 
     async def drawn():
         return all([(await plot_data(page, p))[0] for p in ("wheel0", "batteries")])

@@ -110,12 +110,16 @@ def decimate_minmax(t: Sequence[float], v: list[float], buckets: int) -> list[tu
 WHEEL_MIN_HALF_SPAN = 1.0
 
 
-def velocity_axis(values: Iterable[float], *, min_half_span: float = WHEEL_MIN_HALF_SPAN) -> tuple[float, float]:
-    """(min, max) of a wheel-velocity plot's y axis: every value (target and
-    actual alike), at least +-min_half_span around their middle, on whole
-    numbers. An axis fitted to the data alone zooms in on a steady wheel
+def velocity_axis(values: Iterable[float], *, min_half_span: float = WHEEL_MIN_HALF_SPAN) -> tuple[float, float, float]:
+    """(min, max, tick interval) of a wheel-velocity plot's y axis: every
+    value (target and actual alike), at least +-min_half_span around their
+    middle. An axis fitted to the data alone zooms in on a steady wheel
     until quantisation noise of a few hundredths fills the plot like an
-    oscillation, and the target line sits on its edge."""
+    oscillation, and the target line sits on its edge.
+
+    The ends are on the ticks (about 5 of them, 1, 2, 3 or 5 times a power
+    of ten apart): an end between two ticks gets its own label, which can
+    sit on its neighbour's."""
     lo = hi = None
     for v in values:
         lo = v if lo is None or v < lo else lo
@@ -123,7 +127,18 @@ def velocity_axis(values: Iterable[float], *, min_half_span: float = WHEEL_MIN_H
     if lo is None:
         lo = hi = 0.0
     mid = (lo + hi) / 2
-    return float(math.floor(min(lo, mid - min_half_span))), float(math.ceil(max(hi, mid + min_half_span)))
+    lo, hi = min(lo, mid - min_half_span), max(hi, mid + min_half_span)
+    step = _nice_step((hi - lo) / 5)
+    # (rounded: 0.1 * 3 is 0.30000000000000004, and would be labelled so)
+    return round(math.floor(lo / step) * step, 9), round(math.ceil(hi / step) * step, 9), step
+
+
+def _nice_step(raw: float) -> float:
+    """1, 2, 3 or 5 times a power of ten, the nearest to `raw` (as ECharts picks its own)."""
+    exp = math.floor(math.log10(raw))
+    f = raw / 10**exp
+    nice = 1 if f < 1.5 else 2 if f < 2.5 else 3 if f < 4 else 5 if f < 7 else 10
+    return round(nice * 10.0**exp, 12)
 
 
 def wrap_angle(rad: float) -> float:

@@ -54,8 +54,9 @@ class Plots:
         x = [round(ti - newest, 3) for ti in t]  # fewer bytes on the websocket
         for m, chart in enumerate(self.wheel_charts):
             series = [[[a, round(b, 3)] for a, b in decimate_minmax(x, cols[c], PLOT_BUCKETS)] for c in (m, m + 4)]
-            lo, hi = velocity_axis(p[1] for data in series for p in data)
-            self.chart_updates.set_option(chart, {"yAxis": {"min": lo, "max": hi}, "series": [{"data": data} for data in series]})
+            lo, hi, step = velocity_axis(p[1] for data in series for p in data)
+            axis = {"min": lo, "max": hi, "interval": step}
+            self.chart_updates.set_option(chart, {"yAxis": axis, "series": [{"data": data} for data in series]})
         bt, bcols = batt.window(newest - HISTORY_S)
         bx = [round(ti - newest, 3) for ti in bt]
         self.chart_updates.set_option(
