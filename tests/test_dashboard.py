@@ -4,15 +4,20 @@ RobotLink and DrivePad against a real bridge on the simulator."""
 
 from __future__ import annotations
 
+import ast
 import asyncio
 import math
 import random
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
-from harness import RunningBridge, endpoint
+from harness import RunningBridge, endpoint, free_port
+from procs import Daemon
 
+import mcu_bridge.dashboard
 from mcu_bridge.client import McuClient
 from mcu_bridge.common.status import BridgeStatus
 from mcu_bridge.dashboard import INSTALL_HINT, parse_http
@@ -22,9 +27,12 @@ from mcu_bridge.dashboard.analysis import (
     decimate_minmax,
     fit_magnetometer,
     step_metrics,
+    velocity_axis,
+    wrap_angle,
 )
 from mcu_bridge.dashboard.drive import DrivePad
 from mcu_bridge.dashboard.live import (
+    CONNECT_TIMEOUT_S,
     DATA_STALE_S,
     STATUS_STALE_S,
     RobotLink,
@@ -69,6 +77,36 @@ def test_decimate_minmax_keeps_spikes_and_order():
     assert (t[437], 9.0) in pts and (t[812], -7.0) in pts
     assert [p[0] for p in pts] == sorted(p[0] for p in pts)
     assert decimate_minmax(t[:100], v[:100], 150) == list(zip(t[:100], v[:100]))
+
+
+def test_a_wheel_velocity_axis_spans_at_least_2_rad_s_and_holds_the_target():
+    # A steady wheel: a target of 2.5 and an actual that wobbles by the
+    # encoder's quantum. Fitted to the data, the axis would be 2.45..2.55.
+    assert velocity_axis([2.5] * 50 + [2.45, 2.55, 2.48, 2.52] * 20) == (1.5, 3.5, 0.5)
+    assert velocity_axis([0.0] * 10) == (-1.0, 1.0, 0.5)  # at rest
+    assert velocity_axis([]) == (-1.0, 1.0, 0.5)
+    assert velocity_axis([0.0, 0.0, 5.33, 5.24]) == (0.0, 6.0, 1.0)  # a step: all of it, no more than it needs
+    assert velocity_axis([-7.2, 0.1], min_half_span=0.5) == (-8.0, 1.0, 1.0)
+    # Whatever the data, its ends are on ticks (about 5 of them, no label
+    # of an end between two ticks to sit on its neighbour's).
+    for data in ([-9.7, 6.2], [0.0, 9.9], [0.2, 0.25], [-3.2, 0.1], [100.0, 101.0], [-0.3, 12.7], [-0.07, 0.04]):
+        lo, hi, step = velocity_axis(data)
+        n = (hi - lo) / step
+        assert lo <= min(data) and max(data) <= hi and hi - lo >= 2, (data, lo, hi)
+        assert abs(n - round(n)) < 1e-9 and 4 <= round(n) <= 10, (data, lo, hi, step)
+        assert abs(lo / step - round(lo / step)) < 1e-9, (data, lo, step)
+
+
+def test_the_heading_is_wrapped_into_minus_pi_to_pi():
+    assert wrap_angle(12.27) == pytest.approx(12.27 - 4 * math.pi)
+    assert f"{wrap_angle(12.27):.3f}" == "-0.296"
+    assert wrap_angle(math.pi) == math.pi and wrap_angle(-math.pi) == math.pi  # (-pi, pi]
+    assert wrap_angle(3 * math.pi) == pytest.approx(math.pi) and wrap_angle(-3 * math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-0.1) == -0.1 and wrap_angle(0.0) == 0.0
+    for k in range(-400, 400):
+        a = k * 0.1
+        w = wrap_angle(a)
+        assert -math.pi < w <= math.pi and math.remainder(w - a, math.tau) == pytest.approx(0.0, abs=1e-9)
 
 
 # --- step metrics ---------------------------------------------------------------
@@ -185,6 +223,53 @@ def test_header_state_rules():
     assert stale.state == "stalled" and not stale.live
 
 
+def test_every_dashboard_module_says_what_it_is_for_and_fits_in_a_readers_head():
+    """One module per panel: each opens with a docstring, none is over 600
+    lines, no class over 350 (the page was one 589-line class)."""
+    modules = sorted(Path(mcu_bridge.dashboard.__file__).parent.glob("*.py"))
+    assert {"app.py", "header.py", "values.py", "drive_panel.py", "plots.py", "pid.py", "step.py", "mag.py"} <= {p.name for p in modules}
+    for path in modules:
+        text = path.read_text()
+        tree = ast.parse(text)
+        assert ast.get_docstring(tree), f"{path.name} opens with no docstring"
+        assert len(text.splitlines()) <= 600, path.name
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                assert node.end_lineno - node.lineno + 1 <= 350, f"{path.name}: class {node.name}"
+
+
+def test_connecting_until_the_first_word_from_the_bridge_or_a_timeout():
+    """The header says "connecting" until the bridge has said how it is
+    (status, tokens, a first sample), or CONNECT_TIMEOUT_S has passed: not
+    a "disconnected" or "stalled" that the next second takes back."""
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))  # never opened
+    t0 = time.monotonic()
+    assert link.state(now=t0).state == "connecting" and not link.state(now=t0).live
+    link.session_error = None  # the session is open ...
+    link.alive, link.status, link.status_time = True, status(), t0  # ... the status is in
+    assert link.state(now=t0 + 0.1).state == "connecting"  # the tokens and a first sample are on the way
+    link.connected, link.data_time = True, t0 + 0.1
+    assert link.state(now=t0 + 0.2).state == "connected"
+    # From then on, the rules of bridge_state alone: no "connecting" again.
+    link.data_time = None
+    assert link.state(now=t0 + 0.3).state == "stalled"
+
+    # The bridge's own word is shown at once: its serial link is down.
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))
+    t0 = time.monotonic()
+    link.session_error = None
+    link.alive, link.status, link.status_time = True, status(state="disconnected", last_error="no such port"), t0
+    down = link.state(now=t0 + 0.1)
+    assert down.state == "disconnected" and "no such port" in down.detail
+
+    # Nobody answers: "disconnected" after the timeout, and it says why.
+    link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))
+    t0 = time.monotonic()
+    assert link.state(now=t0 + CONNECT_TIMEOUT_S - 0.1).state == "connecting"
+    gone = link.state(now=t0 + CONNECT_TIMEOUT_S + 0.1)
+    assert gone.state == "disconnected" and "cannot reach Zenoh" in gone.detail
+
+
 def test_http_option():
     assert parse_http("127.0.0.1:8080") == ("127.0.0.1", 8080)
     assert parse_http("[::1]:9000") == ("::1", 9000)
@@ -250,6 +335,31 @@ async def test_robot_link_keeps_every_sample_and_follows_the_bridge():
             assert not link.state().live
             mcu.faults.stalled = False
             await until(lambda: link.state().state == "connected", "connected again")
+        finally:
+            await link.close()
+
+
+@pytest.mark.timeout(60)
+async def test_a_busy_loop_is_not_a_stalled_robot():
+    """A loaded machine delays the dashboard's loop; the bridge and its
+    data are fine. The data's age counts from when it reached this process
+    (on Zenoh's thread), so the page says "connected", not "stalled"."""
+    async with Daemon("--simulate") as daemon:  # its own process: it keeps publishing
+        await daemon.connect()
+        await daemon.wait_state("connected")
+        link = RobotLink(McuClient(daemon.prefix, connect=[endpoint(daemon.zport)]))
+        await link.start()
+        try:
+            for _ in range(800):
+                if link.state().state == "connected":
+                    break
+                await asyncio.sleep(0.025)
+            assert link.state().state == "connected"
+            samples = link.samples
+            time.sleep(DATA_STALE_S + 0.5)  # the loop busy elsewhere (blocking on purpose): no sample is handled
+            assert link.samples == samples
+            st = link.state()
+            assert st.state == "connected" and st.live, st
         finally:
             await link.close()
 

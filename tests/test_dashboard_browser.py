@@ -6,21 +6,24 @@ page lets go of it."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import re
 import shlex
 import struct
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import pytest_asyncio
 from browser import CHROMIUM, CHROMIUM_FLAGS, Browser, Dashboard
-from harness import endpoint, free_port, query
+from harness import endpoint, free_port, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, reap
 
+from mcu_bridge.dashboard.live import CONNECT_TIMEOUT_S
 from mcu_bridge.protocol import (
     InverseKinematics,
     Motor,
@@ -52,13 +55,24 @@ class Stack:
 
     async def open(self):
         page = await self.browser.page(self.dashboard.url)
-        await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
+        await wait_connected(page, self.dashboard)
         return page
 
     async def status(self) -> dict:
         ok, status = await query(self.daemon.session, f"{self.daemon.prefix}/status")
         assert ok
         return status
+
+
+async def wait_connected(page, dashboard: Dashboard, timeout: float = 30.0) -> None:
+    """The header says "connected"; if it does not, the failure says what it
+    said instead, and why (its detail line), and what the dashboard logged."""
+    state = page.get_by_test_id("bridge-state")
+    try:
+        await expect(state).to_have_text("connected", timeout=timeout * 1000)
+    except AssertionError as e:
+        detail = await page.get_by_test_id("bridge-detail").inner_text()
+        raise AssertionError(f"{e}\nheader detail: {detail!r}\ndashboard log:\n{dashboard.output()[-3000:]}") from None
 
 
 def is_stop(c) -> bool:
@@ -95,12 +109,66 @@ async def stack(tmp_path_factory):
             assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
             reloads = [m for m in browser.console if "reloading" in m]
             print("page reloads:", reloads)
+            print("dashboard log:", dash.output()[-3000:])
 
 
 async def plot_data(page, plot: str) -> list[list[list[float]]]:
     return await page.evaluate(
         "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getOption().series.map(s => s.data)", plot
     )
+
+
+#: Every text the header's state badge shows, from the first paint on (an
+#: init script: it runs before the page's own scripts).
+BADGE_HISTORY_JS = """
+window.__badge = [];
+new MutationObserver(() => {
+  const e = document.querySelector('[data-testid="bridge-state"]');
+  const t = e ? e.textContent.trim() : null;
+  if (t !== null && window.__badge[window.__badge.length - 1] !== t) window.__badge.push(t);
+}).observe(document, {subtree: true, childList: true, characterData: true});
+"""
+
+#: [lo, hi] of a chart's y axis as drawn.
+Y_EXTENT_JS = "(p) => getElement(document.querySelector(`[data-plot=${p}]`)).chart.getModel().getComponent('yAxis', 0).axis.scale.getExtent()"
+
+#: [text, x0, y0, x1, y1] of every text a chart draws (titles, legend, tick
+#: labels, axis names), in the chart's pixels. The box is measured here, not
+#: taken from zrender, whose line height is the width of a CJK glyph (which
+#: this machine's fonts may lack): font size high, measured text wide,
+#: placed by the text's own alignment, through its transform.
+TEXT_BOXES_JS = """
+(p) => {
+  const chart = getElement(document.querySelector(`[data-plot=${p}]`)).chart;
+  const ctx = document.createElement('canvas').getContext('2d');
+  const out = [];
+  for (const el of chart.getZr().storage.getDisplayList(true)) {
+    const s = el.style;
+    if (el.type !== 'tspan' || el.invisible || !s || !s.text) continue;
+    ctx.font = s.font;
+    const w = ctx.measureText(s.text).width;
+    const h = parseFloat(/([0-9.]+)px/.exec(s.font)[1]);
+    let x = s.x || 0, y = s.y || 0;
+    if (s.textAlign === 'center') x -= w / 2; else if (s.textAlign === 'right' || s.textAlign === 'end') x -= w;
+    if (s.textBaseline === 'middle') y -= h / 2; else if (s.textBaseline !== 'top' && s.textBaseline !== 'hanging') y -= h;
+    const m = el.getComputedTransform() || [1, 0, 0, 1, 0, 0];
+    const xs = [], ys = [];
+    for (const [px, py] of [[x, y], [x + w, y], [x, y + h], [x + w, y + h]]) {
+      xs.push(m[0] * px + m[2] * py + m[4]);
+      ys.push(m[1] * px + m[3] * py + m[5]);
+    }
+    out.push([s.text, Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys)]);
+  }
+  return out;
+}
+"""
+
+
+async def page_with_badge_history(browser: Browser, url: str):
+    page = await browser.context.new_page()
+    await page.add_init_script(BADGE_HISTORY_JS)
+    await page.goto(url)
+    return page
 
 
 async def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
@@ -166,6 +234,132 @@ async def test_header_serial_number_live_battery_and_plots(stack: Stack):
     assert ok
     # Every sample reaches the plot buffer: ~1,000 in 10 s at 100 Hz, none lost.
     await expect(page.get_by_test_id("plot-note")).to_contain_text(re.compile(r"plot buffer: \d{3,4} samples .* 0 lost"))
+    await page.close()
+
+
+async def test_a_new_page_paints_the_links_state_not_disconnected(stack: Stack):
+    """The first paint of the header says what the dashboard knows: with the
+    bridge live, "connected" from the start, never a red "disconnected" that
+    the first refresh takes back."""
+    page = await page_with_badge_history(stack.browser, stack.dashboard.url)
+    await wait_connected(page, stack.dashboard)
+    history = await page.evaluate("window.__badge")
+    # ("stalled" may be true for a moment: this machine's load can delay the simulator.)
+    assert "disconnected" not in history and history[-1] == "connected", history
+    await page.close()
+
+
+async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
+    """A dashboard just started says "connecting" until its bridge has
+    answered, then "connected": never a "disconnected" it takes back. With
+    no bridge to answer, "disconnected" after CONNECT_TIMEOUT_S, saying why."""
+    async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
+        page = await page_with_badge_history(stack.browser, dash.url)
+        await wait_connected(page, dash)
+        history = await page.evaluate("window.__badge")
+        assert history[0] in ("connecting", "connected") and "disconnected" not in history, history
+        await page.close()
+
+    async with Dashboard(unique_prefix("dash"), free_port()) as dash:  # nothing listens there
+        up = time.monotonic()
+        page = await page_with_badge_history(stack.browser, dash.url)
+        loaded = time.monotonic()
+        await expect(page.get_by_test_id("bridge-state")).to_have_text("disconnected", timeout=(CONNECT_TIMEOUT_S + 30) * 1000)
+        await expect(page.get_by_test_id("bridge-detail")).to_contain_text("cannot reach Zenoh")
+        history = await page.evaluate("window.__badge")
+        assert history[-1] == "disconnected" and set(history) <= {"connecting", "disconnected"}, history
+        if loaded - up < CONNECT_TIMEOUT_S - 3:  # built well within the wait (which starts just before HTTP is up)
+            assert history == ["connecting", "disconnected"], history
+        await page.close()
+
+
+async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_view(stack: Stack):
+    """A wheel held at 2.5 rad/s: its plot's y axis spans at least 2 rad/s
+    and holds the target well inside, so the encoder's quantisation noise
+    stays a small ripple, not an oscillation over the whole plot."""
+    page = await stack.open()
+    session, prefix = stack.daemon.session, stack.daemon.prefix
+
+    async def hold() -> None:  # repeated: the stack's bridge has a 2 s motion watchdog
+        while True:
+            await query(session, f"{prefix}/cmd/motor", {"motor": 3, "velocity": 2.5})
+            await asyncio.sleep(0.5)
+
+    holder = asyncio.create_task(hold())
+    try:
+        async def steady():  # the whole 10 s window at the target, the response settled
+            target, actual = await plot_data(page, "wheel3")
+            return len(target) > 50 and all(p[1] == 2.5 for p in target) and all(abs(p[1] - 2.5) < 0.3 for p in actual)
+
+        await wait_for(steady, timeout=60, what="10 s of wheel 4 at 2.5 rad/s in its plot")
+        lo, hi = await page.evaluate(Y_EXTENT_JS, "wheel3")
+        _, actual = await plot_data(page, "wheel3")
+    finally:
+        holder.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await holder
+        ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 3, "velocity": 0})
+        assert ok
+    values = [p[1] for p in actual]
+    assert hi - lo >= 2.0, (lo, hi)
+    assert lo + 0.5 <= 2.5 <= hi - 0.5, (lo, hi)  # the target line well inside, not on an edge
+    assert lo <= min(values) and max(values) <= hi
+    # The noise a ripple: it filled the whole height of the old axis.
+    assert (max(values) - min(values)) / (hi - lo) < 0.3, (min(values), max(values), lo, hi)
+    await page.close()
+
+
+async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
+    """Every chart's texts (title, legend, tick labels, axis name) are drawn
+    apart: the top tick label used to sit on the chart's title, and the
+    label of an axis's end between two ticks on its neighbour's."""
+    page = await stack.open()
+    session, prefix = stack.daemon.session, stack.daemon.prefix
+    # Wheel 1 driven both ways, wide: the ends of its axis, too, must not get
+    # labels of their own between two ticks.
+    for velocity in (-9.7, 6.2):
+        ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 0, "velocity": velocity})
+        assert ok
+
+        async def reached(v=velocity):
+            _, actual = await plot_data(page, "wheel0")
+            return any(p[1] * v > 0.9 * v * v for p in actual)
+
+        await wait_for(reached, what=f"wheel 1 at {velocity} rad/s in its plot")
+    ok, _ = await query(session, f"{prefix}/cmd/motor", {"motor": 0, "velocity": 0})
+    assert ok
+
+    async def drawn():
+        return all([(await plot_data(page, p))[0] for p in ("wheel0", "batteries")])
+
+    await wait_for(drawn, what="data in the plots")
+    for plot in ("wheel0", "wheel1", "wheel2", "wheel3", "batteries", "step"):
+        boxes = await page.evaluate(TEXT_BOXES_JS, plot)
+        texts = [b[0] for b in boxes]
+        assert any(t.endswith(")") for t in texts), (plot, texts)  # the title, e.g. "wheel 1 (rad/s)"
+        if plot != "step":  # (no data yet: no ticks on its y axis)
+            assert sum(re.fullmatch(r"-?\d+(\.\d+)?", t) is not None for t in texts) >= 6, (plot, texts)
+        overlaps = [
+            (a[0], b[0])
+            for i, a in enumerate(boxes)
+            for b in boxes[i + 1 :]
+            if min(a[3], b[3]) - max(a[1], b[1]) > 0.5 and min(a[4], b[4]) - max(a[2], b[2]) > 0.5
+        ]
+        assert overlaps == [], (plot, overlaps, boxes)
+    await page.close()
+
+
+async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
+    """Odometry counts turns (12.27 rad is two turns less 0.30 rad); the
+    page shows the heading in (-pi, pi]."""
+    mcu = stack.mcu
+    page = await stack.open()
+    heading = mcu.model.transform[2]
+    try:
+        mcu.model.transform[2] = 12.27
+        await expect(page.locator('[data-value="tr"]')).to_have_text(re.compile(r"^-0\.29\d$"))
+    finally:
+        mcu.model.transform[2] = heading
     await page.close()
 
 
@@ -262,22 +456,28 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     await page.get_by_label("Step test duration (s)").fill("1.5")
     n = len(mcu.commands)
     await page.get_by_role("button", name="Run step test").click()
-    # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
-    await mcu.wait_for_command(lambda c: isinstance(c, Motor) and c.motor == 1 and c.velocity == 2.0, timeout=20)
     result = page.get_by_test_id("step-result")
     await expect(result).to_contain_text("rise time", timeout=30_000)
     text = await result.inner_text()
     assert re.search(r"rise time \d+\.\d{3} s · overshoot \d+\.\d % · steady-state error [+-]\d+\.\d{3} rad/s", text), text
+    # Read from what the MCU received, not waited for after the click: on a
+    # loaded machine the click can return after the whole 1.5 s step.
     sent = [c for _, c in mcu.commands[n:]]
     steps = [c for c in sent if isinstance(c, Motor) and c.velocity == 2.0]
+    # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
+    assert steps and all(c.motor == 1 for c in steps), sent
     assert len(steps) >= 5, "the step is repeated (10 Hz) so the watchdog stays fed"
     last_step = max(i for i, c in enumerate(sent) if c in steps)
     after = sent[last_step + 1:]
     assert any(isinstance(c, Motor) and c.motor == 1 and c.velocity == 0 for c in after)
     assert any(is_stop(c) for c in after)
     assert mcu.model.motors_target_velocity == [0.0] * 4
-    target, actual = await plot_data(page, "step")
-    assert len(actual) > 20 and max(p[1] for p in actual) > 1.5
+
+    async def plotted():
+        _, actual = await plot_data(page, "step")
+        return len(actual) > 20 and max(p[1] for p in actual) > 1.5
+
+    await wait_for(plotted, what="the step's response in its plot")
     await page.close()
 
 
@@ -386,7 +586,9 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     button = page.get_by_role("button", name="Rotate left", exact=True)
     await button.hover()
     await page.mouse.down()
-    deadline = asyncio.get_running_loop().time() + 30
+    # At 2 rad/s a turn takes 3 s; a loaded machine makes the pad pause
+    # whenever the page's confirmations of the hold come late (HOLD_TIMEOUT_S).
+    deadline = asyncio.get_running_loop().time() + 90
     while turned < 2 * math.pi + 0.3:
         await asyncio.sleep(0.05)
         now = mcu.model.transform[2]
@@ -441,8 +643,9 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
 async def test_errors_and_disconnect_show_on_the_page(tmp_path):
     """A read-only bridge refuses the page's commands (all but the e-stop):
     the page says so. When
-    the bridge stops, the page says "disconnected" within 2 s (the issue's
-    requirement: the wait below is bounded by it) and shows no stale numbers."""
+    the bridge stops, the page says "disconnected" within 2 s of its end (the
+    issue's requirement: the wait below is bounded by it) and shows no stale
+    numbers."""
     link = tmp_path / "tty"
     zport, http_port = free_port(), free_port()
     async with VirtualMcu(link=link, seed=22) as mcu, Daemon("--read-only", port=link, zport=zport) as daemon:
@@ -471,16 +674,17 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
             assert mcu.model.software_estop
             await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
 
+            # Counted from when the bridge is gone (its process has ended),
+            # not from the signal: a loaded machine can take seconds to stop it.
             daemon.signal(15)
+            assert await reap(daemon.proc, 15) == 0
             await expect(state).to_have_text("disconnected", timeout=2000)
             await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
             await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
 
-            # The same bridge back on the same endpoint: the page follows it
-            # (once the old process has let go of the port).
-            assert await reap(daemon.proc, 15) == 0
+            # The same bridge back on the same endpoint: the page follows it.
             async with Daemon("--read-only", port=link, zport=zport, prefix=daemon.prefix) as again:
                 await again.connect()
                 await expect(state).to_have_text("connected", timeout=20_000)

@@ -3,7 +3,11 @@ the newest telemetry, the bridge's status and liveliness, and the plot
 buffers. No UI in here; every page of the dashboard reads the same RobotLink.
 
 Every McuData sample goes into the buffers (100 Hz, 10 s of history); the
-pages only thin them when they draw."""
+pages only thin them when they draw.
+
+How old the data and the status are is measured from when they reached this
+process (on Zenoh's thread), not from when the loop got round to them: a
+busy machine delays the page, but the robot is not "stalled" for that."""
 
 from __future__ import annotations
 
@@ -34,12 +38,17 @@ DATA_STALE_S = 0.5
 #: No status publication for this long (the bridge sends one at least every
 #: second): the bridge is gone even if no liveliness change arrived.
 STATUS_STALE_S = 1.8
+#: From the start, how long the link may still be "connecting" (waiting for
+#: the bridge's first status, its tokens and a first sample) before a bridge
+#: that has not answered is called "disconnected".
+CONNECT_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
 class BridgeState:
     """What the header shows. `state` is "connected", "stalled" or
-    "disconnected"; `detail` says why in words."""
+    "disconnected" ("connecting" before the first word from the bridge);
+    `detail` says why in words."""
 
     state: str
     detail: str
@@ -56,6 +65,26 @@ def bridge_state(
     if status.stalled or data_age is None or data_age > DATA_STALE_S:
         return BridgeState("stalled", "serial link up, but no telemetry arrives", False)
     return BridgeState("connected", "live", True)
+
+
+CONNECTING = BridgeState("connecting", "waiting for the bridge's first status", False)
+
+
+class _StampedSubscription(Subscription):
+    """A Subscription that also notes when its newest sample arrived, on
+    Zenoh's thread (a float stored there; read on the loop)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.arrived: float | None = None  # time.monotonic()
+        super().__init__(*args, **kwargs)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.arrived = time.monotonic()
+        super()._on_sample(sample)
+
+
+def _newest(*times: float | None) -> float | None:
+    return max((t for t in times if t is not None), default=None)
 
 
 class RobotLink:
@@ -76,6 +105,8 @@ class RobotLink:
         self.serial_number: str | None = None
         self.alive = False
         self.connected = False
+        self._started = time.monotonic()  # of start(), or of this object until then
+        self._settled = False  # past "connecting", for good
         #: Why there is no Zenoh session yet (None once it is open).
         self.session_error: str | None = "opening the Zenoh session"
         self.samples = 0
@@ -84,6 +115,7 @@ class RobotLink:
         #: Called with (rx time in s, McuData) for every sample (step test, magnetometer capture).
         self.listeners: list[Callable[[float, McuData], None]] = []
         self._subs: list[Subscription] = []
+        self._arrivals: dict[str, _StampedSubscription] = {}  # "data", "status", ...
         self._tasks: list[asyncio.Task] = []
         self._decode_data = msgspec.json.Decoder(McuData).decode
         self._decode_status = msgspec.json.Decoder(BridgeStatus).decode
@@ -92,6 +124,7 @@ class RobotLink:
         """Returns at once; the session is opened (and retried every second
         while no endpoint answers) in the background, so the page is up
         before the bridge and says what it waits for."""
+        self._started = time.monotonic()
         self._tasks.append(asyncio.create_task(self._open(), name="dashboard open"))
 
     async def _open(self) -> None:
@@ -113,8 +146,9 @@ class RobotLink:
             (f"{p}/connected", True, self._on_connected),
         ]
         for key, liveliness, handler in specs:
-            sub = Subscription(session, key, maxlen=2000, liveliness=liveliness)
+            sub = _StampedSubscription(session, key, maxlen=2000, liveliness=liveliness)
             self._subs.append(sub)
+            self._arrivals[key.rsplit("/", 1)[1]] = sub
             self._tasks.append(asyncio.create_task(self._pump(sub, handler), name=f"dashboard {key}"))
         self._tasks.append(asyncio.create_task(self._first_status(), name="dashboard first status"))
 
@@ -187,16 +221,38 @@ class RobotLink:
 
     # --- for the pages ------------------------------------------------------------------
 
+    def _arrived(self, name: str) -> float | None:
+        sub = self._arrivals.get(name)
+        return None if sub is None else sub.arrived
+
+    def _connecting(self, now: float) -> bool:
+        """Before the first complete word from the bridge (its status, its
+        tokens, a first sample), for at most CONNECT_TIMEOUT_S from the start:
+        the page says so rather than guess "disconnected" or "stalled"."""
+        if self._settled or now - self._started >= CONNECT_TIMEOUT_S:
+            return False
+        status = self.status
+        if status is None or not self.alive:
+            return True
+        if status.state != "connected" or status.stalled:
+            return False  # the bridge's own word: its serial link is down or stalled
+        return not self.connected or self.data_time is None  # its token and first sample are on the way
+
     def state(self, now: float | None = None) -> BridgeState:
         now = time.monotonic() if now is None else now
+        if self._connecting(now):
+            return CONNECTING
+        self._settled = True
         if self.session_error is not None:
             return BridgeState("disconnected", f"cannot reach Zenoh, retrying: {self.session_error}", False)
+        status_time = _newest(self.status_time, self._arrived("status"))
+        data_time = None if self.data_time is None else _newest(self.data_time, self._arrived("data"))
         return bridge_state(
             alive=self.alive,
             connected=self.connected,
             status=self.status,
-            status_age=None if self.status_time is None else now - self.status_time,
-            data_age=None if self.data_time is None else now - self.data_time,
+            status_age=None if status_time is None else now - status_time,
+            data_age=None if data_time is None else now - data_time,
         )
 
     async def get_pid(self) -> McuPid:
