@@ -9,15 +9,21 @@ import math
 import random
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from mcu_bridge.protocol import (
     CommandError,
     InverseKinematics,
     McuAxis,
+    McuData,
+    McuDof,
     McuImuData,
+    McuPower,
     SoftwareEmergencyStop,
 )
 from mcu_bridge.ros2 import messages as m
+from mcu_bridge.ros2.encoders import McuDataEncoders, stamp
 from mcu_bridge.sim.firmware import f32
 from mcu_bridge.sim.random_frames import random_data
 
@@ -245,3 +251,93 @@ def test_nan_from_the_firmware_stays_nan_in_cdr():
     assert math.isnan(tf.transforms[0].transform.rotation.w)
     s = cdr(msgs, "system", d)
     assert math.isnan(s.battery1.voltage) and s.battery1.current == 2.0
+
+
+# --- the bridge's encoders: rosbags' serializer, byte for byte ---------------------------
+
+#: (topic, the name of its McuDataMessages.fill_<name> and of its McuDataEncoders attribute)
+ENCODED = [(m.ODOM, "odom"), (m.JOINT_STATES, "joint_states"), (m.SYSTEM, "system"), (m.IMU, "imu"), (m.MAG, "mag"), (m.TF, "tf")]
+
+
+def assert_encoded_as_rosbags(ref: m.McuDataMessages, enc: McuDataEncoders, d, rx_ns: int) -> None:
+    """Every message of one frame: the encoder's bytes are rosbags' serialize_cdr
+    of the template filled from the same frame (a fresh buffer: no reuse hides a byte)."""
+    enc.joint_states.integrate(d)
+    sec, nsec = stamp(rx_ns)
+    for topic, kind in ENCODED:
+        if d.imu is None and kind in ("imu", "mag"):
+            continue
+        want = bytes(TS.serialize_cdr(getattr(ref, f"fill_{kind}")(d, rx_ns), topic.type_name))
+        got = getattr(enc, kind).encode(d, sec, nsec)
+        assert type(got) is bytes
+        assert got == want, (kind, got.hex(), want.hex())
+
+
+#: Any float32 the wire can carry: NaN, infinities, -0.0, subnormals, the largest.
+wire_f32 = st.floats(width=32)
+wire_axes = st.builds(McuAxis, wire_f32, wire_f32, wire_f32)
+
+
+def f32_lists(n: int):
+    return st.lists(wire_f32, min_size=n, max_size=n)
+
+
+mcu_data = st.builds(
+    McuData,
+    st.integers(0, 2**32 - 1),
+    st.builds(McuDof, wire_f32, wire_f32, wire_f32),
+    st.builds(McuDof, wire_f32, wire_f32, wire_f32),
+    f32_lists(4),
+    f32_lists(4),
+    f32_lists(4),
+    st.lists(st.integers(0, 9599), min_size=4, max_size=4),
+    st.builds(McuPower, wire_f32, wire_f32),
+    st.builds(McuPower, wire_f32, wire_f32),
+    st.booleans(),
+    st.booleans(),
+    st.booleans(),
+    st.none() | st.builds(McuImuData, wire_axes, wire_axes, wire_axes, wire_axes, wire_axes, wire_axes),
+)
+#: Host receive times builtin_interfaces/Time holds (int32 seconds).
+rx_times = st.integers(0, 2**31 * 10**9 - 1)
+#: Frame ids of any length (every CDR padding), any text UTF-8 can encode.
+frame_ids = st.text(st.characters(exclude_categories=("Cs",)), min_size=1, max_size=24)
+
+
+@given(frame_ids, frame_ids, st.lists(st.tuples(mcu_data, rx_times), min_size=1, max_size=6))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_encoders_write_rosbags_bytes_for_any_frames(frame_odom, frame_base, frames):
+    # A sequence of frames: the joint positions integrate across them.
+    ref = m.McuDataMessages(frame_odom=frame_odom, frame_base=frame_base)
+    enc = McuDataEncoders(frame_odom=frame_odom, frame_base=frame_base)
+    for d, rx_ns in frames:
+        assert_encoded_as_rosbags(ref, enc, d, rx_ns)
+
+
+@pytest.mark.parametrize(
+    "frame_odom, frame_base",
+    [("odom", "base_link"), ("world_odom", "base_footprint"), ("o", "b"), ("odöm", "robot7/base_link")],
+)
+def test_encoders_write_rosbags_bytes_for_simulator_frames(frame_odom, frame_base):
+    rng = random.Random(f"{frame_odom}/{frame_base}")
+    ref = m.McuDataMessages(frame_odom=frame_odom, frame_base=frame_base)
+    enc = McuDataEncoders(frame_odom=frame_odom, frame_base=frame_base)
+    for i in range(300):
+        d = random_data(rng, rng.choice([9, 10, 11]), bound=rng.choice([1.0, 50.0, 3e38]))
+        if i % 2:
+            d = with_imu(d, rng)
+        assert_encoded_as_rosbags(ref, enc, d, RX_NS + i * 10_000_000)
+
+
+def test_joint_positions_follow_frames_that_were_not_encoded():
+    # The bridge integrates every frame but encodes only those a reader gets.
+    rng = random.Random(12)
+    ref, enc = m.McuDataMessages(), McuDataEncoders()
+    for i in range(50):
+        d = random_data(rng, 10)
+        ref.fill_joint_states(d, RX_NS)
+        enc.joint_states.integrate(d)
+    d = random_data(rng, 10)
+    ts_ref = bytes(TS.serialize_cdr(ref.fill_joint_states(d, RX_NS), m.JOINT_STATES.type_name))
+    enc.joint_states.integrate(d)
+    assert enc.joint_states.encode(d, *stamp(RX_NS)) == ts_ref

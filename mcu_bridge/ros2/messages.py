@@ -6,9 +6,10 @@ definitions; lgdxrobot2_msgs/msg/System is registered from its .msg text).
 What each field holds follows the upstream agent's `sensors.cpp`
 (yukaitung/lgdxrobot2-ros2), with the differences named where they are made.
 
-Per frame, the message objects are not rebuilt: one template per topic is
-filled in place and serialized into a buffer that is reused while its size
-does not change (it does not: the frame ids and joint names are fixed).
+`McuDataMessages` is the readable definition of what each field holds: one
+rosbags template per topic, filled in place from a frame. The bridge itself
+publishes through encoders.py, which packs the same values into
+precompiled layouts; tests check the two byte for byte.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from ..protocol import Command, McuData, parse_command
+from .layouts import CDR_LE_HEADER
 
 #: lgdxrobot2_msgs/msg/System.msg, as in the upstream repository (the
 #: "bettery" spelling is upstream's and part of the type, hence of its hash).
@@ -36,9 +38,6 @@ SYSTEM_TYPE = "lgdxrobot2_msgs/msg/System"
 
 #: The upstream agent's joint names, wheel 1..4 in the firmware's motor order.
 JOINT_NAMES = ("wheel1_link_joint", "wheel2_link_joint", "wheel3_link_joint", "wheel4_link_joint")
-
-#: The CDR encapsulation header: CDR, little-endian, no options.
-CDR_LE_HEADER = b"\x00\x01\x00\x00"
 
 #: 1 µT in tesla, and its square for variances.
 MICROTESLA = 1e-6
@@ -272,14 +271,20 @@ class McuDataMessages:
         return self.tf
 
 
-def _yaw_quaternion(q, yaw: float) -> None:
-    # tf2's setRPY(0, 0, yaw): a rotation about z only. A non-finite yaw
-    # from the firmware (math.sin(inf) raises) gives an all-NaN rotation.
+_NO_ROTATION = (math.nan, math.nan, math.nan, math.nan)
+
+
+def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of tf2's setRPY(0, 0, yaw): a rotation about z only. A
+    non-finite yaw from the firmware (math.sin(inf) raises) gives all NaN."""
     if not math.isfinite(yaw):
-        q.x = q.y = q.z = q.w = math.nan
-        return
+        return _NO_ROTATION
     half = yaw * 0.5
-    q.x, q.y, q.z, q.w = 0.0, 0.0, math.sin(half), math.cos(half)
+    return 0.0, 0.0, math.sin(half), math.cos(half)
+
+
+def _yaw_quaternion(q, yaw: float) -> None:
+    q.x, q.y, q.z, q.w = yaw_quaternion(yaw)
 
 
 # --- subscriptions ------------------------------------------------------------
