@@ -22,20 +22,26 @@ from ..common.status import Ros2Status
 from ..protocol import CommandError, McuData
 from . import messages as m
 from .attachment import AttachmentError, decode_attachment, encode_attachment
+from .encoders import NS_PER_S, McuDataEncoders
 from .graph import Entity, entity_plan, identity
-from .names import PUBLISHER, SUBSCRIPTION, entity_gid, fully_qualified
+from .names import PUBLISHER, SUBSCRIPTION, entity_gid
 
 log = logging.getLogger(__name__)
 
 
 class _Publisher:
-    __slots__ = ("topic", "gid", "seq", "writer", "pub", "token")
+    """One rmw_zenoh publisher: its Zenoh entities and its counters. `seq`
+    counts the frames meant for the topic (as the native keys count them);
+    `count` the samples put."""
 
-    def __init__(self, entity: Entity) -> None:
+    __slots__ = ("count", "encode", "gid", "pub", "seq", "token", "topic")
+
+    def __init__(self, entity: Entity, encode) -> None:
         self.topic = entity.topic
         self.gid = entity_gid(entity.token)
         self.seq = 0
-        self.writer = m.CdrWriter(entity.type_name)
+        self.count = 0
+        self.encode = encode
         self.pub = None
         self.token = None
 
@@ -48,11 +54,10 @@ class Ros2Adapter:
         self._opts = opts
         self._zid = str(session.info.zid())
         self.identity = identity(opts, self._zid)
-        self._msgs = m.McuDataMessages(frame_odom=opts.frame_odom, frame_base=opts.frame_base)
+        self._encoders = McuDataEncoders(frame_odom=opts.frame_odom, frame_base=opts.frame_base)
         self._tokens: list = []
         self._subscribers: list = []
         self._publishers: dict[str, _Publisher] = {}
-        self.published: dict[str, int] = {}
         self.received: dict[str, int] = {}
         self.invalid = 0
         self.refused_read_only = 0
@@ -73,32 +78,32 @@ class Ros2Adapter:
                 self._subscribe(e, handlers[e.type_name])
             else:
                 self._tokens.append(session.liveliness().declare_token(e.token))
-        ns = self.identity.namespace
-        self._odom = self._publishers[fully_qualified(ns, m.ODOM.name)]
-        self._joints = self._publishers[fully_qualified(ns, m.JOINT_STATES.name)]
-        self._system = self._publishers[fully_qualified(ns, m.SYSTEM.name)]
-        self._tf = self._publishers.get(m.TF.name)
+        # Odometry, joint states, system and (with publish_tf) /tf: every frame.
+        self._per_frame = list(self._publishers.values())
         # The IMU and magnetometer exist on 2026-02 firmware only: declared
         # (and shown in the graph) when the first frame with an IMU block comes.
-        self._imu: _Publisher | None = None
-        self._mag: _Publisher | None = None
+        self._imu_pair: list[_Publisher] = []
 
     # --- declarations -----------------------------------------------------
 
     def _declare_publisher(self, e: Entity) -> _Publisher:
-        p = _Publisher(e)
+        p = _Publisher(e, self._encoders.by_type[e.type_name])
         # As rmw_zenoh declares a reliable keep-last publisher: drop under congestion.
         p.pub = self._session.declare_publisher(
             e.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
         )
         p.token = self._session.liveliness().declare_token(e.token)
         self._publishers[e.topic] = p
-        self.published[e.topic] = 0
         return p
 
     def _declare_imu(self) -> None:
         late = entity_plan(self._opts, self._zid, imu=True)[-2:]
-        self._imu, self._mag = (self._declare_publisher(e) for e in late)
+        self._imu_pair = [self._declare_publisher(e) for e in late]
+
+    @property
+    def published(self) -> dict[str, int]:
+        """Samples put per topic, in declaration order."""
+        return {topic: p.count for topic, p in self._publishers.items()}
 
     def _subscribe(self, e: Entity, handler) -> None:
         loop = self._loop
@@ -126,27 +131,27 @@ class Ros2Adapter:
             self._warn_once(f"publish:{type(e).__name__}", f"ROS 2 publishing failed: {type(e).__name__}: {e}")
 
     def _publish(self, d: McuData, rx_ns: int) -> None:
+        self._encoders.joint_states.integrate(d)
         now = time.time_ns()
-        msgs = self._msgs
-        self._put(self._odom, msgs.fill_odom(d, rx_ns), now)
-        self._put(self._joints, msgs.fill_joint_states(d, rx_ns), now)
-        self._put(self._system, msgs.fill_system(d, rx_ns), now)
+        sec, nsec = divmod(rx_ns, NS_PER_S)
+        self._put_all(self._per_frame, d, sec, nsec, now)
         if d.imu is not None:
-            if self._imu is None:
+            if not self._imu_pair:
                 self._declare_imu()
-            self._put(self._imu, msgs.fill_imu(d, rx_ns), now)
-            self._put(self._mag, msgs.fill_mag(d, rx_ns), now)
-        if self._tf is not None:
-            self._put(self._tf, msgs.fill_tf(d, rx_ns), now)
+            self._put_all(self._imu_pair, d, sec, nsec, now)
 
-    def _put(self, p: _Publisher, message, now_ns: int) -> None:
-        p.seq += 1
+    def _put_all(self, publishers: list[_Publisher], d: McuData, sec: int, nsec: int, now: int) -> None:
+        for p in publishers:
+            p.seq += 1
+            self._put(p, p.encode(d, sec, nsec), now)
+
+    def _put(self, p: _Publisher, payload: bytes, now_ns: int) -> None:
         try:
-            p.pub.put(p.writer.serialize(message), attachment=encode_attachment(p.seq, now_ns, p.gid))
+            p.pub.put(payload, attachment=encode_attachment(p.seq, now_ns, p.gid))
         except Exception as e:  # a closing session must not kill the reader
             log.debug("ros2 put on %s failed: %s", p.topic, e)
             return
-        self.published[p.topic] += 1
+        p.count += 1
 
     # --- subscriptions (on the loop) ------------------------------------
 
@@ -243,7 +248,7 @@ class Ros2Adapter:
         return Ros2Status(
             domain_id=self.identity.domain_id,
             node=(ns.rstrip("/") + "/" + self.identity.name),
-            published=dict(self.published),
+            published=self.published,
             received=dict(self.received),
             invalid=self.invalid,
             refused_read_only=self.refused_read_only,
