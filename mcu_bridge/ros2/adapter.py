@@ -6,6 +6,12 @@ samples come in on Zenoh threads and are only handed to the loop. Every
 command goes through the bridge's CommandRouter, like a Zenoh query: the
 same validation (the protocol's `parse_command`), read-only mode and motion
 watchdog apply.
+
+A topic nobody subscribes to costs next to nothing: each publisher has a
+Zenoh matching listener, and while it says no subscriber matches, the frame
+is neither converted nor put (its graph token stays, so `ros2 topic list`
+still shows it). The listener runs on a Zenoh thread and only sets a flag;
+the loop reads it per frame, so the first subscriber gets the next frame.
 """
 
 from __future__ import annotations
@@ -30,11 +36,11 @@ log = logging.getLogger(__name__)
 
 
 class _Publisher:
-    """One rmw_zenoh publisher: its Zenoh entities and its counters. `seq`
-    counts the frames meant for the topic (as the native keys count them);
-    `count` the samples put."""
+    """One rmw_zenoh publisher: its Zenoh entities, whether anyone reads it,
+    and its counters. `seq` counts the frames meant for the topic, put or
+    not (as the native keys count them); `count` the samples put."""
 
-    __slots__ = ("count", "encode", "gid", "pub", "seq", "token", "topic")
+    __slots__ = ("count", "encode", "gid", "listener", "matching", "pub", "seq", "token", "topic")
 
     def __init__(self, entity: Entity, encode) -> None:
         self.topic = entity.topic
@@ -42,8 +48,14 @@ class _Publisher:
         self.seq = 0
         self.count = 0
         self.encode = encode
+        self.matching = False
         self.pub = None
         self.token = None
+        self.listener = None
+
+    def on_matching(self, status) -> None:
+        # On a Zenoh thread: one attribute store, read by the loop per frame.
+        self.matching = status.matching
 
 
 class Ros2Adapter:
@@ -93,6 +105,11 @@ class Ros2Adapter:
             e.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
         )
         p.token = self._session.liveliness().declare_token(e.token)
+        # The status now, then the listener: it reports each change after it
+        # (and the status once more if a subscriber matches already). The
+        # other order could leave a stale "no one" after a newer "someone".
+        p.matching = p.pub.matching_status.matching
+        p.listener = p.pub.declare_matching_listener(p.on_matching)
         self._publishers[e.topic] = p
         return p
 
@@ -131,18 +148,24 @@ class Ros2Adapter:
             self._warn_once(f"publish:{type(e).__name__}", f"ROS 2 publishing failed: {type(e).__name__}: {e}")
 
     def _publish(self, d: McuData, rx_ns: int) -> None:
+        # The joint positions integrate every frame, whether read or not.
         self._encoders.joint_states.integrate(d)
-        now = time.time_ns()
-        sec, nsec = divmod(rx_ns, NS_PER_S)
-        self._put_all(self._per_frame, d, sec, nsec, now)
+        self._put_matching(self._per_frame, d, rx_ns)
         if d.imu is not None:
             if not self._imu_pair:
                 self._declare_imu()
-            self._put_all(self._imu_pair, d, sec, nsec, now)
+            self._put_matching(self._imu_pair, d, rx_ns)
 
-    def _put_all(self, publishers: list[_Publisher], d: McuData, sec: int, nsec: int, now: int) -> None:
+    def _put_matching(self, publishers: list[_Publisher], d: McuData, rx_ns: int) -> None:
+        """The frame on each of these topics that a subscriber reads."""
+        now = 0
         for p in publishers:
             p.seq += 1
+            if not p.matching:
+                continue
+            if not now:
+                now = time.time_ns()
+                sec, nsec = divmod(rx_ns, NS_PER_S)
             self._put(p, p.encode(d, sec, nsec), now)
 
     def _put(self, p: _Publisher, payload: bytes, now_ns: int) -> None:
@@ -268,7 +291,7 @@ class Ros2Adapter:
         if self._tasks:
             await asyncio.wait(self._tasks, timeout=1.0)
         for p in self._publishers.values():
-            for ent in (p.token, p.pub):
+            for ent in (p.listener, p.token, p.pub):
                 with contextlib.suppress(Exception):
                     ent.undeclare()
         for token in self._tokens:
