@@ -74,7 +74,9 @@ ESTOP = Topic("agent/software_emergency_stop", "std_msgs/msg/Bool")
 
 
 class CdrWriter:
-    """Serializes one type into a reused buffer (header included)."""
+    """Serializes one type into a reused buffer (header included), through
+    rosbags: any message, at rosbags' speed. The bridge's per-frame path
+    uses encoders.py instead; this is for the templates and their tests."""
 
     def __init__(self, type_name: str) -> None:
         self.type_name = type_name
