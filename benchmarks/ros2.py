@@ -3,36 +3,39 @@ at 100 Hz, with ROS 2 on against without, side by side in one run.
 
     python benchmarks/ros2.py [--quick] [--frames N]
 
-Two daemons run at once on their own ptys, fed the same frames at 100 Hz,
-interleaved (the second half a period after the first), so noise on the
-machine hits both alike: `plain` (`run`) and `ros2` (`run --ros2`: on each
-McuData it also publishes agent/odom, joint_states and agent/system as CDR
-with rmw_zenoh attachments). One subscriber process (client mode, connected
-to both daemons) records `plain`'s <p>/data, `ros2`'s <p>/data and
-`ros2`'s rmw_zenoh agent/odom key. Twice: with 2025-11 frames (three ROS
-topics per frame, the issue's case) and with 2026-02 frames and publish_tf
-(six: also agent/imu, agent/mag, /tf).
+Three daemons run at once on their own ptys, fed the same frames at 100 Hz,
+interleaved (a third of a period apart), so noise on the machine hits all
+alike: `plain` (`run`), `ros2` (`run --ros2` with every ROS topic read: on
+each McuData it also publishes agent/odom, joint_states and agent/system as
+CDR with rmw_zenoh attachments) and `idle` (`run --ros2` with no ROS reader:
+its topics are in the graph, but a topic nobody subscribes to is neither
+converted nor put). One subscriber process (client mode, connected to the
+three daemons) records the three <p>/data keys and every rmw_zenoh topic
+key of `ros2`. Twice: with 2025-11 frames (three ROS topics per frame, the
+issue's case) and with 2026-02 frames and publish_tf (six: also agent/imu,
+agent/mag, /tf).
 
 Latency = CLOCK_MONOTONIC in the subscriber's callback minus CLOCK_MONOTONIC
 just before the frame was written to the pty master. A ROS sample carries
-no sequence number of the frame: it is matched through its attachment's
-sequence number (the bridge counts McuData frames the same way for <p>/data
-and for each ROS topic) to the native sample of the same frame from the same
-daemon, and its stamp is checked against that sample's rx_ns.
-CPU: utime+stime from /proc over the run, % of one core.
+no sequence number of the frame: an agent/odom sample is matched through
+its attachment's sequence number (the bridge counts McuData frames the same
+way for <p>/data and for each ROS topic) to the native sample of the same
+frame from the same daemon, and its stamp is checked against that sample's
+rx_ns. CPU: utime+stime from /proc over the run, % of one core.
 
 Also, in this process: the per-frame cost of the ROS conversion and CDR
-serialization (templates filled in place, reused buffers) against rosbags'
-own `serialize_cdr` (a fresh buffer per message) and against the native
-path's msgspec JSON encode of the same McuData.
+serialization as the bridge does it (precompiled layouts, encoders.py),
+against rosbags templates filled in place into reused buffers, against
+rosbags' own `serialize_cdr` (a fresh buffer per message) and against the
+native path's msgspec JSON encode of the same McuData.
 
-Targets (issue 11): ROS 2 on adds at most 1x the bridge's own CPU (ros2/plain
-<= 2) and the ROS p50 is within 1.5x of the native <p>/data p50.
+Targets: with every ROS topic read `--ros2` costs at most 1.4x the CPU of
+`run` (ros2/plain <= 1.4), with no ROS reader at most 1.1x (idle/plain),
+and the ROS p50 is within 1.5x of the native <p>/data p50.
 """
 
 from __future__ import annotations
 
-import collections
 import random
 import sys
 import threading
@@ -54,9 +57,10 @@ from _pubsub import BridgeSource
 
 RATE = 100.0
 FIRST = 1000
-# Issue 11's targets; recorded with each result so the report states the
+# The targets, recorded with each result so the report states the
 # threshold a figure was held to instead of typing it in.
-TARGET_CPU_RATIO = 2.0
+TARGET_CPU_RATIO = 1.4  # every ROS topic read
+TARGET_NO_READER_CPU_RATIO = 1.1
 TARGET_P50_RATIO = 1.5
 
 
@@ -64,6 +68,7 @@ def _cdr_cost(n: int) -> dict:
     import msgspec
 
     from mcu_bridge.ros2 import messages as m
+    from mcu_bridge.ros2.encoders import McuDataEncoders, stamp
     from mcu_bridge.sim.random_frames import random_data
 
     rng = random.Random(1)
@@ -71,16 +76,28 @@ def _cdr_cost(n: int) -> dict:
     msgs = m.McuDataMessages()
     writers = [(m.CdrWriter(t.type_name), getattr(msgs, f"fill_{k}")) for t, k in
                ((m.ODOM, "odom"), (m.JOINT_STATES, "joint_states"), (m.SYSTEM, "system"))]
+    encoders = McuDataEncoders()
+    joints = encoders.joint_states
     ts = m.typestore()
     names = [m.ODOM.type_name, m.JOINT_STATES.type_name, m.SYSTEM.type_name]
     enc = msgspec.json.Encoder()
 
-    # Short rounds, the three interleaved, best of each: a shared machine's
+    # Short rounds, the four interleaved, best of each: a shared machine's
     # noise hits all alike and the minimum is what the code itself costs.
     rounds = 10
     per = max(1, n // rounds)
 
     def ours():
+        odom, system = encoders.odom.encode, encoders.system.encode
+        for i in range(per):
+            d = frames[i & 255]
+            sec, nsec = stamp(i)
+            joints.integrate(d)
+            odom(d, sec, nsec)
+            joints.encode(d, sec, nsec)
+            system(d, sec, nsec)
+
+    def templates():
         for i in range(per):
             d = frames[i & 255]
             for w, fill in writers:
@@ -96,15 +113,16 @@ def _cdr_cost(n: int) -> dict:
         for i in range(per):
             enc.encode(frames[i & 255])
 
-    best = {"ours": float("inf"), "library": float("inf"), "native": float("inf")}
+    fns = {"ours": ours, "templates": templates, "library": library, "native": native}
+    best = dict.fromkeys(fns, float("inf"))
     for _ in range(rounds):
-        for key, fn in (("ours", ours), ("library", library), ("native", native)):
+        for key, fn in fns.items():
             t0 = time.perf_counter()
             fn()
             best[key] = min(best[key], (time.perf_counter() - t0) / per * 1e6)
 
-    return {"frames": per * rounds, "ours_us": round(best["ours"], 1), "serialize_cdr_us": round(best["library"], 1),
-            "json_us": round(best["native"], 1)}
+    return {"frames": per * rounds, "ours_us": round(best["ours"], 2), "templates_us": round(best["templates"], 1),
+            "serialize_cdr_us": round(best["library"], 1), "json_us": round(best["native"], 1)}
 
 
 def _match_ros(sent: dict[int, int], native: dict, ros: dict) -> tuple[list[int], int, int]:
@@ -145,36 +163,51 @@ def imu_frames(n: int = 256) -> list[bytes]:
     return out
 
 
-def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
-    """`run` and `run --ros2` side by side on `count` frames at 100 Hz."""
+def _ros_topics(publish_tf: bool, imu: bool):
     from mcu_bridge.ros2 import messages as m
-    from mcu_bridge.ros2.names import data_keyexpr
+
+    return [m.ODOM, m.JOINT_STATES, m.SYSTEM] + ([m.TF] if publish_tf else []) + ([m.IMU, m.MAG] if imu else [])
+
+
+def _trio(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
+    """`run`, `run --ros2` with every topic read and `run --ros2` with no
+    ROS reader side by side on `count` frames at 100 Hz."""
+    from mcu_bridge.ros2 import messages as m
+    from mcu_bridge.ros2.names import data_keyexpr, fully_qualified
 
     domain = random.Random().randrange(1, 200)
-    odom_key = data_keyexpr(domain, "/agent/odom", m.ODOM.type_name, m.type_hash(m.ODOM.type_name))
+    ros_keys = [data_keyexpr(domain, fully_qualified("/", t.name), t.type_name, m.type_hash(t.type_name))
+                for t in _ros_topics(publish_tf, imu)]
+    odom_key = ros_keys[0]
     conf = f"{tmp}/ros2-{domain}.toml"
     with open(conf, "w") as f:
         f.write(f"[ros2]\npublish_tf = {'true' if publish_tf else 'false'}\n")
-    with Procs() as procs, Pty() as pty_a, Pty() as pty_b:
+    with Procs() as procs, Pty() as pty_a, Pty() as pty_b, Pty() as pty_c:
         if imu:
-            pty_a.frames = pty_b.frames = imu_frames()
+            pty_a.frames = pty_b.frames = pty_c.frames = imu_frames()
+        ros_args = ("--config", conf, "--ros2", "--ros2-domain-id", str(domain))
         plain = BridgeSource(procs, pty_a)
-        ros2 = BridgeSource(procs, pty_b, extra=("--config", conf, "--ros2", "--ros2-domain-id", str(domain)))
+        ros2 = BridgeSource(procs, pty_b, extra=ros_args)
+        # Another domain: the reader of `ros2`'s topics is not one of its.
+        idle = BridgeSource(procs, pty_c, extra=(*ros_args[:-1], str((domain + 1) % 200)))
+        sources = {"plain": plain, "ros2": ros2, "idle": idle}
         try:
-            subs = [(plain.zport, plain.key), (ros2.zport, ros2.key), (ros2.zport, odom_key)]
+            subs = [(plain.zport, plain.key), (ros2.zport, ros2.key), (idle.zport, idle.key)]
+            subs += [(ros2.zport, k) for k in ros_keys]
             sub = procs.start("sub", script("_ros2_subscriber.py", *[x for p, k in subs for x in ("--sub", f"{p}={k}")]))
             assert sub.readline(timeout=60) == "ready"
             deadline = time.monotonic() + 30
             while min(json.loads(sub.request("count"))) < 3:  # every subscription has reached its publisher
-                plain.warm()
-                ros2.warm()
+                for src in sources.values():
+                    src.warm()
                 time.sleep(0.02)
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"subscriber saw too little: {sub.request('count')}")
             time.sleep(0.5)
             sub.request("dump", timeout=60)
+            idle_before = ((idle.status() or {}).get("ros2") or {}).get("published")
 
-            pids = {"plain": plain.proc.pid, "ros2": ros2.proc.pid}
+            pids = {name: src.proc.pid for name, src in sources.items()}
             c0 = {k: cpu_seconds(p) for k, p in pids.items()}
             t0 = time.monotonic()
             start = t0 + 0.05
@@ -183,8 +216,8 @@ def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
             def feed(name, src, offset):
                 sent[name] = src.run(FIRST, count, RATE, start + offset)
 
-            threads = [threading.Thread(target=feed, args=("plain", plain, 0.0)),
-                       threading.Thread(target=feed, args=("ros2", ros2, 0.5 / RATE))]
+            threads = [threading.Thread(target=feed, args=(name, src, i / 3 / RATE))
+                       for i, (name, src) in enumerate(sources.items())]
             for th in threads:
                 th.start()
             for th in threads:
@@ -194,9 +227,10 @@ def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
             time.sleep(0.5)  # the last samples arrive
             rec = json.loads(sub.request("dump", timeout=60))
             st = ros2.status() or {}
+            idle_st = idle.status() or {}
         finally:
-            plain.close()
-            ros2.close()
+            for src in sources.values():
+                src.close()
 
     def native_lat(name: str, key: str) -> list[int]:
         r = rec[key]
@@ -212,8 +246,17 @@ def _pair(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
         "ros2_native": {"cpu_pct": cpu["ros2"], "latency": lat_stats(native_lat("ros2", ros2.key))},
         "ros2_odom": {"latency": lat_stats(ros_lat), "unmatched": unmatched, "stamp_mismatch": mismatch,
                       "published": (st.get("ros2") or {}).get("published")},
+        "ros2_topics_received": {k.split("/", 1)[1].rsplit("/", 2)[0]: len(rec[k]["mono"]) for k in ros_keys},
+        # Counters of the daemon no ROS node reads: all 0 unless matching failed.
+        "ros2_no_reader": {"cpu_pct": cpu["idle"], "latency": lat_stats(native_lat("idle", idle.key)),
+                           "published_before": idle_before,
+                           "published": (idle_st.get("ros2") or {}).get("published")},
     }
     out["cpu_ratio"] = ratio(cpu["ros2"], cpu["plain"])
+    out["no_reader_cpu_ratio"] = ratio(cpu["idle"], cpu["plain"])
+    out["no_reader_cpu_ratio_target"] = TARGET_NO_READER_CPU_RATIO
+    out["no_reader_cpu_target_met"] = out["no_reader_cpu_ratio"] is not None and (
+        out["no_reader_cpu_ratio"] <= TARGET_NO_READER_CPU_RATIO)
     out["odom_vs_native_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["ros2_native"]["latency"]["p50_us"])
     out["odom_vs_plain_p50"] = ratio(out["ros2_odom"]["latency"]["p50_us"], out["plain"]["latency"]["p50_us"])
     out["cpu_ratio_target"] = TARGET_CPU_RATIO
@@ -230,8 +273,8 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
 
     count = frames or int(RATE * (2 if quick else 10))
     with tempfile.TemporaryDirectory() as tmp:
-        out = _pair(count, imu=False, publish_tf=False, tmp=tmp)
-        out["imu_tf"] = _pair(count, imu=True, publish_tf=True, tmp=tmp)
+        out = _trio(count, imu=False, publish_tf=False, tmp=tmp)
+        out["imu_tf"] = _trio(count, imu=True, publish_tf=True, tmp=tmp)
     out["cdr_cost"] = _cdr_cost(2000 if quick else 20000)
     return out
 
@@ -244,15 +287,24 @@ def render(r: dict) -> str:
             x = x0[name]
             L = x["latency"]
             rows.append([f"{tag} {label}", L["n"], L["p50_us"], L["p99_us"], L["max_us"], x.get("cpu_pct")])
-        rows.append([f"{tag} --ros2 / plain", None, None, None, None, x0["cpu_ratio"]])
+        x = x0["ros2_no_reader"]
+        L = x["latency"]
+        rows.append([f"{tag} run --ros2, no ROS reader: <p>/data", L["n"], L["p50_us"], L["p99_us"], L["max_us"],
+                     x["cpu_pct"]])
+        rows.append([f"{tag} --ros2 (every topic read) / plain", None, None, None, None, x0["cpu_ratio"]])
+        rows.append([f"{tag} --ros2 (no ROS reader) / plain", None, None, None, None, x0["no_reader_cpu_ratio"]])
         rows.append([f"{tag} agent/odom / <p>/data (same daemon)", None, x0["odom_vs_native_p50"], None, None, None])
-        rows.append([f"{tag} targets (cpu <= 2x, p50 <= 1.5x)", None, "met" if x0["latency_target_met"] else "MISSED",
-                     None, None, "met" if x0["cpu_target_met"] else "MISSED"])
+        met = {k: "met" if x0[k] else "MISSED" for k in ("latency_target_met", "cpu_target_met", "no_reader_cpu_target_met")}
+        targets = (f"{tag} targets (cpu <= {TARGET_CPU_RATIO:g}x read, <= {TARGET_NO_READER_CPU_RATIO:g}x unread; "
+                   f"p50 <= {TARGET_P50_RATIO:g}x)")
+        rows.append([targets, None, met["latency_target_met"], None, None,
+                     f"{met['cpu_target_met']}, {met['no_reader_cpu_target_met']}"])
     t1 = table(f"ROS 2: serial -> subscriber at 100 Hz over {r['seconds']} s, side by side",
                ["path", "samples", "p50 us", "p99 us", "max us", "daemon cpu%"], rows)
     c = r["cdr_cost"]
     t2 = table(f"ROS 2: per-frame conversion cost, {c['frames']:,} frames (best of 10 interleaved rounds)", ["what", "us per frame"], [
-        ["odom + joint_states + system, templates + reused buffers", c["ours_us"]],
+        ["odom + joint_states + system, precompiled layouts (the bridge)", c["ours_us"]],
+        ["the same with rosbags templates + reused buffers", c["templates_us"]],
         ["the same with rosbags serialize_cdr (fresh buffers)", c["serialize_cdr_us"]],
         ["native path: msgspec JSON encode of the McuData", c["json_us"]],
     ])
