@@ -190,7 +190,7 @@ def render(r: dict) -> str:
     for name, sw in r["sweeps"].items():
         for s in sw["steps"]:
             for k, a in enumerate(s["attempts"]):
-                rows.append([f"{name} {s['target_fps']:,}/s" + (f" (retry)" if k else ""), a["written"], a["write_fps"],
+                rows.append([f"{name} {s['target_fps']:,}/s" + (" (retry)" if k else ""), a["written"], a["write_fps"],
                              a["dropped"], a["decoded"], a["published"], a["received"], a["lost"], a["p50_us"],
                              a["sender_cpu_pct"]])
         f = sw.get("flat_out")

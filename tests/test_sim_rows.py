@@ -20,7 +20,6 @@ import pytest
 from test_sim import Client, send
 
 from mcu_bridge.protocol import (
-    GetSerialNumber,
     McuData,
     McuMagCalibrationData,
     McuPid,

@@ -8,7 +8,6 @@ documentation in `config/mcu-bridge.toml` all follow.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re
