@@ -579,6 +579,8 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     await page.get_by_role("button", name="Get calibration").click()
     await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]")
     await page.get_by_role("button", name="Start collecting").click()
+    # Turned only once the page collects (its first redraw counts the samples).
+    await expect(page.get_by_test_id("mag-fit")).to_have_text(re.compile(r"^(collecting:|\d+ samples)"))
     await page.get_by_label("Drive turn rate (rad/s)").fill("2")
     # Turn the robot once around with the drive pad, as a user would.
     last = mcu.model.transform[2]
