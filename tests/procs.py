@@ -225,7 +225,9 @@ class Daemon:
             raise AssertionError(f"mcu-bridge run still ran {SHUTDOWN_WITHIN:g} s after signal {sig}: {self.log.tail()}") from None
 
     def signal(self, sig: int) -> None:
-        self.signalled = True
+        # A stop and a continue end nothing: leaving the block still sends SIGTERM.
+        if sig not in (signal.SIGSTOP, signal.SIGCONT, signal.SIGTSTP):
+            self.signalled = True
         os.kill(self.proc.pid, sig)
 
     async def __aexit__(self, exc_type, exc, tb) -> None:

@@ -535,7 +535,7 @@ def test_rate_meter():
 
 
 async def test_status_reports_a_stalled_stream(bridge, mcu):
-    from mcu_bridge.daemon.bridge import STALL_AFTER
+    from mcu_bridge.daemon.status_reporter import STALL_AFTER
 
     mcu.faults.stalled = True
     with bridge.subscribe("status") as sub:

@@ -73,7 +73,7 @@ class Exporter:
                 return self
             except (urllib.error.URLError, ConnectionError):
                 if self.proc.returncode is not None or time.monotonic() > deadline:
-                    err = (await self.proc.stderr.read()).decode() if self.proc.returncode is not None else ""
+                    err = (await self.proc.log.closed()) if self.proc.returncode is not None else ""
                     raise AssertionError(f"exporter not serving: {err[-2000:]}") from None
                 await asyncio.sleep(0.1)
 
@@ -97,7 +97,7 @@ class Exporter:
     async def stop(self, sig: int = signal.SIGTERM) -> tuple[int, str]:
         self.proc.send_signal(sig)
         code = await reap(self.proc, 15)
-        return code, (await self.proc.stderr.read()).decode()
+        return code, await self.proc.log.closed()
 
     async def __aexit__(self, *exc) -> None:
         if self.proc is not None and self.proc.returncode is None:

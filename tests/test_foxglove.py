@@ -60,14 +60,14 @@ class FoxgloveServer:
                 self.client = await FoxgloveClient.connect(self.url, timeout=1.0)
             except (OSError, AssertionError, asyncio.TimeoutError):
                 if self.proc.returncode is not None or time.monotonic() > deadline:
-                    err = (await self.proc.stderr.read()).decode() if self.proc.returncode is not None else ""
+                    err = (await self.proc.log.closed()) if self.proc.returncode is not None else ""
                     raise AssertionError(f"foxglove server not serving: {err[-2000:]}") from None
         return self
 
     async def stop(self, sig: int = signal.SIGTERM) -> tuple[int, str]:
         self.proc.send_signal(sig)
         code = await reap(self.proc, 15)
-        err = (await self.proc.stderr.read()).decode()
+        err = await self.proc.log.closed()
         _clean_log(err)
         return code, err
 
@@ -78,8 +78,8 @@ class FoxgloveServer:
             self.proc.send_signal(signal.SIGTERM)
         if self.proc is not None:
             await reap(self.proc)
-            if exc[0] is None and not self.proc.stderr.at_eof():
-                _clean_log((await self.proc.stderr.read()).decode())
+            if exc[0] is None:
+                _clean_log(await self.proc.log.closed())
 
 
 def _clean_log(err: str) -> None:

@@ -299,9 +299,13 @@ async def test_sdk_cmd_vel_drives_and_the_watchdog_stops_when_its_twists_stop(ro
         driven = [c for _, c in commands if isinstance(c, InverseKinematics) and c != stop]
         assert driven and all((c.x, c.y, c.rotation) == pytest.approx((0.2, 0.1, 0.3)) for c in driven)
         # The stop is the watchdog's: it reached the simulator no sooner than
-        # motion_timeout after the last Twist and within a margin after it.
+        # motion_timeout after the last Twist written there (a Twist that came
+        # while another was written gave way to the newer one), and within a
+        # margin of the last one published.
         t_stop = next(t for t, c in reversed(commands) if c == stop)
-        assert timeout - 0.01 <= t_stop - t_last <= timeout + 1.0, t_stop - t_last
+        t_written = max(t for t, c in commands if isinstance(c, InverseKinematics) and c != stop)
+        assert timeout - 0.01 <= t_stop - t_written <= timeout + 1.0, t_stop - t_written
+        assert t_stop - t_last <= timeout + 1.0, t_stop - t_last
         await until(lambda: rb.bridge.router.watchdog_stops == 1, what="one watchdog stop")
         await until(lambda: all(v == 0 for v in mcu.model.motors_target_velocity), what="the wheels at rest")
         status = await status_of(rb.session, rb.prefix)

@@ -245,7 +245,7 @@ async def test_a_conflict_after_the_start_is_logged_shown_and_reported_to_client
                 m2.path, prefix=prefix, zenoh__connect=[endpoint(r2)]
             ) as b2:
                 await until(  # both past their start window, each with its own router
-                    lambda: all(b.bridge._had_links and time.monotonic() > b.bridge._start_window_until for b in (b1, b2)),
+                    lambda: all(b.bridge.guard._had_links and time.monotonic() > b.bridge.guard._start_window_until for b in (b1, b2)),
                     10, "both past their start window",
                 )
                 joiner = await _router(connect=(r1, r2))
