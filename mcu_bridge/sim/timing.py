@@ -132,7 +132,10 @@ class FirmwareClock:
         self.stalls += 1
         if not self.booting and now >= self._t0 + (self._k + 1) * self.period:
             # A tick the loop has not run yet was due before the R: on the
-            # firmware it would have come first.
+            # firmware it would have come first. Its pending handle goes, or
+            # it would run anyway and restart the ticks during the stall.
+            if self._tick_handle is not None:
+                self._tick_handle.cancel()
             self._on_tick()
         if self._tick_handle is not None:
             self._tick_handle.cancel()
