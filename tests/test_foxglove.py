@@ -285,8 +285,8 @@ async def test_commands_are_services_that_reach_the_mcu(tmp_path):
             sub = await c.subscribe(await c.channel(f"{p}/data"))
 
             async def frame_where(pred, what: str) -> dict:
-                deadline = time.monotonic() + 10
-                while not pred(doc := json.loads((await sub.next()).payload)):
+                deadline = time.monotonic() + 20  # a loaded machine's margin; frames come at 100 Hz
+                while not pred(doc := json.loads((await sub.next(15)).payload)):
                     assert time.monotonic() < deadline, f"no frame with {what}: {doc}"
                 return doc
 

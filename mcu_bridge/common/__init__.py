@@ -7,6 +7,7 @@
 - `zenoh_async`: Zenoh's callback API as asyncio
 - `zenoh_errors`: Zenoh's errors in the words of a user
 - `schemas`: every JSON Schema the project publishes
+- `listen`: the HOST:PORT a front end's own server listens on, and its errors
 
 It imports `protocol/` and nothing above it.
 """

@@ -13,21 +13,11 @@ import argparse
 import sys
 
 from ..client.settings import positive_seconds
-from ..common.session import ConfigError
+from ..common.listen import parse_listen
 from .snapshot import DEFAULT_FORGET
 
 INSTALL_HINT = "mcu-bridge exporter needs the exporter extra: pip install 'mcu-bridge[exporter]'"
 DEFAULT_LISTEN = "127.0.0.1:9464"
-
-
-def parse_listen(text: str) -> tuple[str, int]:
-    """HOST:PORT (IPv6 as [::1]:9464). ConfigError (one line, exit 2) otherwise."""
-    host, sep, port = text.rpartition(":")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    if not sep or not host or "[" in host or "]" in host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"--listen must look like HOST:PORT (e.g. {DEFAULT_LISTEN}), got {text!r}")
-    return host, int(port)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -47,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    host, port = parse_listen(args.listen)  # a usage error before anything starts
+    host, port = parse_listen(args.listen, DEFAULT_LISTEN)  # a usage error before anything starts
     try:
         import prometheus_client  # noqa: F401
     except ImportError:

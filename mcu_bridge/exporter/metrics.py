@@ -12,7 +12,11 @@ from __future__ import annotations
 import logging
 
 import msgspec
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, InfoMetricFamily
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    InfoMetricFamily,
+)
 from prometheus_client.registry import Collector
 
 from ..common.status import BridgeStatus

@@ -23,6 +23,7 @@ import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
 from ..client import McuClient, McuError
+from ..common.listen import ListenError, show_address
 from ..common.session import ConfigError
 from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
 from .metrics import FleetCollector
@@ -60,21 +61,10 @@ class FleetWatch:
         self._subs.clear()
 
 
-class ListenError(Exception):
-    def __init__(self, code: int, line: str) -> None:
-        super().__init__(line)
-        self.code = code
-        self.line = line
-
-
-def _where(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
 def listen(host: str, port: int, registry: CollectorRegistry):
     """prometheus_client's threaded HTTP server on exactly `host`. Raises
     ListenError with the line to print."""
-    where = _where(host, port)
+    where = show_address(host, port)
     try:
         httpd, _thread = start_http_server(port, addr=host, registry=registry)
     except socket.gaierror:
@@ -125,7 +115,7 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
         try:
             watch = FleetWatch(client.session, args.prefix, snapshot)
             print(
-                f"mcu-bridge exporter for {args.prefix!r} on http://{_where(host, port)}/metrics", file=sys.stderr, flush=True
+                f"mcu-bridge exporter for {args.prefix!r} on http://{show_address(host, port)}/metrics", file=sys.stderr, flush=True
             )
             await stop.wait()
             await asyncio.to_thread(watch.close)

@@ -20,20 +20,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..common.session import ConfigError
+from ..common.listen import parse_listen
 
 INSTALL_HINT = "mcu-bridge foxglove needs the foxglove extra: pip install 'mcu-bridge[foxglove]'"
 DEFAULT_LISTEN = "127.0.0.1:8765"
-
-
-def parse_listen(text: str) -> tuple[str, int]:
-    """HOST:PORT (IPv6 as [::1]:8765). ConfigError (one line, exit 2) otherwise."""
-    host, sep, port = text.rpartition(":")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    if not sep or not host or "[" in host or "]" in host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"--listen must look like HOST:PORT (e.g. {DEFAULT_LISTEN}), got {text!r}")
-    return host, int(port)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    host, port = parse_listen(args.listen)  # a usage error before anything starts
+    host, port = parse_listen(args.listen, DEFAULT_LISTEN)  # a usage error before anything starts
     try:
         import foxglove  # noqa: F401
     except ImportError:

@@ -25,6 +25,7 @@ import zenoh
 from foxglove.websocket import Capability, WebSocketServer
 
 from ..client import McuClient, McuError
+from ..common.listen import ListenError, show_address
 from ..common.session import ConfigError
 from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
 from .catalog import KEY_SCHEMAS, Catalog
@@ -78,20 +79,9 @@ class ZenohFeed:
         self._subs.clear()
 
 
-class ListenError(Exception):
-    def __init__(self, code: int, line: str) -> None:
-        super().__init__(line)
-        self.code = code
-        self.line = line
-
-
-def _where(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
 def listen(host: str, port: int, prefix: str, context: foxglove.Context, teleop: Teleop) -> WebSocketServer:
     """The SDK's server on exactly `host`. Raises ListenError with the line to print."""
-    where = _where(host, port)
+    where = show_address(host, port)
     try:
         return foxglove.start_server(
             name=f"mcu-bridge {prefix}",
@@ -156,7 +146,7 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
 
             topics = Topics(context, catalog, namespaced_frames=is_pattern(args.prefix))
             feed = ZenohFeed(client.session, args.prefix, topics, on_robot)
-            print(f"mcu-bridge foxglove for {args.prefix!r} on ws://{_where(host, port)}", file=sys.stderr, flush=True)
+            print(f"mcu-bridge foxglove for {args.prefix!r} on ws://{show_address(host, port)}", file=sys.stderr, flush=True)
             try:
                 await stop.wait()
             finally:
