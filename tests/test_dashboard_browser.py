@@ -172,12 +172,21 @@ async def page_with_badge_history(browser: Browser, url: str):
 
 
 async def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
-    deadline = asyncio.get_running_loop().time() + timeout
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
     while True:
-        value = await cond() if asyncio.iscoroutinefunction(cond) else cond()
+        if asyncio.iscoroutinefunction(cond):
+            # A look at the page is bounded too: one that never answers is a
+            # failure that says what it waited for, not a hang.
+            try:
+                value = await asyncio.wait_for(cond(), max(1.0, deadline - loop.time()))
+            except TimeoutError:
+                raise AssertionError(f"timed out waiting for {what} (the page did not answer)") from None
+        else:
+            value = cond()
         if value:
             return value
-        assert asyncio.get_running_loop().time() < deadline, f"timed out waiting for {what}"
+        assert loop.time() < deadline, f"timed out waiting for {what}"
         await asyncio.sleep(0.05)
 
 
@@ -273,6 +282,7 @@ async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
         await page.close()
 
 
+@pytest.mark.timeout(300)  # 10 s of a steady wheel, on top of the stack's start when it runs first
 async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_view(stack: Stack):
     """A wheel held at 2.5 rad/s: its plot's y axis spans at least 2 rad/s
     and holds the target well inside, so the encoder's quantisation noise
