@@ -239,16 +239,18 @@ def test_every_dashboard_module_says_what_it_is_for_and_fits_in_a_readers_head()
 
 
 def test_connecting_until_the_first_word_from_the_bridge_or_a_timeout():
-    """The header says "connecting" until the bridge has said how it is
-    (status, tokens, a first sample), or CONNECT_TIMEOUT_S has passed: not
-    a "disconnected" or "stalled" that the next second takes back."""
+    """The header says "connecting" until the bridge has once been seen
+    live (status, tokens, data), or CONNECT_TIMEOUT_S has passed: not a
+    "disconnected" or "stalled" that the next second takes back."""
     link = RobotLink(McuClient("p", connect=[endpoint(free_port())]))  # never opened
     t0 = time.monotonic()
     assert link.state(now=t0).state == "connecting" and not link.state(now=t0).live
     link.session_error = None  # the session is open ...
     link.alive, link.status, link.status_time = True, status(), t0  # ... the status is in
     assert link.state(now=t0 + 0.1).state == "connecting"  # the tokens and a first sample are on the way
-    link.connected, link.data_time = True, t0 + 0.1
+    link.connected, link.data_time = True, t0 - 1.0
+    assert link.state(now=t0 + 0.15).state == "connecting"  # a first sample, then a gap: not yet "stalled"
+    link.data_time = t0 + 0.1
     assert link.state(now=t0 + 0.2).state == "connected"
     # From then on, the rules of bridge_state alone: no "connecting" again.
     link.data_time = None

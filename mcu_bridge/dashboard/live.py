@@ -39,8 +39,8 @@ DATA_STALE_S = 0.5
 #: second): the bridge is gone even if no liveliness change arrived.
 STATUS_STALE_S = 1.8
 #: From the start, how long the link may still be "connecting" (waiting for
-#: the bridge's first status, its tokens and a first sample) before a bridge
-#: that has not answered is called "disconnected".
+#: the bridge's status, its tokens and its data) before what it sees is
+#: shown as it is: "disconnected" for a bridge that has not answered.
 CONNECT_TIMEOUT_S = 5.0
 
 
@@ -68,6 +68,7 @@ def bridge_state(
 
 
 CONNECTING = BridgeState("connecting", "waiting for the bridge's first status", False)
+CONNECTING_DATA = BridgeState("connecting", "bridge up, waiting for its data", False)
 
 
 class _StampedSubscription(Subscription):
@@ -225,24 +226,28 @@ class RobotLink:
         sub = self._arrivals.get(name)
         return None if sub is None else sub.arrived
 
-    def _connecting(self, now: float) -> bool:
-        """Before the first complete word from the bridge (its status, its
-        tokens, a first sample), for at most CONNECT_TIMEOUT_S from the start:
-        the page says so rather than guess "disconnected" or "stalled"."""
-        if self._settled or now - self._started >= CONNECT_TIMEOUT_S:
+    def _connecting(self, verdict: BridgeState, now: float) -> bool:
+        """Until the bridge has once been seen live (its status, its tokens,
+        its data), for at most CONNECT_TIMEOUT_S from the start: the page
+        says so rather than guess "disconnected" or "stalled" from a picture
+        that is still filling in (a dashboard just started is itself slow
+        for a moment). What the bridge says of itself ends it at once."""
+        if verdict.live or now - self._started >= CONNECT_TIMEOUT_S:
             return False
         status = self.status
-        if status is None or not self.alive:
-            return True
-        if status.state != "connected" or status.stalled:
-            return False  # the bridge's own word: its serial link is down or stalled
-        return not self.connected or self.data_time is None  # its token and first sample are on the way
+        # The bridge's own word: its serial link is down, or stalled.
+        return not (status is not None and self.alive and (status.state != "connected" or status.stalled))
 
     def state(self, now: float | None = None) -> BridgeState:
         now = time.monotonic() if now is None else now
-        if self._connecting(now):
-            return CONNECTING
-        self._settled = True
+        verdict = self._verdict(now)
+        if not self._settled:
+            if self._connecting(verdict, now):
+                return CONNECTING if self.status is None or not self.alive else CONNECTING_DATA
+            self._settled = True
+        return verdict
+
+    def _verdict(self, now: float) -> BridgeState:
         if self.session_error is not None:
             return BridgeState("disconnected", f"cannot reach Zenoh, retrying: {self.session_error}", False)
         status_time = _newest(self.status_time, self._arrived("status"))
