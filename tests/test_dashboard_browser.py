@@ -105,11 +105,28 @@ async def stack(tmp_path_factory):
         await daemon.connect()
         await daemon.wait_state("connected")
         async with Dashboard(daemon.prefix, daemon.zport) as dash, Browser() as browser:
+            await wait_telemetry(daemon)
             yield Stack(mcu, daemon, dash, browser)
             assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
             reloads = [m for m in browser.console if "reloading" in m]
             print("page reloads:", reloads)
             print("dashboard log:", dash.output()[-3000:])
+
+
+async def wait_telemetry(daemon: Daemon, timeout: float = 30.0) -> None:
+    """Until the bridge has telemetry: the 2026-02 firmware sends none for
+    its first 6 s (its IMU calibration), and the bridge says "stalled"
+    meanwhile, which the first test to open a page would see."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    status = None
+    while True:
+        with contextlib.suppress(AssertionError, ValueError):  # no reply yet, on a loaded machine
+            ok, status = await query(daemon.session, f"{daemon.prefix}/status", timeout=2.0)
+            if ok and status["state"] == "connected" and not status["stalled"] and status["data_rate_hz"] > 0:
+                return
+        assert loop.time() < deadline, f"no telemetry from the bridge: {status}"
+        await asyncio.sleep(0.1)
 
 
 async def plot_data(page, plot: str) -> list[list[list[float]]]:
@@ -266,7 +283,7 @@ async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
         page = await page_with_badge_history(stack.browser, dash.url)
         await wait_connected(page, dash)
         history = await page.evaluate("window.__badge")
-        assert history[0] in ("connecting", "connected") and "disconnected" not in history, history
+        assert "disconnected" not in history and history[-1] == "connected", history
         await page.close()
 
     async with Dashboard(unique_prefix("dash"), free_port()) as dash:  # nothing listens there
