@@ -299,7 +299,7 @@ async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
         await page.close()
 
 
-@pytest.mark.timeout(300)  # 10 s of a steady wheel, on top of the stack's start when it runs first
+@pytest.mark.timeout(240)  # 10 s of a steady wheel, on top of the stack's start when it runs first
 async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_view(stack: Stack):
     """A wheel held at 2.5 rad/s: its plot's y axis spans at least 2 rad/s
     and holds the target well inside, so the encoder's quantisation noise
@@ -319,8 +319,10 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
             return len(target) > 50 and all(p[1] == 2.5 for p in target) and all(abs(p[1] - 2.5) < 0.3 for p in actual)
 
         await wait_for(steady, timeout=60, what="10 s of wheel 4 at 2.5 rad/s in its plot")
-        lo, hi = await page.evaluate(Y_EXTENT_JS, "wheel3")
-        _, actual = await plot_data(page, "wheel3")
+        # Bounded like every other look at the page: a page that stops answering
+        # fails here, and the finally below still ends the hold.
+        lo, hi = await asyncio.wait_for(page.evaluate(Y_EXTENT_JS, "wheel3"), 20)
+        _, actual = await asyncio.wait_for(plot_data(page, "wheel3"), 20)
     finally:
         holder.cancel()
         with contextlib.suppress(asyncio.CancelledError):
