@@ -358,9 +358,16 @@ def test_robot_identity_cannot_publish_or_appear_under_another_namespace(rosflee
     own, other = node_token(dom, zid, NS, "probe"), node_token(dom, zid, OTHER_NS, "probe")
     tokens = [robot7.liveliness().declare_token(other), robot7.liveliness().declare_token(own)]
     try:
-        ros_put(robot7, key(dom, SYSTEM, OTHER_NS, "agent/system"), b"\x00\x01\x00\x00robot8")
-        ros_put(robot7, key(dom, SYSTEM, NS, "agent/system"), b"\x00\x01\x00\x00robot7")  # the control, after it on the same link
-        until(lambda: any(p.endswith(b"robot7") for _, _, p in seen.snapshot()), timeout=20, what="robot7's own sample")
+
+        def attempt() -> bool:
+            # The pair again until the control arrives: a put made before the
+            # new subscription reached the router is lost, whatever its key.
+            ros_put(robot7, key(dom, SYSTEM, OTHER_NS, "agent/system"), b"\x00\x01\x00\x00robot8")
+            ros_put(robot7, key(dom, SYSTEM, NS, "agent/system"), b"\x00\x01\x00\x00robot7")  # the control, after it on the same link
+            time.sleep(0.2)
+            return any(p.endswith(b"robot7") for _, _, p in seen.snapshot())
+
+        until(attempt, timeout=20, what="robot7's own sample")
         assert [s for s in seen.snapshot() if s[2].endswith(b"robot8") or "/robot8/" in s[0]] == []
         graph = until(lambda: (g := graph_round_trip(f.nav, dom)) and own in g and g, timeout=20, what="robot7's own token")
         assert other not in graph
