@@ -190,11 +190,15 @@ async def test_record_writes_every_key_with_its_schema_and_replay_keeps_the_timi
         assert {f"{new}/alive", f"{new}/connected"} <= tokens
         assert len(got) > 100 and all(s in log_time for s, _ in got)
         assert [s for s, _ in got] == sorted(s for s, _ in got)
-        # The pace: receive time against recorded time, fitted over every
-        # sample (a late first or last one on a loaded machine moves the fit
-        # little), is the recording's, divided by the speed, within 5 %.
-        t0 = log_time[got[0][0]]
-        pace = statistics.linear_regression([(log_time[s] - t0) / 1e9 for s, _ in got], [t / 1e9 for _, t in got]).slope
+        # The pace: receive time over recorded time between each sample and
+        # the one half the replay later; their median is the replay's pace,
+        # which a stretch of late receipts (this process starved for a moment
+        # on a loaded machine) does not move, as it would move a fit or the
+        # first and last sample. It must be the recording's / speed, within 5 %.
+        h = len(got) // 2
+        pace = statistics.median(
+            (got[i + h][1] - got[i][1]) / (log_time[got[i + h][0]] - log_time[got[i][0]]) for i in range(len(got) - h)
+        )
         span = (got[-1][1] - got[0][1]) / 1e9
         print(f"replay --speed {speed:g}: {pace * speed:.4f} s per recorded second / speed, over {span:.2f} s")
         assert abs(pace * speed - 1) <= 0.05, (speed, pace)

@@ -268,12 +268,15 @@ async def test_row7_set_maximum_speed_rescales_and_zeroes(revision):
     # desired, target and the PID state at once (ee6cd89 motor.c:188-200,
     # bd51d53 motor.c:140-151).
     async with sim(revision, sequence_mode=True) as (mcu, c):
+        wheel_at: dict[int, float] = {}  # the wheel's own speed at the tick that made each frame
+        mcu.on_frame.append(lambda f: wheel_at.__setitem__(f.response_time, mcu.model._wheel[0]))
         await cmd(mcu, c, "motor", {"motor": 0, "velocity": 5.0})
         last = await c.frame(pred=lambda f: f.motors_actual_velocity[0] > 4.5, timeout=3)
         _, f = await first_after(mcu, c, "set_motor_maximum_speed", {"speed": [4.0, 4.0, 4.0, 4.0]}, last=last)
         assert f.motors_target_velocity[0] == f.motors_desired_velocity[0] == 0.0 and f.motors_ccr[0] == 0
         # the coasting wheel still turns above 4: the filter keeps the zeroed last reading
-        assert f.motors_actual_velocity[0] == 0.0 and mcu.model._wheel[0] > 4.0
+        # (the wheel as it was at that frame's tick: by now it may have coasted on)
+        assert f.motors_actual_velocity[0] == 0.0 and wheel_at[f.response_time] > 4.0
         # The PWM scale is the new maximum (motor.c 541 / 426): 2 / 4 * 9599.
         await until(lambda: mcu.model._wheel[0] == 0.0)
         _, f = await first_after(mcu, c, "motor", {"motor": 0, "velocity": 2.0})
