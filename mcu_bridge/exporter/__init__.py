@@ -10,9 +10,9 @@ process around them (server.py) do.
 from __future__ import annotations
 
 import argparse
-import sys
 
 from ..client.settings import positive_seconds
+from ..client.front_end import add_listen_argument, extra_missing
 from ..common.listen import parse_listen
 from .snapshot import DEFAULT_FORGET
 
@@ -21,12 +21,7 @@ DEFAULT_LISTEN = "127.0.0.1:9464"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--listen",
-        default=DEFAULT_LISTEN,
-        metavar="HOST:PORT",
-        help=f"where /metrics is served (default: {DEFAULT_LISTEN}, this machine only)",
-    )
+    add_listen_argument(p, DEFAULT_LISTEN, "where /metrics is served")
     p.add_argument(
         "--forget",
         type=positive_seconds,
@@ -38,10 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     host, port = parse_listen(args.listen, DEFAULT_LISTEN)  # a usage error before anything starts
-    try:
-        import prometheus_client  # noqa: F401
-    except ImportError:
-        print(INSTALL_HINT, file=sys.stderr)
+    if extra_missing("prometheus_client", INSTALL_HINT):
         return 1
     from .server import run_exporter
 

@@ -15,17 +15,15 @@ import asyncio
 import contextlib
 import errno
 import logging
-import signal
 import socket
 import sys
 
 import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
-from ..client import McuClient, McuError
+from ..client.front_end import open_client, run_process, stop_on_signals
 from ..common.listen import ListenError, show_address
-from ..common.session import ConfigError
-from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
+from ..common.zenoh_errors import RUNTIME, USAGE
 from .metrics import FleetCollector
 from .snapshot import FleetSnapshot
 
@@ -84,10 +82,7 @@ def _close_http(httpd) -> None:
 
 
 async def serve(args: argparse.Namespace, host: str, port: int) -> int:
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    stop = stop_on_signals()
 
     snapshot = FleetSnapshot(forget=args.forget)
     registry = CollectorRegistry(auto_describe=False)
@@ -99,18 +94,8 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
         print(f"mcu-bridge: {e.line}", file=sys.stderr)
         return e.code
     try:
-        client = McuClient(
-            args.prefix,
-            connect=args.connect,
-            mode=args.mode,
-            config_file=args.zenoh_config,
-            validate=False,
-            stop_on_exit=False,  # it never sends a command
-        )
-        try:
-            await client.open()
-        except McuError as e:
-            print(f"mcu-bridge: {e.message}", file=sys.stderr)
+        client = await open_client(args, stop_on_exit=False)  # it never sends a command
+        if client is None:
             return 1
         try:
             watch = FleetWatch(client.session, args.prefix, snapshot)
@@ -127,14 +112,4 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
 
 
 def run_exporter(args: argparse.Namespace, host: str, port: int) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    try:
-        return asyncio.run(serve(args, host, port))
-    except KeyboardInterrupt:  # before the handlers were in place
-        return 130
-    except ConfigError:
-        raise  # main() prints it, exit 2
-    except Exception as e:  # a Zenoh failure: one plain line, no Rust paths
-        code, line = plain_error(e, connect=args.connect)
-        print(f"mcu-bridge: {line}", file=sys.stderr)
-        return code
+    return run_process(serve, args, host, port)

@@ -18,8 +18,8 @@ usage errors work without it.
 from __future__ import annotations
 
 import argparse
-import sys
 
+from ..client.front_end import add_listen_argument, extra_missing
 from ..common.listen import parse_listen
 
 INSTALL_HINT = "mcu-bridge foxglove needs the foxglove extra: pip install 'mcu-bridge[foxglove]'"
@@ -27,20 +27,12 @@ DEFAULT_LISTEN = "127.0.0.1:8765"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--listen",
-        default=DEFAULT_LISTEN,
-        metavar="HOST:PORT",
-        help=f"where the Foxglove WebSocket server listens (default: {DEFAULT_LISTEN}, this machine only)",
-    )
+    add_listen_argument(p, DEFAULT_LISTEN, "where the Foxglove WebSocket server listens")
 
 
 def run(args: argparse.Namespace) -> int:
     host, port = parse_listen(args.listen, DEFAULT_LISTEN)  # a usage error before anything starts
-    try:
-        import foxglove  # noqa: F401
-    except ImportError:
-        print(INSTALL_HINT, file=sys.stderr)
+    if extra_missing("foxglove", INSTALL_HINT):
         return 1
     from .server import run_server
 

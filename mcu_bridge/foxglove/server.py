@@ -17,17 +17,15 @@ import errno
 import functools
 import logging
 import re
-import signal
 import sys
 
 import foxglove
 import zenoh
 from foxglove.websocket import Capability, WebSocketServer
 
-from ..client import McuClient, McuError
+from ..client.front_end import open_client, run_process, stop_on_signals
 from ..common.listen import ListenError, show_address
-from ..common.session import ConfigError
-from ..common.zenoh_errors import RUNTIME, USAGE, plain_error
+from ..common.zenoh_errors import RUNTIME, USAGE
 from .catalog import KEY_SCHEMAS, Catalog
 from .services import CommandServices
 from .teleop import Teleop
@@ -107,10 +105,8 @@ def listen(host: str, port: int, prefix: str, context: foxglove.Context, teleop:
 
 
 async def serve(args: argparse.Namespace, host: str, port: int) -> int:
-    stop = asyncio.Event()
+    stop = stop_on_signals()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
 
     context = foxglove.Context()
     teleop = Teleop(loop)  # the server's listener: it exists before the robots' clients do
@@ -120,18 +116,8 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
         print(f"mcu-bridge: {e.line}", file=sys.stderr)
         return e.code
     try:
-        client = McuClient(
-            args.prefix,
-            connect=args.connect,
-            mode=args.mode,
-            config_file=args.zenoh_config,
-            validate=False,
-            stop_on_exit=False,  # the session's owner; each robot's services have their own client
-        )
-        try:
-            await client.open()
-        except McuError as e:
-            print(f"mcu-bridge: {e.message}", file=sys.stderr)
+        client = await open_client(args, stop_on_exit=False)  # the session's owner; each robot's services have their own client
+        if client is None:
             return 1
         try:
             catalog = Catalog()
@@ -164,16 +150,6 @@ async def serve(args: argparse.Namespace, host: str, port: int) -> int:
 
 
 def run_server(args: argparse.Namespace, host: str, port: int) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     # The SDK logs each client's connect and disconnect at INFO; its warnings stay.
     logging.getLogger("foxglove").setLevel(logging.WARNING)
-    try:
-        return asyncio.run(serve(args, host, port))
-    except KeyboardInterrupt:  # before the handlers were in place
-        return 130
-    except ConfigError:
-        raise  # main() prints it, exit 2
-    except Exception as e:  # a Zenoh failure: one plain line, no Rust paths
-        code, line = plain_error(e, connect=args.connect)
-        print(f"mcu-bridge: {line}", file=sys.stderr)
-        return code
+    return run_process(serve, args, host, port)
