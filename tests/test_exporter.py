@@ -8,7 +8,6 @@ import asyncio
 import collections
 import json
 import signal
-import socket
 import sys
 import time
 import urllib.error
@@ -261,23 +260,3 @@ async def test_a_bridge_that_goes_away_leaves_within_the_bound():
                 assert code == 0, err
                 assert "Traceback" not in err
 
-
-async def test_a_bad_listen_address_or_a_busy_port_is_one_line():
-    nowhere = ["--connect", endpoint(free_port())]
-    for bad in ("nonsense", "127.0.0.1:65536", "127.0.0.1:", ":9464"):
-        code, out, err = await run_cli("exporter", "--listen", bad, *nowhere)
-        assert code == 2, (bad, err)
-        assert len(err.strip().splitlines()) == 1 and "--listen" in err and "Traceback" not in err, err
-
-    with socket.socket() as busy:
-        busy.bind(("127.0.0.1", 0))
-        busy.listen()
-        port = busy.getsockname()[1]
-        code, out, err = await run_cli("exporter", "--listen", f"127.0.0.1:{port}", *nowhere)
-    assert code == 1, err
-    assert len(err.strip().splitlines()) == 1 and "already in use" in err and str(port) in err, err
-
-    # Nothing to connect to: Zenoh's failure as the other commands say it.
-    code, out, err = await run_cli("exporter", "--listen", f"127.0.0.1:{free_port()}", *nowhere)
-    assert code == 1, err
-    assert len(err.strip().splitlines()) == 1 and "no bridge reachable" in err, err

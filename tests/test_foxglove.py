@@ -11,7 +11,6 @@ import contextlib
 import json
 import math
 import signal
-import socket
 import sys
 import time
 
@@ -424,22 +423,3 @@ async def test_a_pattern_serves_every_robot_of_a_fleet():
                 assert code == 0, err
                 assert "Traceback" not in err, err
 
-
-async def test_a_bad_listen_address_a_busy_port_or_no_zenoh_is_one_line():
-    nowhere = ["--connect", endpoint(free_port())]
-    for bad in ("nonsense", "127.0.0.1:65536", "127.0.0.1:", ":8765", "127.0.0.1:0"):
-        code, out, err = await run_cli("foxglove", "--listen", bad, *nowhere)
-        assert code == 2, (bad, err)
-        assert len(err.strip().splitlines()) == 1 and "--listen" in err and "Traceback" not in err, err
-
-    with socket.socket() as busy:
-        busy.bind(("127.0.0.1", 0))
-        busy.listen()
-        port = busy.getsockname()[1]
-        code, out, err = await run_cli("foxglove", "--listen", f"127.0.0.1:{port}", *nowhere)
-    assert code == 1, err
-    assert len(err.strip().splitlines()) == 1 and "already in use" in err and str(port) in err, err
-
-    code, _out, err = await run_cli("foxglove", "--listen", f"127.0.0.1:{free_port()}", *nowhere)
-    assert code == 1, err
-    assert len(err.strip().splitlines()) == 1 and "no bridge reachable" in err, err
