@@ -18,8 +18,8 @@ from harness import endpoint, free_port, query, unique_prefix
 from procs import Daemon, Router, reap, run_cli, spawn
 from prometheus_client.parser import text_string_to_metric_families
 
+from mcu_bridge.client.fleet_snapshot import STATUS_TIMEOUT
 from mcu_bridge.common.zenoh_async import Subscription
-from mcu_bridge.exporter.snapshot import STATUS_TIMEOUT
 
 pytestmark = pytest.mark.timeout(120)
 

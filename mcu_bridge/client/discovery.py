@@ -1,18 +1,24 @@
-"""`mcu-bridge list` and `status --prefix '*'`: every live bridge under a
-key pattern, from the `<p>/alive` liveliness tokens, each one's status, and
-one telemetry frame for the battery and emergency stops.
+"""Every live bridge under a key pattern, from the `<p>/alive` liveliness
+tokens, each one's status, and its telemetry for the battery and emergency
+stops: once, for `mcu-bridge list` and `status --prefix '*'` (`discover`),
+or kept current for the fleet's front ends (`FleetWatch` feeding a
+`fleet_snapshot.FleetSnapshot`: the exporter, the dashboard's fleet page).
 
-`fleet_row` and `format_rows` are pure; `discover` is the Zenoh shell.
+`fleet_row`, `row_cells` and `format_rows` are pure; `discover` and
+`FleetWatch` are the Zenoh shells.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+from collections.abc import Callable
 
 import zenoh
 
 from ..common.zenoh_async import get_replies
+from .fleet_snapshot import FleetSnapshot
 
 #: Seconds to wait for one McuData frame of each connected bridge.
 DATA_WAIT = 0.5
@@ -51,29 +57,34 @@ def fleet_row(prefix: str, status: dict | None, data: dict | None) -> dict:
     }
 
 
-def _cell(value, fmt: str = "{}") -> str:
-    return "-" if value is None else fmt.format(value)
+#: The columns of `row_cells`, as `list` heads them.
+HEADERS = ("PREFIX", "STATE", "FIRMWARE", "SERIAL", "RATE", "BATT1", "BATT2", "E-STOP")
+
+
+def row_cells(r: dict, *, dash: str = "-", sep: str = "") -> list[str]:
+    """One fleet_row as the texts of its HEADERS columns (`dash` where a
+    value is unknown, `sep` between a number and its unit)."""
+
+    def cell(value, fmt: str = "{}") -> str:
+        return dash if value is None else fmt.format(value)
+
+    stops = r["emergency_stops"]
+    return [
+        r["prefix"],
+        r["state"],
+        cell(r["firmware_revision"]),
+        cell(r["serial_number"]),
+        cell(r["data_rate_hz"], "{:.1f}" + sep + "Hz"),
+        cell(r["battery1_v"], "{:.2f}" + sep + "V"),
+        cell(r["battery2_v"], "{:.2f}" + sep + "V"),
+        dash if stops is None else (",".join(stops) if stops else "none"),
+    ]
 
 
 def format_rows(rows: list[dict], *, header: bool = True) -> list[str]:
     """Aligned text lines, one per bridge."""
-    table = []
-    if header:
-        table.append(["PREFIX", "STATE", "FIRMWARE", "SERIAL", "RATE", "BATT1", "BATT2", "E-STOP"])
-    for r in rows:
-        stops = r["emergency_stops"]
-        table.append(
-            [
-                r["prefix"],
-                r["state"],
-                _cell(r["firmware_revision"]),
-                _cell(r["serial_number"]),
-                _cell(r["data_rate_hz"], "{:.1f}Hz"),
-                _cell(r["battery1_v"], "{:.2f}V"),
-                _cell(r["battery2_v"], "{:.2f}V"),
-                "-" if stops is None else (",".join(stops) if stops else "none"),
-            ]
-        )
+    table = [list(HEADERS)] if header else []
+    table += [row_cells(r) for r in rows]
     if not table:
         return []
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
@@ -132,3 +143,46 @@ async def discover(session: zenoh.Session, pattern: str, timeout: float) -> list
             except ValueError:
                 pass
     return [fleet_row(p, docs.get(p), data.get(p)) for p in sorted(alive)]
+
+
+class FleetWatch:
+    """The three subscriptions under a key pattern that keep a FleetSnapshot
+    current. Its callbacks run on Zenoh's threads and only store what came
+    (nothing is decoded there); `on_token(prefix, alive)`, if given, is told
+    of each token change after the snapshot has it, on that thread too (it
+    must only hand the news on, to the event loop say)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        pattern: str,
+        snapshot: FleetSnapshot,
+        on_token: Callable[[str, bool], None] | None = None,
+    ) -> None:
+        self._snapshot = snapshot
+        self._on_token_change = on_token
+        self._subs = [
+            session.declare_subscriber(f"{pattern}/status", self._on_status),
+            session.declare_subscriber(f"{pattern}/data", self._on_data),
+            # history: the tokens of bridges that were up before we started.
+            session.liveliness().declare_subscriber(f"{pattern}/alive", self._on_token, history=True),
+        ]
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        prefix, alive = prefix_of(str(sample.key_expr), "alive"), sample.kind == zenoh.SampleKind.PUT
+        self._snapshot.token(prefix, alive)
+        if self._on_token_change is not None:
+            self._on_token_change(prefix, alive)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        self._snapshot.status(prefix_of(str(sample.key_expr), "status"), sample.payload)
+
+    def _on_data(self, sample: zenoh.Sample) -> None:
+        # 100 Hz per robot: kept, not decoded (a reader decodes the latest).
+        self._snapshot.data(prefix_of(str(sample.key_expr), "data"), sample.payload)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()

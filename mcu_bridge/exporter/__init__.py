@@ -3,18 +3,18 @@ key pattern, served at `/metrics` by a separate process that is a Zenoh
 client of the bridges (the daemon stays lean). One `prefix` label per robot.
 
 Needs the optional extra: `pip install 'mcu-bridge[exporter]'`. The
-snapshot (snapshot.py) does not; the collector (metrics.py) and the
-process around them (server.py) do.
+snapshot it reads (`client/fleet_snapshot.py`) does not; the collector
+(metrics.py) and the process around them (server.py) do.
 """
 
 from __future__ import annotations
 
 import argparse
 
+from ..client.fleet_snapshot import DEFAULT_FORGET
 from ..client.settings import positive_seconds
 from ..client.front_end import add_listen_argument, extra_missing
 from ..common.listen import parse_listen
-from .snapshot import DEFAULT_FORGET
 
 INSTALL_HINT = "mcu-bridge exporter needs the exporter extra: pip install 'mcu-bridge[exporter]'"
 DEFAULT_LISTEN = "127.0.0.1:9464"

@@ -19,9 +19,9 @@ from prometheus_client.core import (
 )
 from prometheus_client.registry import Collector
 
+from ..client.fleet_snapshot import FleetSnapshot, RobotView
 from ..common.status import BridgeStatus
 from ..protocol import McuData, decode_frame_json
-from .snapshot import FleetSnapshot, RobotView
 
 log = logging.getLogger("mcu_bridge.exporter")
 

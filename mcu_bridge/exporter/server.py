@@ -1,7 +1,8 @@
 """The exporter process: the Zenoh subscribers that keep the fleet snapshot
-current, prometheus_client's HTTP server for `/metrics`, and the life of
-the process (SIGTERM or Ctrl-C ends it with exit 0; a failure to start is
-one plain line and exit 1, or 2 for a listen address that cannot be).
+current (`client.discovery.FleetWatch`), prometheus_client's HTTP server
+for `/metrics`, and the life of the process (SIGTERM or Ctrl-C ends it
+with exit 0; a failure to start is one plain line and exit 1, or 2 for a
+listen address that cannot be).
 
 Zenoh's callbacks run on Zenoh's threads and only store the latest
 payload; scrapes run on the HTTP server's threads and only read it. The
@@ -12,51 +13,21 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import errno
 import logging
 import socket
 import sys
 
-import zenoh
 from prometheus_client import CollectorRegistry, ProcessCollector, start_http_server
 
+from ..client.discovery import FleetWatch
+from ..client.fleet_snapshot import FleetSnapshot
 from ..client.front_end import open_client, run_process, stop_on_signals
 from ..common.listen import ListenError, show_address
 from ..common.zenoh_errors import RUNTIME, USAGE
 from .metrics import FleetCollector
-from .snapshot import FleetSnapshot
 
 log = logging.getLogger("mcu_bridge.exporter")
-
-
-class FleetWatch:
-    """The three subscriptions under the key pattern, feeding a snapshot."""
-
-    def __init__(self, session: zenoh.Session, pattern: str, snapshot: FleetSnapshot) -> None:
-        self._snapshot = snapshot
-        self._subs = [
-            session.declare_subscriber(f"{pattern}/status", self._on_status),
-            session.declare_subscriber(f"{pattern}/data", self._on_data),
-            # history: the tokens of bridges that were up before we started.
-            session.liveliness().declare_subscriber(f"{pattern}/alive", self._on_token, history=True),
-        ]
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        self._snapshot.token(str(sample.key_expr)[: -len("/alive")], sample.kind == zenoh.SampleKind.PUT)
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        self._snapshot.status(str(sample.key_expr)[: -len("/status")], sample.payload)
-
-    def _on_data(self, sample: zenoh.Sample) -> None:
-        # 100 Hz per robot: kept, not decoded (a scrape decodes the latest).
-        self._snapshot.data(str(sample.key_expr)[: -len("/data")], sample.payload)
-
-    def close(self) -> None:
-        for sub in self._subs:
-            with contextlib.suppress(Exception):
-                sub.undeclare()
-        self._subs.clear()
 
 
 def listen(host: str, port: int, registry: CollectorRegistry):

@@ -1,9 +1,11 @@
-"""The exporter's picture of the fleet: the latest status and telemetry
-payload of every bridge, and whether the bridge is still there.
+"""A fleet's picture for its front ends (the exporter's metrics, the
+dashboard's fleet page): the latest status and telemetry payload of every
+bridge under a key pattern, and whether the bridge is still there.
 
 Zenoh callbacks write it (`token`, `status`, `data`: a dictionary lookup
-and two assignments under a lock, nothing decoded); a scrape reads it
-(`views`). Who is up follows two events, not polling:
+and two assignments under a lock, nothing decoded; `discovery.FleetWatch`
+is that shell); a reader (a scrape, a page's redraw) reads it (`views`)
+and decodes only what it shows. Who is up follows two events, not polling:
 
 - the `<p>/alive` liveliness token: its put makes a bridge up, its delete
   (a clean exit, or Zenoh losing the bridge's session) makes it go away at
@@ -13,7 +15,8 @@ and two assignments under a lock, nothing decoded); a scrape reads it
   second) has gone away too, at the moment its last status turned stale.
 
 A bridge that went away keeps only `up = 0` for `forget` seconds (so an
-alert on it can fire), then it is dropped; its other series end at once.
+alert on it can fire), then it is dropped (with `forget` 0, at once); what
+it said goes at once.
 One whose token stays live without a status (hung) stays `up = 0`.
 Pure: no Zenoh import, and the clock is a parameter.
 """
@@ -107,7 +110,13 @@ class FleetSnapshot:
             r.data = payload
             r.data_at = now
 
-    # --- read by a scrape ---------------------------------------------------
+    # --- read by a scrape or a page ------------------------------------------
+
+    def alive(self, prefix: str) -> bool:
+        """The bridge's `<p>/alive` token is live (hung or not)."""
+        with self._lock:
+            r = self._robots.get(prefix)
+            return r is not None and r.alive
 
     def _gone_at(self, r: _Robot, now: float) -> float | None:
         if not r.alive:
