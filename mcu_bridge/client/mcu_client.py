@@ -84,6 +84,8 @@ class McuClient:
         self._moved = False
         self._session = session
         self._own_session = session is None
+        self._parent: McuClient | None = None  # see sharing()
+        self._opening = asyncio.Lock()
         explicit = {f"zenoh.{k}" for k, v in (("mode", mode), ("connect", connect)) if v is not None}
         mode = mode or "client"
         if connect is None and not config_file:
@@ -96,13 +98,26 @@ class McuClient:
             explicit=frozenset(explicit),
         )
 
+    def sharing(self, prefix: str) -> McuClient:
+        """A client of the bridge at `prefix` over this client's session
+        (one session for many robots: the dashboard's fleet page). Opening
+        it opens this one if it is not open yet; closing it leaves the
+        session to this one, which must be closed last."""
+        other = McuClient(prefix, session=self._session, timeout=self.timeout, validate=self.validate, stop_on_exit=self.stop_on_exit)
+        other._parent, other._own_session = self, False
+        return other
+
     async def open(self) -> McuClient:
-        if self._session is None:
-            conf = zenoh_config(**self._conf_args)
-            try:
-                self._session = await asyncio.to_thread(zenoh.open, conf)
-            except zenoh.ZError as e:  # nothing listens at the endpoint, for one
-                raise McuError("unreachable", plain_error(e, connect=self._conf_args["connect"])[1]) from None
+        # One session however many callers open at once (sharing clients do).
+        async with self._opening:
+            if self._session is None and self._parent is not None:
+                self._session = (await self._parent.open()).session
+            elif self._session is None:
+                conf = zenoh_config(**self._conf_args)
+                try:
+                    self._session = await asyncio.to_thread(zenoh.open, conf)
+                except zenoh.ZError as e:  # nothing listens at the endpoint, for one
+                    raise McuError("unreachable", plain_error(e, connect=self._conf_args["connect"])[1]) from None
         return self
 
     async def close(self) -> None:
