@@ -1,5 +1,7 @@
-"""The dashboard page (NiceGUI). One RobotLink per process, one Page per
-browser tab; everything the page sends goes through the bridge's queries.
+"""The dashboard's robot page (NiceGUI). One RobotLink per robot (for a
+plain prefix, the process's only one, at `/`; under a pattern, one per
+robot a page shows, see fleet_page.py), one Page per browser tab;
+everything the page sends goes through the bridge's queries.
 
 Page composes the panels (header.py, drive_panel.py, values.py, plots.py,
 pid.py, step.py, mag.py), owns the refresh timer that redraws them, and
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Awaitable, Callable
 
 from nicegui import Client, app, ui
 
@@ -48,11 +51,17 @@ window.addEventListener('blur', () => emitEvent('mcub_page_blur'));
 
 
 class Page:
-    """One browser tab."""
+    """One browser tab. `home` is the fleet page's address, for a link back
+    to it; `on_deleted` is awaited once the tab is gone and has stopped what
+    it drove (the fleet lets go of the robot's link then)."""
 
-    def __init__(self, link: RobotLink, client: Client) -> None:
+    def __init__(
+        self, link: RobotLink, client: Client, *, home: str | None = None, on_deleted: Callable[[], Awaitable[None]] | None = None
+    ) -> None:
         self.link = link
         self.client = client
+        self.home = home
+        self._on_deleted = on_deleted
         self.messages = Messages(client)
         self.header = Header(link)
         self.drive = DrivePanel(self._drive_send, self._drive_error)
@@ -77,7 +86,7 @@ class Page:
     def build(self) -> None:
         ui.add_head_html(PAGE_JS)
         ui.page_title(f"mcu-bridge {self.link.prefix}")
-        self.header.build(estop_on=self.estop_on, estop_off=self.estop_off)
+        self.header.build(estop_on=self.estop_on, estop_off=self.estop_off, home=self.home)
         with ui.row().classes("w-full gap-4 items-start no-wrap max-lg:flex-wrap"):
             with ui.column().classes("gap-3 w-96 shrink-0"):
                 self.drive.build()
@@ -171,6 +180,8 @@ class Page:
         PAGES.discard(self)
         self.mag.stop()
         await self._page_gone()
+        if self._on_deleted is not None:
+            await self._on_deleted()
 
     async def _page_blur(self) -> None:
         # Focus left the page: a key held now will never report its release here.
@@ -183,27 +194,25 @@ class Page:
 # --- the server ---------------------------------------------------------------------------
 
 
-def serve(link: RobotLink, host: str, port: int) -> None:
-    """Run the web server (blocking) until SIGINT/SIGTERM."""
+def run_server(title: str, host: str, port: int, *, start: Callable[[], Awaitable[None]], close: Callable[[], Awaitable[None]]) -> None:
+    """Run the web server (blocking) until SIGINT/SIGTERM, with the pages
+    registered before: `start` once it runs, and at the end every open
+    page's drive pad and step test stopped before `close`."""
 
     @app.on_startup
     async def _start() -> None:
-        await link.start()
+        await start()
 
     @app.on_shutdown
     async def _stop() -> None:
         for page in list(PAGES):
             await page.shutdown()
-        await link.close()
-
-    @ui.page("/")
-    async def index(client: Client) -> None:
-        Page(link, client).build()
+        await close()
 
     ui.run(
         host=host,
         port=port,
-        title=f"mcu-bridge {link.prefix}",
+        title=title,
         reload=False,
         show=False,
         show_welcome_message=False,
@@ -214,3 +223,13 @@ def serve(link: RobotLink, host: str, port: int) -> None:
         # pad does not rely on them (see drive_panel.HOLD_TIMEOUT_S).
         reconnect_timeout=10.0,
     )
+
+
+def serve(link: RobotLink, host: str, port: int) -> None:
+    """One robot's page at `/` (blocking) until SIGINT/SIGTERM."""
+
+    @ui.page("/")
+    async def index(client: Client) -> None:
+        Page(link, client).build()
+
+    run_server(f"mcu-bridge {link.prefix}", host, port, start=link.start, close=link.close)

@@ -15,7 +15,7 @@ STATE_COLORS = {"connected": "bg-green-700", "stalled": "bg-amber-600", "connect
 BADGE = "px-2 py-1 rounded font-bold"
 
 
-def _color(state: str) -> str:
+def state_color(state: str) -> str:
     return STATE_COLORS.get(state, "bg-red-700")
 
 
@@ -23,14 +23,18 @@ class Header:
     def __init__(self, link: RobotLink) -> None:
         self.link = link
 
-    def build(self, *, estop_on: Callable[[], Awaitable[None]], estop_off: Callable[[], Awaitable[None]]) -> None:
+    def build(
+        self, *, estop_on: Callable[[], Awaitable[None]], estop_off: Callable[[], Awaitable[None]], home: str | None = None
+    ) -> None:
         with ui.header().classes("bg-slate-800 items-center gap-4 py-2 px-4 flex-wrap"):
-            ui.label(f"mcu-bridge · {self.link.prefix}").classes("text-lg font-bold")
+            if home is not None:  # opened from the fleet page
+                ui.link("← all robots", home).classes("text-white text-sm")
+            ui.label(f"mcu-bridge · {self.link.prefix}").classes("text-lg font-bold").props('data-testid="robot-prefix"')
             # The first paint already says what the link knows (at first,
             # "connecting"), not a "disconnected" that the first refresh takes back.
             st = self.link.state()
             with ui.column().classes("gap-0 items-start"):
-                self.state_badge = ui.label(st.state).classes(f"{BADGE} {_color(st.state)}").props('data-testid="bridge-state" role="status"')
+                self.state_badge = ui.label(st.state).classes(f"{BADGE} {state_color(st.state)}").props('data-testid="bridge-state" role="status"')
                 self.state_detail = ui.label(st.detail).classes("text-xs text-gray-300 truncate max-w-[16rem]").props('data-testid="bridge-detail"')
             with ui.column().classes("gap-0 text-xs"):
                 self.serial = ui.label("serial —").props('data-testid="serial-number"')
@@ -46,7 +50,7 @@ class Header:
         link = self.link
         if self.state_badge.text != st.state:
             self.state_badge.text = st.state
-            self.state_badge.classes(replace=f"{BADGE} {_color(st.state)}")
+            self.state_badge.classes(replace=f"{BADGE} {state_color(st.state)}")
         self.state_detail.text = st.detail
         status = link.status
         self.serial.text = f"serial {link.serial_number or DASH}"

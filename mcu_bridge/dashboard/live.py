@@ -84,6 +84,18 @@ class _StampedSubscription(Subscription):
         super()._on_sample(sample)
 
 
+async def open_retrying(client: McuClient, failed: Callable[[str], None]) -> None:
+    """Open the client's Zenoh session; while no endpoint answers, tell
+    `failed` why in a few words and try again every second."""
+    while True:
+        try:
+            await client.open()
+            return
+        except Exception as e:  # zenoh.ZError, McuError "unreachable": nothing listens at the endpoint yet
+            failed(f"{type(e).__name__}: {str(e).split(' at ')[0]}")
+            await asyncio.sleep(1.0)
+
+
 def _newest(*times: float | None) -> float | None:
     return max((t for t in times if t is not None), default=None)
 
@@ -128,14 +140,11 @@ class RobotLink:
         self._started = time.monotonic()
         self._tasks.append(asyncio.create_task(self._open(), name="dashboard open"))
 
+    def _session_failed(self, why: str) -> None:
+        self.session_error = why
+
     async def _open(self) -> None:
-        while True:
-            try:
-                await self.client.open()
-                break
-            except Exception as e:  # zenoh.ZError: nothing listens at the endpoint yet
-                self.session_error = f"{type(e).__name__}: {str(e).split(' at ')[0]}"
-                await asyncio.sleep(1.0)
+        await open_retrying(self.client, self._session_failed)
         self.session_error = None
         session = self.client.session
         p = self.prefix
