@@ -55,9 +55,13 @@ def _add_simulate(sub) -> None:
 def _add_dashboard(sub) -> None:
     from .. import dashboard
 
-    p = sub.add_parser("dashboard", help="serve a web dashboard and PID tuner for one robot")
+    p = sub.add_parser("dashboard", help="serve a web dashboard and PID tuner for one robot, or a page for a fleet")
     dashboard.add_arguments(p)
-    add_client_arguments(p)
+    add_client_arguments(
+        p,
+        prefix_help="key prefix of the robot, or a pattern such as 'fleet/*' for a page that lists every robot under it "
+        "(default: $MCU_BRIDGE_PREFIX, the config file's, or mcu)",
+    )
     p.set_defaults(func=dashboard.run)
 
 

@@ -1,9 +1,12 @@
 """`mcu-bridge dashboard`: a web page for one robot, served by a separate
-process that is a Zenoh client of a running bridge (the daemon stays lean).
+process that is a Zenoh client of a running bridge (the daemon stays lean);
+with a wildcard in `--prefix`, a fleet page at `/` that lists every live
+robot under the pattern and links to each one's page (fleet_page.py).
 
 The UI needs the optional extra: `pip install 'mcu-bridge[dashboard]'` (from a
 checkout: `pip install '.[dashboard]'`).
-`analysis`, `drive` and `live` do not, and are tested on their own."""
+`analysis`, `drive`, `live`, `fleet` and `fleet_link` do not, and are
+tested on their own."""
 
 from __future__ import annotations
 
@@ -21,6 +24,11 @@ def parse_http(text: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
     return host.strip("[]"), int(port)
+
+
+def is_pattern(prefix: str) -> bool:
+    """A key pattern (`*`, `**`, `$*` in it) rather than one robot's prefix."""
+    return "*" in prefix
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,8 +54,6 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     from ..client import McuClient
-    from .app import serve
-    from .live import RobotLink
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     client = McuClient(
@@ -59,6 +65,16 @@ def run(args: argparse.Namespace) -> int:
         validate=False,  # the bridge is the judge; its error replies are shown on the page
     )
     host, port = args.http
-    print(f"mcu-bridge dashboard for {args.prefix} on http://{host}:{port}/", file=sys.stderr, flush=True)
-    serve(RobotLink(client), host, port)
+    if is_pattern(args.prefix):
+        from .fleet_link import FleetLink
+        from .fleet_page import serve_fleet
+
+        print(f"mcu-bridge dashboard for the fleet under {args.prefix} on http://{host}:{port}/", file=sys.stderr, flush=True)
+        serve_fleet(FleetLink(client), host, port)
+    else:
+        from .app import serve
+        from .live import RobotLink
+
+        print(f"mcu-bridge dashboard for {args.prefix} on http://{host}:{port}/", file=sys.stderr, flush=True)
+        serve(RobotLink(client), host, port)
     return 0
