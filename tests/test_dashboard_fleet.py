@@ -19,6 +19,8 @@ import contextlib
 import json
 import re
 import signal
+import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from urllib.parse import unquote
@@ -158,6 +160,12 @@ def test_which_prefixes_a_pattern_serves():
         assert not robot_under("site/**", bad), bad
 
 
+def test_the_model_and_the_zenoh_side_need_no_nicegui():
+    code = "import sys; sys.modules['nicegui'] = None; import mcu_bridge.dashboard.fleet, mcu_bridge.dashboard.fleet_link"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+
+
 # --- FleetLink against real bridges ---------------------------------------------------------
 
 
@@ -180,9 +188,10 @@ async def test_fleet_link_rows_follow_the_tokens_and_links_close_when_unused():
     group = unique_prefix("fleetlink")
     async with Router() as router:
         via = ["--mode", "client", "--connect", endpoint(router.zport)]
-        async with Daemon("--simulate", *via, prefix=f"{group}/r1", expect_exit=-9) as r1, Daemon(
-            "--simulate", "--read-only", *via, prefix=f"{group}/r2"
-        ) as r2:
+        async with (
+            Daemon("--simulate", *via, prefix=f"{group}/r1", expect_exit=-9) as r1,
+            Daemon("--simulate", "--read-only", *via, prefix=f"{group}/r2") as r2,
+        ):
             for d in (r1, r2):
                 await d.connect(router.zport)
                 await d.wait_state("connected")
@@ -190,8 +199,12 @@ async def test_fleet_link_rows_follow_the_tokens_and_links_close_when_unused():
             await fleet.start()
             try:
                 rows = await wait_rows(
-                    fleet, lambda rows: {r.prefix: r.state for r in rows} == {r1.prefix: "connected", r2.prefix: "connected"}
-                    and all(r.cells["battery1"] != DASH for r in rows), what="both robots, with telemetry",
+                    fleet,
+                    lambda rows: (
+                        {r.prefix: r.state for r in rows} == {r1.prefix: "connected", r2.prefix: "connected"}
+                        and all(r.cells["battery1"] != DASH for r in rows)
+                    ),
+                    what="both robots, with telemetry",
                 )
                 for d in (r1, r2):
                     _, status = await query(d.session, f"{d.prefix}/status")
@@ -329,7 +342,6 @@ async def fleet(tmp_path_factory):
         assert code == -signal.SIGTERM and "Traceback" not in out, out[-3000:]
         assert re.search(r"fleet closed \(\d+ robot links?\)", out), out[-3000:]
         await robot_page.close()
-
 
 
 @in_the_fleet

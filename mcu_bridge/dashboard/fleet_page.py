@@ -41,7 +41,8 @@ class _RowView:
             with ui.element("td").classes(CELL):
                 # (partial, not a lambda with a default: NiceGUI hands a handler that takes
                 # an argument the click's event.)
-                ui.button("Emergency stop", color="red", on_click=functools.partial(estop, row.prefix)).props("no-caps dense").classes("px-3 font-bold")
+                button = ui.button("Emergency stop", color="red", on_click=functools.partial(estop, row.prefix))
+                button.props("no-caps dense").classes("px-3 font-bold")
         self.shown: FleetRow | None = None
         self.update(row)
 

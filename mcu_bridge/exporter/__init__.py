@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 
 from ..client.fleet_snapshot import DEFAULT_FORGET
-from ..client.settings import positive_seconds
 from ..client.front_end import add_listen_argument, extra_missing
+from ..client.settings import positive_seconds
 from ..common.listen import parse_listen
 
 INSTALL_HINT = "mcu-bridge exporter needs the exporter extra: pip install 'mcu-bridge[exporter]'"
