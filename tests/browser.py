@@ -124,9 +124,15 @@ class Dashboard:
                 await asyncio.sleep(0.1)
 
     async def __aexit__(self, *exc) -> None:
+        terminated = False
         if self.proc is not None and self.proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 self.proc.terminate()
-        if self.proc is not None:
-            await reap(self.proc, 15)
-        self.log.close()
+                terminated = True
+        try:
+            if self.proc is not None:
+                code = await reap(self.proc, 15)
+                if terminated and exc[0] is None:  # a clean stop is exit 0, as for every command
+                    assert code == 0, f"dashboard exited {code} after SIGTERM; its log's tail:\n{self.output()[-3000:]}"
+        finally:
+            self.log.close()

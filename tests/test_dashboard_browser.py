@@ -595,6 +595,7 @@ async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
             stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
             os.kill(dash.proc.pid, sig)
             await stop
+            assert await reap(dash.proc, 15) == (0 if sig == 15 else -9), dash.output()[-3000:]
             await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
             stopped_by_watchdog = (await stack.status())["watchdog_stops"] - stops_before
             assert stopped_by_watchdog == (1 if by_watchdog else 0), (sig, stopped_by_watchdog)

@@ -330,16 +330,15 @@ async def fleet(tmp_path_factory):
         robot_page = await browser.page(dash.url.rstrip("/") + robot_path(r1.prefix))
         yield Fleet(router, group, r1, r2, dash, browser)
         assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
-        # SIGTERM ends it cleanly, links and all, well within the bound (reap
-        # kills it after). uvicorn raises the signal again once its shutdown
-        # is done, so the exit is -SIGTERM; the log says the links closed.
+        # SIGTERM ends it cleanly with exit 0, links and all, well within the
+        # bound (reap kills it after); the log says the links closed.
         t0 = time.monotonic()
         dash.proc.terminate()
         code = await reap(dash.proc, 15)
         print(f"dashboard exited {code} {time.monotonic() - t0:.2f} s after SIGTERM")
         out = dash.output()
         print("dashboard log:", out[-3000:])
-        assert code == -signal.SIGTERM and "Traceback" not in out, out[-3000:]
+        assert code == 0 and "Traceback" not in out, out[-3000:]
         assert re.search(r"fleet closed \(\d+ robot links?\)", out), out[-3000:]
         await robot_page.close()
 

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+
+from ..client.front_end import extra_missing
 
 INSTALL_HINT = "mcu-bridge dashboard needs the dashboard extra: pip install 'mcu-bridge[dashboard]' (from a checkout: pip install '.[dashboard]')"
 DEFAULT_HTTP = "127.0.0.1:8080"
@@ -42,11 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # --config is the bridge's TOML, as for every client command (client_config).
 
 
+def _exit_clean(_signum, _frame) -> None:
+    raise SystemExit(0)
+
+
 def run(args: argparse.Namespace) -> int:
-    try:
-        import nicegui  # noqa: F401
-    except ImportError:
-        print(INSTALL_HINT, file=sys.stderr)
+    if extra_missing("nicegui", INSTALL_HINT):
         return 1
     # NiceGUI switches to its own test mode when it sees pytest's variable,
     # which a dashboard started from a test inherits.
@@ -65,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
         validate=False,  # the bridge is the judge; its error replies are shown on the page
     )
     host, port = args.http
+    # uvicorn raises SIGINT or SIGTERM again once its clean shutdown is done;
+    # this handler makes that an exit 0, as for the other front ends.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _exit_clean)
     if is_pattern(args.prefix):
         from .fleet_link import FleetLink
         from .fleet_page import serve_fleet
