@@ -29,7 +29,7 @@ import pytest
 import pytest_asyncio
 import zenoh
 from browser import Browser, Dashboard
-from harness import endpoint, query, unique_prefix
+from harness import endpoint, open_session, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, Router, reap
 from test_dashboard_browser import hold_and_wait_moving, is_stop, wait_connected, wait_for
@@ -252,6 +252,30 @@ async def test_fleet_link_rows_follow_the_tokens_and_links_close_when_unused():
             assert all(sub._sub is None for sub in held._subs)
             left = [t for t in asyncio.all_tasks() if t.get_name().startswith("dashboard")]
             assert left == [], left
+
+
+async def test_robots_that_come_and_go_while_no_fleet_tab_is_open_are_forgotten():
+    """Nobody reads the snapshot (no fleet tab open, for days maybe): the
+    robots that came and went meanwhile are not kept, nor anything for them."""
+    group = unique_prefix("fleetchurn")
+    async with Router() as router:
+        fleet = FleetLink(McuClient(f"{group}/*", connect=[endpoint(router.zport)], timeout=3.0, validate=False))
+        await fleet.start()
+        other = await open_session(router.zport)  # the robots' tokens, from a session of their own
+        try:
+            await wait_for(lambda: fleet.session_error is None, what="the fleet's session open")
+            for i in range(20):
+                prefix = f"{group}/r{i}"
+                token = other.liveliness().declare_token(f"{prefix}/alive")
+                await wait_for(lambda: fleet.snapshot.alive(prefix), what=f"{prefix}'s token seen")
+                token.undeclare()
+                await wait_for(lambda: not fleet.snapshot.alive(prefix), what=f"{prefix}'s token gone")
+            await wait_for(lambda: fleet.snapshot._robots == {}, timeout=10, what="the gone robots forgotten")
+            await wait_for(lambda: fleet._tasks == set(), timeout=10, what="the status queries ended")
+            assert fleet.links == {} and fleet._viewers == {}
+        finally:
+            await asyncio.to_thread(other.close)
+            await asyncio.wait_for(fleet.close(), 15)
 
 
 # --- the page, in a browser ---------------------------------------------------------------------

@@ -148,3 +148,9 @@ class FleetSnapshot:
                 else:
                     del self._robots[prefix]
         return out
+
+    def prune(self) -> None:
+        """Drops what `views()` drops, for a snapshot that nobody reads for a
+        while (a dashboard with no fleet tab open): robots that came and went
+        meanwhile must not pile up until someone looks."""
+        self.views()

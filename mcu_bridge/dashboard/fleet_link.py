@@ -56,8 +56,6 @@ class FleetLink:
         self.snapshot = FleetSnapshot(status_timeout=status_timeout, forget=0.0)
         #: Why there is no Zenoh session yet (None once it is open).
         self.session_error: str | None = "opening the Zenoh session"
-        #: Token puts and deletes seen so far (a page redraws its rows when it moves).
-        self.changes = 0
         self.links: dict[str, RobotLink] = {}
         self._viewers: dict[str, set[object]] = {}
         self._watch: FleetWatch | None = None
@@ -89,10 +87,12 @@ class FleetLink:
     def _token(self, prefix: str, alive: bool) -> None:
         if self._closed:
             return
-        self.changes += 1
         if alive:
             self._spawn(self._first_status(prefix), f"fleet status {prefix}")
         else:
+            # The snapshot forgets a gone robot when it is read; a dashboard
+            # may go for days with no fleet tab open to read it.
+            self.snapshot.prune()
             self._drop_if_unused(prefix)
 
     async def _first_status(self, prefix: str) -> None:
