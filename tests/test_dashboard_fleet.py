@@ -491,6 +491,10 @@ async def test_robots_leave_and_arrive_within_the_bound(fleet: Fleet):
     escaping in its link."""
     page = await fleet.open()
     await expect(page.get_by_test_id("fleet-count")).to_have_text("2 robots")
+    # r1's button, as the browser has it: robots coming and going around r1
+    # leave its row alone (a row drawn anew would drop a click already on
+    # its way to the old one).
+    r1_button = await row_of(page, fleet.r1.prefix).get_by_role("button", name="Emergency stop", exact=True).element_handle()
     r2 = fleet.r2
     r2.daemon.signal(signal.SIGTERM)
     assert await reap(r2.daemon.proc, 15) == 0
@@ -498,8 +502,9 @@ async def test_robots_leave_and_arrive_within_the_bound(fleet: Fleet):
     await expect(row_of(page, r2.prefix)).to_have_count(0, timeout=ROW_BOUND_S * 1000)
     print(f"stopped bridge's row gone {time.monotonic() - t0:.3f} s after its process ended")
     await expect(page.get_by_test_id("fleet-count")).to_have_text("1 robot")
+    assert await r1_button.evaluate("b => b.isConnected"), "r1's row was drawn anew when r2 left"
 
-    r3_prefix = f"{fleet.group}/r 3%"
+    r3_prefix = f"{fleet.group}/r 3%"  # before r1 in prefix order: its row goes above r1's
     via = ["--mode", "client", "--connect", endpoint(fleet.router.zport)]
     loop = asyncio.get_running_loop()
     arrived = loop.create_future()
@@ -518,6 +523,8 @@ async def test_robots_leave_and_arrive_within_the_bound(fleet: Fleet):
             print(f"new bridge's row shown {time.monotonic() - r3_alive:.3f} s after its token reached the test")
         finally:
             tokens.undeclare()
+        assert await page.locator("tbody tr").evaluate_all("rs => rs.map(r => r.dataset.prefix)") == [r3_prefix, fleet.r1.prefix]
+        assert await r1_button.evaluate("b => b.isConnected"), "r1's row was drawn anew when r3 came"
         await expect(cell(page, r3_prefix, "state")).to_have_text("connected", timeout=20_000)
         await expect(row_of(page, r3_prefix).get_by_role("link", name=r3_prefix, exact=True)).to_have_attribute(
             "href", f"/robot/{fleet.group}/r%203%25"

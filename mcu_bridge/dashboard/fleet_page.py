@@ -28,8 +28,8 @@ class _RowView:
 
     def __init__(self, row: FleetRow, estop) -> None:
         self.labels: dict[str, ui.label] = {}
-        with ui.element("tr").classes("border-t") as tr:
-            tr.props["data-prefix"] = row.prefix
+        with ui.element("tr").classes("border-t") as self.tr:
+            self.tr.props["data-prefix"] = row.prefix
             with ui.element("td").classes(CELL):
                 ui.link(row.prefix, row.href).classes("font-mono font-bold").props('data-cell="prefix"')
             with ui.element("td").classes(CELL):
@@ -94,6 +94,24 @@ class FleetPage:
 
         await self.messages.command(f"Emergency stop {prefix}", send, done=f"{prefix}: software emergency stop ON")
 
+    def _lay_out(self, rows: list[FleetRow]) -> None:
+        """A robot came or went: its row is added or removed, in prefix
+        order. The other rows stay the same elements, so a click on one of
+        their buttons that is on its way to the server still finds its button
+        (a row drawn anew has new elements, and a click for the old ones is
+        dropped)."""
+        wanted = {r.prefix for r in rows}
+        for prefix in [p for p in self.rows if p not in wanted]:
+            self.body.remove(self.rows.pop(prefix).tr)
+        for i, r in enumerate(rows):
+            view = self.rows.get(r.prefix)
+            if view is None:
+                with self.body:
+                    view = self.rows[r.prefix] = _RowView(r, self.estop)
+                view.tr.move(target_index=i)
+            else:
+                view.update(r)
+
     def refresh(self) -> None:
         if not self.client.has_socket_connection and self._order is not None:
             return  # nothing drawn now would reach the browser
@@ -101,10 +119,7 @@ class FleetPage:
         rows = fleet_rows(fleet.snapshot.views(), status_timeout=fleet.status_timeout)
         order = [r.prefix for r in rows]
         if order != self._order:
-            # A robot came or went: the rows are laid out again, in prefix order.
-            self.body.clear()
-            with self.body:
-                self.rows = {r.prefix: _RowView(r, self.estop) for r in rows}
+            self._lay_out(rows)
             self._order = order
         else:
             for r in rows:
