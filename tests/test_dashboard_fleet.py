@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from urllib.parse import unquote
+from urllib.parse import unquote, urljoin, urlsplit
 
 import pytest
 import pytest_asyncio
@@ -148,6 +148,10 @@ def test_a_robots_page_address_keeps_its_chunks_and_escapes_the_rest():
     assert robot_path("fleet/r1") == "/robot/fleet/r1"
     assert robot_path("site a/robot 7%") == "/robot/site%20a/robot%207%25"
     assert unquote(robot_path("site a/robot 7%")) == "/robot/site a/robot 7%"
+    # Dot chunks: what a browser resolves the link to is still that robot's page.
+    for prefix in ("site/./r1", "site/../r1", "./r1"):
+        resolved = urlsplit(urljoin("http://127.0.0.1:8080/", robot_path(prefix))).path
+        assert unquote(resolved) == "/robot/" + prefix, (prefix, resolved)
     assert [h for _, h in COLUMNS] == ["Firmware", "Serial", "Data rate", "Battery 1", "Battery 2", "Emergency stops"]
 
 
@@ -481,6 +485,11 @@ async def test_the_link_opens_that_robots_page_which_stops_the_pad_when_closed(f
     # A prefix the pattern does not cover is no robot's page.
     other = await fleet.browser.page(fleet.dashboard.url.rstrip("/") + robot_path(f"{fleet.group}-x/r1"))
     await expect(other.get_by_test_id("no-robot")).to_contain_text("is not a robot's prefix under")
+    await other.close()
+    # Nor is one with a dot chunk, which the browser must not resolve to r1's page.
+    dotted = f"{fleet.group}/./r1"
+    other = await fleet.browser.page(fleet.dashboard.url.rstrip("/") + robot_path(dotted))
+    await expect(other.get_by_test_id("no-robot")).to_contain_text(f"{dotted!r} is not a robot's prefix under")
     await other.close()
 
 

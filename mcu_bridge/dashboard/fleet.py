@@ -39,8 +39,12 @@ COLUMNS = (
 
 def robot_path(prefix: str) -> str:
     """The address of a robot's page: its prefix's chunks kept, each one
-    escaped (a space, `%`, `?` or `#` in a key must not end the path)."""
-    return ROBOT_ROUTE + quote(prefix, safe="/")
+    escaped (a space, `%`, `?` or `#` in a key must not end the path). A
+    chunk `.` or `..` (a valid key chunk) would be resolved away by the
+    browser, to another robot's page: such a prefix is one segment, its `/`
+    escaped too (the server decodes it back)."""
+    dots = any(chunk in (".", "..") for chunk in prefix.split("/"))
+    return ROBOT_ROUTE + quote(prefix, safe="" if dots else "/")
 
 
 @dataclass(frozen=True, slots=True)
