@@ -254,6 +254,9 @@ async def test_fleet_link_rows_follow_the_tokens_and_links_close_when_unused():
                 await asyncio.wait_for(fleet.close(), 15)
             assert fleet.links == {} and fleet._tasks == set() and fleet._closings == set()
             assert all(sub._sub is None for sub in held._subs)
+            with pytest.raises(RuntimeError, match="shutting down"):  # nobody would close it
+                await fleet.acquire(f"{group}/late", object())
+            assert fleet.links == {}
             left = [t for t in asyncio.all_tasks() if t.get_name().startswith("dashboard")]
             assert left == [], left
 

@@ -32,6 +32,9 @@ log = logging.getLogger("mcu_bridge.dashboard")
 
 #: Seconds to wait for a new bridge's answer to the status query.
 FIRST_STATUS_TIMEOUT = 2.0
+#: Seconds the links' and the subscriptions' close may take at shutdown,
+#: so a wedged one cannot hold the process (systemd would kill it instead).
+CLOSE_TIMEOUT = 5.0
 
 
 def robot_under(pattern: str, prefix: str) -> bool:
@@ -109,7 +112,10 @@ class FleetLink:
 
     async def acquire(self, prefix: str, viewer: object) -> RobotLink:
         """The robot's RobotLink, started if it is new; `viewer` (a page)
-        holds it until release()."""
+        holds it until release(). Refused once the fleet closes: a link
+        made then would have nobody to close it."""
+        if self._closed:
+            raise RuntimeError("the dashboard is shutting down")
         link = self.links.get(prefix)
         if link is None:
             link = self.links[prefix] = RobotLink(self.robot_client(prefix))
@@ -143,15 +149,20 @@ class FleetLink:
     async def close(self) -> None:
         """Every link closed, the subscriptions undeclared, then the session."""
         self._closed = True
-        if self._watch is not None:
-            await asyncio.to_thread(self._watch.close)
         for task in list(self._tasks):
             task.cancel()
         links, self.links = list(self.links.values()), {}
         self._viewers.clear()
         closing = [*self._closings, *self._tasks, *(asyncio.create_task(link.close()) for link in links)]
-        for result in await asyncio.gather(*closing, return_exceptions=True):
-            if isinstance(result, Exception):
-                log.warning("dashboard: closing the fleet: %s: %s", type(result).__name__, result)
+        if self._watch is not None:
+            closing.append(asyncio.create_task(asyncio.to_thread(self._watch.close)))
+        done, pending = await asyncio.wait(closing, timeout=CLOSE_TIMEOUT)
+        for task in pending:
+            task.cancel()
+            log.warning("dashboard: closing the fleet: %s did not end within %g s", task.get_name(), CLOSE_TIMEOUT)
+        for task in done:
+            if not task.cancelled() and task.exception() is not None:
+                e = task.exception()
+                log.warning("dashboard: closing the fleet: %s: %s", type(e).__name__, e)
         await self.client.close()
         log.info("dashboard: fleet closed (%d robot link%s)", len(links), "" if len(links) == 1 else "s")
