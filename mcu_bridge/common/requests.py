@@ -11,7 +11,7 @@ from typing import Literal
 
 import msgspec
 
-from ..protocol import Command, CommandError, parse_command
+from ..protocol import COMMANDS, Command, CommandError, parse_command, valid_as_is
 
 #: Larger payloads are refused before parsing: no command needs more than ~200 bytes.
 MAX_PAYLOAD = 64 * 1024
@@ -93,8 +93,25 @@ def _json_type(value) -> str:
     )
 
 
+#: A decoder straight into each command's Struct: the usual request in one
+#: C call, instead of JSON -> dict -> the validator's checks -> Struct.
+_decoders = {name: msgspec.json.Decoder(cls) for name, cls in COMMANDS.items()}
+
+
 def parse_request(name: str, payload: bytes | None, parameters: Mapping[str, str] | None) -> Command:
     """The validated command for a query on `<prefix>/cmd/<name>`. Raises RequestError."""
+    if payload and len(payload) <= MAX_PAYLOAD and name in _decoders:
+        # The short way, for a payload that decodes straight into the
+        # command and needs nothing of the validator (`valid_as_is`).
+        # Anything else, a mistake included, goes the long way below, which
+        # decides alike and words the error.
+        try:
+            cmd = _decoders[name].decode(payload)
+        except (msgspec.DecodeError, RecursionError):  # (ValidationError is a DecodeError)
+            pass
+        else:
+            if valid_as_is(cmd):
+                return cmd
     args = request_arguments(payload, parameters)
     try:
         return parse_command(name, args)

@@ -26,6 +26,7 @@ from .commands import (
     command_type,
     encode_command,
     parse_command,
+    valid_as_is,
     validate_command,
 )
 from .decoder import FrameDecoder
@@ -88,5 +89,6 @@ __all__ = [
     "encode_frame",
     "parse_command",
     "serial_number_string",
+    "valid_as_is",
     "validate_command",
 ]

@@ -16,6 +16,7 @@ from typing import Annotated, Any, ClassVar
 
 import msgspec
 import msgspec.inspect as mi
+import msgspec.structs
 
 from .messages import McuMagCalibrationData, McuPid, McuSerialNumber
 from .wire import FLOAT32_MAX, HEADER
@@ -57,17 +58,21 @@ class Command(msgspec.Struct, forbid_unknown_fields=True, frozen=True, gc=False)
 
     def encode(self) -> bytes:
         """Validate, then return the wire bytes. Raises CommandError."""
+        if valid_as_is(self):  # the usual case: a command parsed from a request
+            return self._pack()
         return validate_command(self)._pack()
 
     def _pack(self) -> bytes:
-        flat: list[Any] = []
-        for field in self.__struct_fields__:
-            value = getattr(self, field)
-            if isinstance(value, list):
-                flat.extend(value)
-            else:
-                flat.append(value)
-        return HEADER + self.code + self.layout.pack(*flat)
+        values = msgspec.structs.astuple(self)
+        if _HAS_LISTS[type(self)]:
+            flat: list[Any] = []
+            for value in values:
+                if isinstance(value, list):
+                    flat.extend(value)
+                else:
+                    flat.append(value)
+            values = flat
+        return _PREFIXES[type(self)] + self.layout.pack(*values)
 
     @property
     def is_motion(self) -> bool:
@@ -299,6 +304,56 @@ _FIELDS: dict[type[Command], tuple[tuple[str, Any, Any], ...]] = {
     )
     for cls in COMMAND_TYPES
 }
+
+
+# The same annotations as plain (type, low, high, length) rules, for
+# `valid_as_is`: a length for a list of float32s, else None.
+def _plain_rule(info) -> tuple:
+    if isinstance(info, mi.ListType):
+        item = _unwrap(info.item_type)
+        return (float, item.ge, item.le, info.min_length)
+    lo, hi = getattr(info, "ge", None), getattr(info, "le", None)
+    return ({mi.FloatType: float, mi.IntType: int, mi.BoolType: bool}[type(info)], lo, hi, None)
+
+
+_PLAIN_RULES: dict[type[Command], tuple[tuple, ...]] = {
+    cls: tuple(_plain_rule(info) for _, _, info in specs) for cls, specs in _FIELDS.items()
+}
+_HAS_LISTS = {cls: any(rule[3] is not None for rule in rules) for cls, rules in _PLAIN_RULES.items()}
+_PREFIXES = {cls: HEADER + cls.code for cls in COMMAND_TYPES}
+
+
+def _in(value: Any, typ: type, lo: Any, hi: Any) -> bool:
+    if type(value) is not typ:
+        return False
+    if lo is None:
+        return True
+    if typ is float:
+        # Strictly inside: a float at exactly +-FLOAT32_MAX may have been an
+        # integer just above it (JSON integers widen to floats), which the
+        # validator refuses; such a value goes the long way.
+        return lo < value < hi
+    return lo <= value <= hi
+
+
+def valid_as_is(cmd: Any) -> bool:
+    """Whether `validate_command` would return `cmd` exactly as it is: a
+    known command whose every field already has its normalized type
+    (float, int, bool, list of floats) well inside the annotation's bounds.
+    A strict subset of what the validator accepts, and cheap, so the usual
+    command skips the long way; any other value (an int for a float, a
+    tuple, NaN, a bound itself, a subclass) is left to the validator, which
+    normalizes it or raises."""
+    rules = _PLAIN_RULES.get(type(cmd))
+    if rules is None:
+        return False
+    for value, (typ, lo, hi, length) in zip(msgspec.structs.astuple(cmd), rules):
+        if length is None:
+            if not _in(value, typ, lo, hi):
+                return False
+        elif type(value) is not list or len(value) != length or not all(_in(v, typ, lo, hi) for v in value):
+            return False
+    return True
 
 
 def command_type(name: Any) -> type[Command]:
