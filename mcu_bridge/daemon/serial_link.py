@@ -249,7 +249,6 @@ class SerialLink:
         if moves and self._motion_closed:
             raise MotionRefused("closing", "the bridge is shutting down")
         protocol, transport = self._protocol, self._transport
-        fut = asyncio.get_running_loop().create_future()
         if self._writer_idle and not self._queue and protocol.drained.is_set() and not transport.is_closing():
             try:
                 transport.write(data)
@@ -267,8 +266,10 @@ class SerialLink:
                 return None
             # Part of it waits in the transport's buffer: the writer waits
             # for that drain before it writes anything else, and settles us.
+            fut = asyncio.get_running_loop().create_future()  # (only now: the usual command needs none)
             self._queue.append(_Item(None, fut, False, None, must))
         else:
+            fut = asyncio.get_running_loop().create_future()
             self._queue.append(_Item(data, fut, moves, deadline, must))
         self._queued.set()
         return fut
