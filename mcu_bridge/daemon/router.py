@@ -132,14 +132,17 @@ class CommandRouter:
         self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
         return result
 
-    def start(self, cmd: Command) -> asyncio.Future | None:
+    def start(self, cmd: Command, written: Callable[[], None] | None = None) -> asyncio.Future | None:
         """`execute` without a task where it can be: for a plain command the
         checks, the validation and the hand-over to the link happen now, and
         when the link wrote it at once (its writer idle: the usual case) the
-        command is done here. Returns None then; otherwise a future of what
-        `execute` returns (a get, or a command waiting for the port).
-        Raises RequestError at once for a command refused before the wire.
-        The rules are `execute`'s, in the same order."""
+        command is done here: `written()` is called as soon as its bytes are
+        out (the caller's reply leaves while the router does what follows
+        from the command, before anything else runs on the loop), and start
+        returns None. Otherwise it returns a future of what `execute`
+        returns (a get, or a command waiting for the port), and `written` is
+        not called. Raises RequestError at once for a command refused before
+        the wire. The rules are `execute`'s, in the same order."""
         if cmd.reply is not None or self._submit is None:
             return asyncio.ensure_future(self.execute(cmd))
         name = cmd.name
@@ -159,8 +162,12 @@ class CommandRouter:
                 self._moving_in_flight += 1
                 task.add_done_callback(self._moving_landed)
             return task
-        self._written(cmd)
-        self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
+        try:
+            if written is not None:
+                written()
+        finally:  # the bytes are out: the watchdog must know, whatever the caller did
+            self._written(cmd)
+            self.commands_ok[name] = self.commands_ok.get(name, 0) + 1
         return None
 
     def _moving_landed(self, _task) -> None:
