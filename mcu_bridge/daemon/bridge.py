@@ -9,7 +9,9 @@ It composes the parts, each with one job:
 
 and owns what must happen in order, here in one place: the start and the
 shutdown. Zenoh calls back on its own threads; every callback only hands
-the object to the event loop (`call_soon_threadsafe`) and returns.
+the object to the event loop (`call_soon_threadsafe`) and returns (the
+command queryable's parses the request first: a pure function of the
+query, see command_server.py).
 
 Start order (`_start`), chosen for safety:
 

@@ -2,14 +2,19 @@
 
 A query on `<prefix>/cmd/<name>` is parsed and validated (`parse_request`),
 handed to the command router, and answered once the router is done: a
-reply, or a reply_err with the contract's error body. A catch-all on
-`<prefix>/cmd/**` answers unknown names and wildcards, which must never fire
-a command. `<prefix>/status` answers with the status document.
+reply, or a reply_err with the contract's error body. One queryable on
+`<prefix>/cmd/**` takes every command query, and answers unknown names and
+wildcards, which must never fire a command. `<prefix>/status` answers with
+the status document.
 
-Queries arrive on Zenoh threads and are only handed to the loop; replies
-leave from threads of their own (ReplySender), so a congested querier never
-stalls the loop. What is in flight is bounded: beyond MAX_QUERIES_IN_FLIGHT
-a query is answered `busy` at once instead of becoming one more task.
+Queries arrive on Zenoh threads and are only handed to the loop. Replies
+leave from threads of their own (ReplySender), and so does every query's
+end (`_finish`, which sends the querier its final message): both wait while
+the querier's link is congested, so neither ever happens on the loop, and
+a congested querier never stalls it. What is in flight is bounded: beyond
+MAX_QUERIES_IN_FLIGHT a query is answered `busy` at once instead of
+becoming one more task, and beyond MAX_PENDING_REPLIES it is not answered
+at all.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import zenoh
 
 from ..common.requests import OkReply, RequestError, parse_request
 from ..common.status import BridgeStatus
-from ..protocol import COMMANDS
+from ..protocol import COMMANDS, Command
 from .reply_sender import ReplySender
 from .zenoh_glue import JSON, on_loop
 
@@ -79,6 +84,8 @@ class CommandServer:
         self.replies_dropped = 0
         self._queries: set[asyncio.Future] = set()
         self._declared: list = []
+        self._cmd_prefix = f"{prefix}/cmd/"
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._encoder = msgspec.json.Encoder()
         # Replies leave from threads: a reply blocks while the querier's link is congested.
         self._replies = ReplySender()
@@ -87,59 +94,83 @@ class CommandServer:
         """Declare the command and status queryables: from now on queries
         are answered, through `router`."""
         self.router = router
-        p, loop = self.prefix, asyncio.get_running_loop()
-        for name in COMMANDS:
-            self._declared.append(session.declare_queryable(f"{p}/cmd/{name}", on_loop(loop, self._on_query, name)))
-        self._declared.append(session.declare_queryable(f"{p}/cmd/**", on_loop(loop, self._on_query, None)))
-        self._declared.append(session.declare_queryable(f"{p}/status", on_loop(loop, self._on_status_query)))
+        self._loop = loop = asyncio.get_running_loop()
+        # One queryable for every command, the catch-all included: a query
+        # then costs one Zenoh callback and one hand-off to the loop. (With a
+        # queryable per command beside `cmd/**`, every command came twice,
+        # and the catch-all's copy went through the loop only to be dropped.)
+        self._declared.append(session.declare_queryable(f"{self.prefix}/cmd/**", self._on_command_query))
+        self._declared.append(session.declare_queryable(f"{self.prefix}/status", on_loop(loop, self._on_status_query)))
 
-    def _on_query(self, name: str | None, query: zenoh.Query) -> None:
+    def _on_command_query(self, query: zenoh.Query) -> None:
+        """On a Zenoh thread: sort the query by its key, parse a command's
+        request (a pure function of the query: the Struct, or the error to
+        answer), and hand it to the loop in one call. Nothing else: no state
+        of the bridge, and no query's end, which can wait on a congested
+        querier. Parsing here, where the query already is, leaves the loop
+        less to do after its wake-up."""
         key = str(query.key_expr)
-        prefix = f"{self.prefix}/cmd/"
-        exact = not any(c in key for c in "*$")
-        if name is None:
-            # The catch-all answers only what no command queryable will.
-            tail = key[len(prefix) :] if key.startswith(prefix) else key
-            if exact and tail in COMMANDS:
-                _finish(query)
-                return
-            if not exact and "cmd" not in key.split("/"):
-                # Aimed elsewhere and only crossing cmd/** (`**/status` from
-                # `mcu-bridge list`): no client's mistake, nothing to count.
-                _finish(query)
-                return
-            if exact:
-                err = RequestError("invalid_request", f"unknown command {tail!r} (known: {', '.join(COMMANDS)})")
-            else:
-                err = RequestError("invalid_request", f"wildcard selector {key!r}: name exactly one command")
-            self.invalid_requests += 1
-            self._reply_err(query, err)
-            return
-        if not exact:
-            _finish(query)  # a wildcard must never fire every command; the catch-all answers it
-            return
+        name = key[len(self._cmd_prefix) :] if key.startswith(self._cmd_prefix) else None
+        if name in COMMANDS:  # exact: a command's name has no wildcard
+            try:
+                payload = query.payload
+                payload = payload.to_bytes() if payload is not None else None
+                # A payload wins over the selector's parameters (parse_request).
+                params = None if payload or query.parameters.is_empty() else dict(query.parameters)
+                arg = parse_request(name, payload, params)
+            except RequestError as err:
+                arg = err
+            except Exception as e:  # a bug: answered, and logged on the loop
+                arg = RequestError("internal", f"{name}: {type(e).__name__}: {e}")
+            handler = self._on_command
+        else:
+            handler, arg = self._on_other, key
         try:
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            params = dict(query.parameters) if not query.parameters.is_empty() else None
-            cmd = parse_request(name, payload, params)
-        except RequestError as err:
-            self.invalid_requests += 1
-            self._reply_err(query, err)
+            self._loop.call_soon_threadsafe(handler, arg, query)
+        except RuntimeError:
+            pass  # the loop is closed: we are shutting down
+
+    def _on_other(self, key: str, query: zenoh.Query) -> None:
+        """Not a command's own key: an unknown command, or a wildcard, which
+        must never fire a command."""
+        wildcard = any(c in key for c in "*$")
+        if wildcard and "cmd" not in key.split("/"):
+            # Aimed elsewhere and only crossing cmd/** (`**/status` from
+            # `mcu-bridge list`): no client's mistake, nothing to count.
+            self._replies.submit(_finish, query)
             return
-        if self._replies.pending >= MAX_PENDING_REPLIES:
-            # Replies are stuck behind congested queriers: answering this one
-            # would only queue more. Dropped unanswered, its querier times out.
-            self.replies_dropped += 1
-            _finish(query)
+        if wildcard:
+            err = RequestError("invalid_request", f"wildcard selector {key!r}: name exactly one command")
+        else:
+            tail = key[len(self._cmd_prefix) :] if key.startswith(self._cmd_prefix) else key
+            err = RequestError("invalid_request", f"unknown command {tail!r} (known: {', '.join(COMMANDS)})")
+        self.invalid_requests += 1
+        self._reply_err(query, err)
+
+    def _on_command(self, cmd: Command | RequestError, query: zenoh.Query) -> None:
+        """On the loop: a parsed command (or its request's error), executed
+        and answered within the bounds."""
+        if isinstance(cmd, RequestError):
+            if cmd.code == "invalid_request":
+                self.invalid_requests += 1
+            else:
+                log.error("parsing a request failed: %s", cmd.message)
+            self._reply_err(query, cmd)
             return
-        if len(self._queries) + self._replies.pending >= MAX_QUERIES_IN_FLIGHT:
+        name = cmd.name
+        pending = self._replies.pending
+        if pending >= MAX_PENDING_REPLIES:
+            self._drop(query)
+            return
+        if len(self._queries) + pending >= MAX_QUERIES_IN_FLIGHT:
             self.queries_busy += 1
             self._reply_err(query, RequestError("busy", f"{name}: {MAX_QUERIES_IN_FLIGHT} commands already in flight; retry later"))
             return
         try:
             # Most commands are written right here (the writer idle): no task
-            # and no extra loop iteration before the bytes leave.
-            fut = self.router.start(cmd)
+            # and no extra loop iteration before the bytes leave, and the
+            # reply is on its way before the router's follow-ups.
+            fut = self.router.start(cmd, written=functools.partial(self._reply, query, OK_JSON))
         except RequestError as err:
             self._reply_err(query, err)
             return
@@ -147,11 +178,9 @@ class CommandServer:
             log.exception("%s failed", name)
             self._reply_err(query, RequestError("internal", f"{name}: {type(e).__name__}: {e}"))
             return
-        if fut is None:
-            self._reply(query, OK_JSON)
-            return
-        self._queries.add(fut)
-        fut.add_done_callback(functools.partial(self._query_done, query, cmd))
+        if fut is not None:
+            self._queries.add(fut)
+            fut.add_done_callback(functools.partial(self._query_done, query, cmd))
 
     def _query_done(self, query: zenoh.Query, cmd, fut: asyncio.Future) -> None:
         self._queries.discard(fut)
@@ -179,7 +208,19 @@ class CommandServer:
         # Counted until sent, so replies stuck behind one count as in flight.
         self._replies.submit(fn, query, body)
 
+    def _drop(self, query: zenoh.Query) -> None:
+        """Replies are stuck behind congested queriers: answering this query
+        would only queue more. It gets none, and its querier times out. Its
+        end still waits like a reply, so it goes the replies' way too; the
+        queue grows by one small item per such query, for as long as the
+        congestion lasts (Zenoh closes a link that stays blocked)."""
+        self.replies_dropped += 1
+        self._replies.submit(_finish, query)
+
     def _on_status_query(self, query: zenoh.Query) -> None:
+        if self._replies.pending >= MAX_PENDING_REPLIES:
+            self._drop(query)
+            return
         # On its own key, not a fleet query's `*/status`: the reply says which
         # robot it is, and an access-control policy can allow it by prefix.
         key = f"{self.prefix}/status"
