@@ -7,8 +7,12 @@ functions are wrapped to note CLOCK_MONOTONIC ns (system-wide on Linux, so
 comparable with the querier's stamps) when a command passes them:
 
   thread   the queryable callback starts, on a Zenoh thread
-  loop     CommandServer._on_query (Bridge._on_query in older daemons) starts
-           on the event loop (the hand-off is done)
+           (CommandServer._on_command_query; in older daemons the callback
+           that zenoh_glue.on_loop made for a command's queryable)
+  loop     CommandServer._on_command (_on_query, or Bridge._on_query in
+           older daemons) starts on the event loop (the hand-off is done)
+  parse    parse_request is called (on the Zenoh thread, or in older
+           daemons on the loop)
   parsed   parse_request returned (JSON parsed and validated)
   task     the router gets the command: the query's task starts
            (Bridge._serve, older daemons) or CommandRouter.start is called
@@ -130,12 +134,17 @@ def install() -> None:
     # the Bridge itself.
     server = _daemon_module("command_server")
     owner, where = (server.CommandServer, server) if server is not None else (bridge.Bridge, bridge)
-    if server is not None:  # its queryable callbacks come from zenoh_glue.on_loop(loop, handler, *args)
+    if server is not None and hasattr(owner, "_on_command_query"):
+        # One `cmd/**` queryable whose callback (on the Zenoh thread) sorts
+        # the query and hands it to the loop's _on_command.
+        _wrap(owner, "_on_command_query", before="thread")
+        _wrap(owner, "_on_command", before="loop")
+    elif server is not None:  # its queryable callbacks come from zenoh_glue.on_loop(loop, handler, *args)
         server.on_loop = _stamp_thread(server.on_loop)
     else:  # Bridge._zenoh_callback(self, handler, *args)
         bridge.Bridge._zenoh_callback = _stamp_thread(bridge.Bridge._zenoh_callback)
     _wrap(owner, "_on_query", before="loop")
-    _wrap(where, "parse_request", after="parsed")
+    _wrap(where, "parse_request", before="parse", after="parsed")
     _wrap(owner, "_serve", before="task")  # daemons that start a task per query
     _wrap(router.CommandRouter, "start", before="task")  # daemons that start the command in _on_query
     _wrap(serial_link.SerialLink, "submit", before="send")

@@ -115,23 +115,50 @@ def _run_gets(targets: list[_Target], n: int, warm: int) -> None:
             time.sleep(0.002)
 
 
-STAGES = ["thread", "loop", "parsed", "task", "send", "write", "written", "reply", "replied"]
-# (label, from, to): the stages of one command, in the order they happen.
+STAGES = ["thread", "parse", "parsed", "loop", "task", "send", "write", "written", "reply", "replied"]
+
+
+def _span(a: str, b: str):
+    """b - a, where both were stamped; "x|y" for a: x if stamped, else y."""
+
+    def span(st: dict) -> int | None:
+        a1 = next((x for x in a.split("|") if x in st), None)
+        return st[b] - st[a1] if a1 is not None and b in st else None
+
+    return span
+
+
+def _latest_before(stages: tuple[str, ...], b: str):
+    """From the latest of `stages` stamped before b, to b: what happened on
+    the way to b after those, wherever the daemon does them (a daemon that
+    parses a request on the Zenoh thread does it before the hand-off to the
+    loop, an older one after)."""
+
+    def span(st: dict) -> int | None:
+        if b not in st:
+            return None
+        before = [st[x] for x in stages if x in st and st[x] <= st[b]]
+        return st[b] - max(before) if before else None
+
+    return span
+
+
+# (label, how): the stages of one command, in the order they happen.
 SPANS = [
-    ("get -> queryable callback (Zenoh, client to daemon)", "t0", "thread"),
-    ("hand-off: Zenoh thread -> event loop", "thread", "loop"),
-    ("parse + validate the JSON", "loop", "parsed"),
-    ("router gets it (older daemons: a task starts)", "parsed", "task"),
-    ("router (checks, counters)", "task", "send"),
-    ("link writes it (idle writer) or its writer task takes it", "send", "write"),
-    ("os.write to the pty", "write", "written"),
-    ("pty hop: written -> bytes read by the benchmark", "written", "deliver"),
-    ("drain + router returns -> reply starts", "written", "reply"),
-    ("hand-off to a reply thread (if the bridge has one)", "reply", "reply_thread"),
-    ("query.reply", "reply_thread|reply", "replied"),
-    ("reply's way back to the querier", "replied", "reply_rx"),
-    ("total: get -> bytes at the pty", "t0", "deliver"),
-    ("total: get -> reply", "t0", "reply_rx"),
+    ("get -> queryable callback (Zenoh, client to daemon)", _span("t0", "thread")),
+    ("parse + validate the JSON (Zenoh thread, or the loop in older daemons)", _span("parse", "parsed")),
+    ("hand-off: Zenoh thread -> event loop", _latest_before(("thread", "parsed"), "loop")),
+    ("router gets it (older daemons: a task starts)", _latest_before(("loop", "parsed"), "task")),
+    ("router (checks, counters)", _span("task", "send")),
+    ("link writes it (idle writer) or its writer task takes it", _span("send", "write")),
+    ("os.write to the pty", _span("write", "written")),
+    ("pty hop: written -> bytes read by the benchmark", _span("written", "deliver")),
+    ("drain + router returns -> reply starts", _span("written", "reply")),
+    ("hand-off to a reply thread (if the bridge has one)", _span("reply", "reply_thread")),
+    ("query.reply", _span("reply_thread|reply", "replied")),
+    ("reply's way back to the querier", _span("replied", "reply_rx")),
+    ("total: get -> bytes at the pty", _span("t0", "deliver")),
+    ("total: get -> reply", _span("t0", "reply_rx")),
 ]
 
 
@@ -148,15 +175,14 @@ def profile(raw: list, stamps: list, warm: int) -> list[dict]:
     if len(per_query) != len(raw):
         return [{"span": f"stamps of {len(per_query)} queries for {len(raw)} sent: not matched", "p50_us": None, "p90_us": None, "n": 0}]
     rows = []
-    for label, a, b in SPANS:
+    for label, how in SPANS:
         vals = []
         for (i, t0, t_del, t_rep), st in zip(raw, per_query):
             if i < warm:
                 continue
-            st = {**st, "t0": t0, "deliver": t_del, "reply_rx": t_rep}
-            a1 = next((x for x in a.split("|") if x in st), None)  # "x|y": x if stamped, else y
-            if a1 is not None and b in st:
-                vals.append(st[b] - st[a1])
+            v = how({**st, "t0": t0, "deliver": t_del, "reply_rx": t_rep})
+            if v is not None:
+                vals.append(v)
         v = sorted(vals)
         rows.append({"span": label, "n": len(v), "p50_us": round(percentile(v, 50) / 1e3, 1) if v else None,
                      "p90_us": round(percentile(v, 90) / 1e3, 1) if v else None})
@@ -261,7 +287,8 @@ def stamped(n: int, warm: int, before: str | None = None) -> dict:
 def measure(quick: bool = False, frames: int | None = None) -> dict:
     import contextlib
 
-    n = frames or (200 if quick else 1000)
+    # (--quick: 500, so that a p99 is not just the run's second-worst query)
+    n = frames or (500 if quick else 1000)
     warm = 20
     before = _common.BEFORE_REF
     with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
@@ -287,8 +314,12 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         "bridge": b,
         "bare": z,
         "relay": rl,
+        # The issue's target (#23): the bridge against the command relay of
+        # the same run, delivery and reply, p50 and p99.
         "vs_relay_deliver_p50_ratio": ratio(b["deliver"]["p50_us"], rl["deliver"]["p50_us"]),
+        "vs_relay_deliver_p99_ratio": ratio(b["deliver"]["p99_us"], rl["deliver"]["p99_us"]),
         "vs_relay_reply_p50_ratio": ratio(b["reply"]["p50_us"], rl["reply"]["p50_us"]),
+        "vs_relay_reply_p99_ratio": ratio(b["reply"]["p99_us"], rl["reply"]["p99_us"]),
         "relay_vs_bare_deliver_p50_ratio": ratio(rl["deliver"]["p50_us"], z["deliver"]["p50_us"]),
         "deliver_p50_ratio": ratio(b["deliver"]["p50_us"], z["deliver"]["p50_us"]),
         "deliver_p99_ratio": ratio(b["deliver"]["p99_us"], z["deliver"]["p99_us"]),
@@ -309,7 +340,8 @@ def render(r: dict) -> str:
     rows.append(["bridge/bare: delivery", None, None, r["deliver_p50_ratio"], r["deliver_p99_ratio"], None])
     rows.append(["bridge/bare: reply", None, None, r["reply_p50_ratio"], r["reply_p99_ratio"], None])
     if "relay" in r:
-        rows.append(["bridge/relay: delivery / reply", None, None, r["vs_relay_deliver_p50_ratio"], r["vs_relay_reply_p50_ratio"], None])
+        rows.append(["bridge/relay: delivery", None, None, r["vs_relay_deliver_p50_ratio"], r.get("vs_relay_deliver_p99_ratio"), None])
+        rows.append(["bridge/relay: reply", None, None, r["vs_relay_reply_p50_ratio"], r.get("vs_relay_reply_p99_ratio"), None])
     t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
     before = {x["span"]: x for x in r["stamped_before"]["profile"]} if "stamped_before" in r else {}
     rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")] for x in r["stamped"]["profile"]]
