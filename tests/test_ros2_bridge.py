@@ -113,7 +113,9 @@ def bridge_zid(rb: RunningBridge) -> str:
 
 async def test_sdk_subscriptions_receive_the_mcus_values_on_every_topic(router, domain, peer):
     topics = [*PUBLISHED, *IMU_TOPICS, ("/tf", TF)]
-    async with VirtualMcu(revision="2026-02", seed=3) as mcu, ros_bridge(mcu, router, domain, ros2__publish_tf=True) as rb:
+    # boot_delay 0: not about the 2026-02 boot window (test_sim_rows is), which
+    # would only add its 6 s of silence before the first frame.
+    async with VirtualMcu(revision="2026-02", seed=3, boot_delay=0) as mcu, ros_bridge(mcu, router, domain, ros2__publish_tf=True) as rb:
         await rb.wait_connected()
         # The native <p>/data samples by sequence number: the bridge counts
         # McuData frames for <p>/data and for each ROS topic alike (frames
@@ -131,8 +133,17 @@ async def test_sdk_subscriptions_receive_the_mcus_values_on_every_topic(router, 
             subs = {}
             for topic, type_name in topics:
                 subs[fq("/", topic)] = await asyncio.to_thread(peer.subscribe, fq("/", topic), type_name)
-            await until(lambda: all(len(s.snapshot()) >= 30 for s in subs.values()), what="30 samples on every topic")
-            got = {name: s.snapshot()[:30] for name, s in subs.items()}
+            # The subscriptions start on different frames (the MCU sends from
+            # the start): 30 frames from the first one every topic has.
+            def window():
+                snaps = {name: s.snapshot() for name, s in subs.items()}
+                if not all(snaps.values()):
+                    return None
+                start = max(rp.read_attachment(items[0][1]).sequence_id for items in snaps.values())
+                got = {name: [i for i in items if rp.read_attachment(i[1]).sequence_id >= start][:30] for name, items in snaps.items()}
+                return got if all(len(items) == 30 for items in got.values()) else None
+
+            got = await until(window, what="30 samples on every topic from a common frame")
             last = [rp.read_attachment(items[-1][1]).sequence_id for items in got.values()]
             await until(lambda: all(seq in frames for seq in last), what="the native frames")
         finally:
@@ -159,7 +170,7 @@ async def test_sdk_subscriptions_receive_the_mcus_values_on_every_topic(router, 
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), name
     # Every frame went to every topic: the same sequence numbers on each.
     seqs = {name: {rp.read_attachment(raw).sequence_id for _, raw, _ in items} for name, items in got.items()}
-    assert len(set.intersection(*seqs.values())) >= 20
+    assert len(set.intersection(*seqs.values())) == 30
 
 
 def _stamp_of(msg) -> int:
@@ -205,7 +216,8 @@ def _check(name: str, msg, d: dict) -> None:
 
 async def test_sdk_graph_lists_the_agent_node_and_its_topics(router, domain, peer):
     ns = "/robot7"
-    async with VirtualMcu(revision="2026-02", seed=4) as mcu, ros_bridge(
+    # boot_delay 0, as above: the IMU's tokens still wait for the first frame.
+    async with VirtualMcu(revision="2026-02", seed=4, boot_delay=0) as mcu, ros_bridge(
         mcu, router, domain, ros2__publish_tf=True, ros2__namespace="robot7"
     ) as rb:
         await rb.wait_connected()

@@ -110,7 +110,9 @@ class Setup:
             self.ros = await open_session(router.zport)
             s.push_async_callback(asyncio.to_thread, self.ros.close)
             options["zenoh__connect"] = [endpoint(router.zport)]
-        self.mcu = await s.enter_async_context(VirtualMcu(revision="2026-02", seed=11))
+        # boot_delay 0: the 2026-02 boot window (test_sim_rows) would only add
+        # 6 s of silence before the first frame, to every test here.
+        self.mcu = await s.enter_async_context(VirtualMcu(revision="2026-02", seed=11, boot_delay=0))
         self._options = options
         return self
 
@@ -262,7 +264,7 @@ async def test_a_reader_there_before_the_bridge_gets_its_first_frames():
             async def came():
                 return odom.first_at is not None
 
-            # The simulated 2026-02 firmware boots for a while before its first frame.
+            # Frames come from the bridge's first read on (no boot window here).
             await wait_for(came, 15, "odometry from a new bridge", step=0.01)
             # From (nearly) the bridge's first frame: within the bound's worth at 100 Hz.
             assert odom.samples[0][0] <= 100 * BOUND_S
