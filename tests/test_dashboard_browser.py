@@ -101,7 +101,9 @@ async def stack(tmp_path_factory):
     link = tmp_path_factory.mktemp("dash") / "tty"
     # A 2 s watchdog: long enough that on a loaded machine a stop sent by the
     # page cannot be overtaken by the watchdog's, so the tests can tell who stopped.
-    async with VirtualMcu(link=link, revision="2026-02", seed=21) as mcu, Daemon("--motion-timeout", "2", port=link) as daemon:
+    # boot_delay 0: no test here is about the 2026-02 boot window (test_sim_rows
+    # and test_safety are); it would hold every worker's first test 6 s.
+    async with VirtualMcu(link=link, revision="2026-02", seed=21, boot_delay=0) as mcu, Daemon("--motion-timeout", "2", port=link) as daemon:
         await daemon.connect()
         await daemon.wait_state("connected")
         async with Dashboard(daemon.prefix, daemon.zport) as dash, Browser() as browser:
@@ -114,9 +116,8 @@ async def stack(tmp_path_factory):
 
 
 async def wait_telemetry(daemon: Daemon, timeout: float = 30.0) -> None:
-    """Until the bridge has telemetry: the 2026-02 firmware sends none for
-    its first 6 s (its IMU calibration), and the bridge says "stalled"
-    meanwhile, which the first test to open a page would see."""
+    """Until the bridge has telemetry: before its first frames the bridge
+    says "stalled", which the first test to open a page would see."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout
     status = None
@@ -672,12 +673,13 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     await page.close()
 
 
-async def test_errors_and_disconnect_show_on_the_page(tmp_path):
+async def test_errors_and_disconnect_show_on_the_page(stack: Stack, tmp_path):
     """A read-only bridge refuses the page's commands (all but the e-stop):
     the page says so. When
     the bridge stops, the page says "disconnected" within 2 s of its end (the
     issue's requirement: the wait below is bounded by it) and shows no stale
-    numbers."""
+    numbers. A bridge and a dashboard of its own; the page in the stack's
+    browser (a second Chromium would cost seconds of CPU for nothing)."""
     link = tmp_path / "tty"
     zport, http_port = free_port(), free_port()
     async with VirtualMcu(link=link, seed=22) as mcu, Daemon("--read-only", port=link, zport=zport) as daemon:
@@ -687,7 +689,8 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
         dash = Dashboard(daemon.prefix, zport)
         dash.http_port, dash.url = http_port, f"http://127.0.0.1:{http_port}/"
         dash.args = [dash.args[0], "-m", "mcu_bridge", "dashboard", *argv]
-        async with dash, Browser() as browser:
+        browser = stack.browser
+        async with dash:
             page = await browser.page(dash.url)
             state = page.get_by_test_id("bridge-state")
             await expect(state).to_have_text("connected", timeout=20_000)
@@ -721,4 +724,5 @@ async def test_errors_and_disconnect_show_on_the_page(tmp_path):
                 await again.connect()
                 await expect(state).to_have_text("connected", timeout=20_000)
                 await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
+            await page.close()
             assert browser.outside == []
