@@ -3,7 +3,8 @@
 The CLI and Python examples are taken as written from README.md and from the
 pages it sends a user to first (docs/usage.md, docs/deployment.md), and run
 against a bridge on the simulator; only the endpoint and the prefix are
-changed, so the test does not collide with anything else on the machine.
+changed, so the test does not collide with anything else on the machine
+(and the recording's length, see RECORD_SECONDS).
 """
 
 from __future__ import annotations
@@ -86,31 +87,42 @@ def test_the_replay_example_does_not_take_the_bridges_port():
     assert listen.startswith("tcp/127.0.0.1:") and not listen.endswith(":7447")
 
 
+#: The README records for 10 s (enough to see something in Foxglove); here
+#: the same line records 2 s, which its replay then takes again: the
+#: recording itself is test_recording's.
+RECORD_SECONDS = "2"
+
+
+def lane(argv: list[str]) -> str:
+    """Which of the test's lanes runs an example: the lanes run side by side
+    (one bridge answers them all), each in the pages' order. A recording and
+    its replay share one; an example that takes its time (`--duration`, the
+    open-ended watch) has one of its own; the rest go one after another."""
+    if argv[0] in ("record", "replay"):
+        return "recording"
+    if "--duration" in argv or (argv[0] == "watch" and "--count" not in argv):
+        return shlex.join(argv)
+    return "in order"
+
+
 async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
     async with VirtualMcu(seed=11) as mcu, RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         conn = {"connect": endpoint(rb.zport), "prefix": rb.prefix}
-        ran = 0
-        for argv in cli_examples():
-            if argv[0] == "teleop":
-                continue  # needs a terminal: test_tools_terminal drives it in tmux
+        ran: list[list[str]] = []
+
+        async def example(argv: list[str]) -> None:
             if argv[0] in ("record", "replay"):
                 # Files in a scratch folder; the replay on a port of its own, under a prefix of its own.
                 if argv[0] == "record":
-                    argv = retarget(argv, **conn)
+                    argv = retarget(argv, duration=RECORD_SECONDS, **conn)
                 else:
                     argv = retarget(argv, listen=endpoint(free_port()), prefix=unique_prefix())
                 code, out, err = await run_cli(*argv, cwd=tmp_path, timeout=60)
                 assert code == 0, (argv, err)
                 if argv[0] == "replay":
                     assert re.search(r"published [1-9]\d* samples", err), err
-                ran += 1
-                continue
-            if argv[0] == "run":
-                continue  # the daemon itself: test_daemon_process covers `run --simulate`
-            if argv[0] == "dashboard":
-                continue  # a web server: test_dashboard_browser runs the README's line in a browser
-            if argv[0] == "watch" and "--count" not in argv:
+            elif argv[0] == "watch" and "--count" not in argv:
                 # The open-ended watch: start it, see it print, stop it like Ctrl-C.
                 proc = await spawn(sys.executable, "-m", "mcu_bridge", *retarget(argv, **conn))
                 try:
@@ -119,13 +131,30 @@ async def test_readme_cli_examples_run_against_a_bridge(tmp_path):
                 finally:
                     proc.send_signal(2)
                     assert await reap(proc, 10) == 0
-                ran += 1
-                continue
-            code, out, err = await run_cli(*retarget(argv, **conn))
-            assert code == 0, (argv, out, err)
-            assert out.strip(), argv
-            ran += 1
-        assert ran >= 16
+            else:
+                code, out, err = await run_cli(*retarget(argv, **conn))
+                assert code == 0, (argv, out, err)
+                assert out.strip(), argv
+            ran.append(argv)
+
+        lanes: dict[str, list[list[str]]] = {}
+        for argv in cli_examples():
+            if argv[0] == "teleop":
+                continue  # needs a terminal: test_tools_terminal drives it in tmux
+            if argv[0] == "run":
+                continue  # the daemon itself: test_daemon_process covers `run --simulate`
+            if argv[0] == "dashboard":
+                continue  # a web server: test_dashboard_browser runs the README's line in a browser
+            lanes.setdefault(lane(argv), []).append(argv)
+
+        async def run_lane(examples: list[list[str]]) -> None:
+            for argv in examples:
+                await example(argv)
+
+        async with asyncio.TaskGroup() as tg:  # the first failure cancels the other lanes
+            for examples in lanes.values():
+                tg.create_task(run_lane(examples))
+        assert len(ran) >= 16
 
 
 async def test_readme_python_examples_run_against_a_bridge():
