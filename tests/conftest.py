@@ -21,6 +21,35 @@ def vectors():
     return _json.loads(VECTORS.read_text())
 
 
+#: Scopes of a fixture that one worker builds and its tests then share.
+_SHARED_SCOPES = ("module", "class", "package")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests that share a costly module-scoped fixture (a TLS fleet, a
+    browser stack) run on one worker (`--dist loadgroup`), which builds it
+    once: spread over the workers, each would build its own (seconds of
+    processes and CPU per copy), and built again whenever its tests came
+    back after another module's. The module's other tests stay free to run
+    anywhere. A test that has its own `xdist_group` mark keeps it.
+
+    xdist hands out the groups (the largest first) before the single tests,
+    so a long group never starts last."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        shared = sorted(
+            f"{defs[-1].baseid}::{name}"
+            for name, defs in info.name2fixturedefs.items()
+            if name in info.names_closure and defs and defs[-1].scope in _SHARED_SCOPES
+        )
+        if shared:
+            item.add_marker(pytest.mark.xdist_group("+".join(shared)))
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     """A failed test's report shows the tail of the stderr of every child

@@ -32,8 +32,8 @@ from mcu_bridge.fleet import certs
 ROOT = Path(__file__).resolve().parent.parent
 MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
 
-#: The TLS fleet below is module-scoped: its tests share one worker (see addopts).
-pytestmark = pytest.mark.xdist_group("security-fleet")
+#: The TLS fleet below is module-scoped: the tests on it share one worker
+#: (conftest.py groups them), the module's others run anywhere.
 
 
 # --- processes ---------------------------------------------------------------------
