@@ -8,6 +8,7 @@ place"), used as an oracle to keep stream properties sound.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 
@@ -83,6 +84,13 @@ axes = st.builds(McuAxis, f32, f32, f32)
 imus = st.builds(McuImuData, axes, axes, axes, axes, axes, axes)
 
 
+# The strategies below are built once per argument (functools.cache) and
+# drawn from many times: a strategy built afresh for each draw is validated
+# afresh too, which took up to half the CPU of a stream property. The same
+# strategies, so the same distribution of examples.
+
+
+@functools.cache
 def data_frames(revision: str | None = None):
     """McuData of one revision ("2025-11": imu None, "2026-02": imu set) or either."""
     if revision == "2025-11":
@@ -120,6 +128,7 @@ pid_frames = st.builds(McuPid, _f32_list(3), _rows, _rows, _rows, _f32_list(4))
 mag_frames = st.builds(McuMagCalibrationData, _f32_list(3), _f32_list(3), _f32_list(9))
 
 
+@functools.cache
 def frames(revision: str | None = None):
     """Any frame; McuData limited to one revision if given (the firmware never mixes)."""
     return st.one_of(data_frames(revision), serial_frames, pid_frames, mag_frames)
@@ -250,6 +259,7 @@ garbage = st.tuples(
 ).map(b"".join)
 
 
+@functools.cache
 @st.composite
 def streams(draw, revision: str | None = None, min_frames: int = 1, max_frames: int = 8,
             with_garbage: bool = True, truncated: bool = False):
