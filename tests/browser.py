@@ -100,11 +100,17 @@ class Dashboard:
         self.log = tempfile.TemporaryFile()
 
     async def __aenter__(self) -> Dashboard:
+        await self.start()
+        await self.wait_http()
+        return self
+
+    async def start(self) -> None:
+        """The process only (`__aenter__` also waits for its HTTP): so that a
+        test can start several at once, each one's exit registered as soon as
+        it runs."""
         self.proc = await asyncio.create_subprocess_exec(
             *self.args, stdin=asyncio.subprocess.DEVNULL, stdout=self.log, stderr=self.log, env=dict(os.environ)
         )
-        await self.wait_http()
-        return self
 
     def output(self) -> str:
         self.log.seek(0)

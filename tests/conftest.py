@@ -33,8 +33,13 @@ def pytest_collection_modifyitems(config, items):
     back after another module's. The module's other tests stay free to run
     anywhere. A test that has its own `xdist_group` mark keeps it.
 
+    A module whose shared tests are too long for one worker says into how
+    many groups they go (`SHARED_FIXTURE_GROUPS = 2`: every other test):
+    each group's worker builds the fixture for its own.
+
     xdist hands out the groups (the largest first) before the single tests,
     so a long group never starts last."""
+    seen: dict[str, int] = {}
     for item in items:
         if item.get_closest_marker("xdist_group") is not None:
             continue
@@ -46,8 +51,15 @@ def pytest_collection_modifyitems(config, items):
             for name, defs in info.name2fixturedefs.items()
             if name in info.names_closure and defs and defs[-1].scope in _SHARED_SCOPES
         )
-        if shared:
-            item.add_marker(pytest.mark.xdist_group("+".join(shared)))
+        if not shared:
+            continue
+        group = "+".join(shared)
+        split = getattr(item.module, "SHARED_FIXTURE_GROUPS", 1)
+        if split > 1:
+            index = seen.get(group, 0)
+            seen[group] = index + 1
+            group += f"#{index % split}"
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -41,6 +41,9 @@ from mcu_bridge.sim.firmware import f32
 ROOT = Path(__file__).resolve().parent.parent
 
 pytestmark = [pytest.mark.timeout(180), pytest.mark.asyncio(loop_scope="module")]
+#: The tests on the stack are two xdist groups (conftest.py), each with a
+#: stack of its own: one worker alone would take them in a row for minutes.
+SHARED_FIXTURE_GROUPS = 2
 # Bounds, not expectations: a machine shared by many test runs can take
 # seconds for what takes milliseconds alone.
 expect.set_options(timeout=20_000)
@@ -279,25 +282,33 @@ async def test_a_new_page_paints_the_links_state_not_disconnected(stack: Stack):
 async def test_the_page_says_connecting_until_its_bridge_answers(stack: Stack):
     """A dashboard just started says "connecting" until its bridge has
     answered, then "connected": never a "disconnected" it takes back. With
-    no bridge to answer, "disconnected" after CONNECT_TIMEOUT_S, saying why."""
-    async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
-        page = await page_with_badge_history(stack.browser, dash.url)
-        await wait_connected(page, dash)
-        history = await page.evaluate("window.__badge")
-        assert "disconnected" not in history and history[-1] == "connected", history
-        await page.close()
+    no bridge to answer, "disconnected" after CONNECT_TIMEOUT_S, saying why.
+    The two dashboards side by side: neither sees the other."""
 
-    async with Dashboard(unique_prefix("dash"), free_port()) as dash:  # nothing listens there
-        up = time.monotonic()
-        page = await page_with_badge_history(stack.browser, dash.url)
-        loaded = time.monotonic()
-        await expect(page.get_by_test_id("bridge-state")).to_have_text("disconnected", timeout=(CONNECT_TIMEOUT_S + 30) * 1000)
-        await expect(page.get_by_test_id("bridge-detail")).to_contain_text("cannot reach Zenoh")
-        history = await page.evaluate("window.__badge")
-        assert history[-1] == "disconnected" and set(history) <= {"connecting", "disconnected"}, history
-        if loaded - up < CONNECT_TIMEOUT_S - 3:  # built well within the wait (which starts just before HTTP is up)
-            assert history == ["connecting", "disconnected"], history
-        await page.close()
+    async def answered() -> None:
+        async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
+            page = await page_with_badge_history(stack.browser, dash.url)
+            await wait_connected(page, dash)
+            history = await page.evaluate("window.__badge")
+            assert "disconnected" not in history and history[-1] == "connected", history
+            await page.close()
+
+    async def unanswered() -> None:
+        async with Dashboard(unique_prefix("dash"), free_port()) as dash:  # nothing listens there
+            up = time.monotonic()
+            page = await page_with_badge_history(stack.browser, dash.url)
+            loaded = time.monotonic()
+            await expect(page.get_by_test_id("bridge-state")).to_have_text("disconnected", timeout=(CONNECT_TIMEOUT_S + 30) * 1000)
+            await expect(page.get_by_test_id("bridge-detail")).to_contain_text("cannot reach Zenoh")
+            history = await page.evaluate("window.__badge")
+            assert history[-1] == "disconnected" and set(history) <= {"connecting", "disconnected"}, history
+            if loaded - up < CONNECT_TIMEOUT_S - 3:  # built well within the wait (which starts just before HTTP is up)
+                assert history == ["connecting", "disconnected"], history
+            await page.close()
+
+    async with asyncio.TaskGroup() as tg:
+        tg.create_task(answered())
+        tg.create_task(unanswered())
 
 
 @pytest.mark.timeout(240)  # 10 s of a steady wheel, on top of the stack's start when it runs first
@@ -585,10 +596,16 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
 async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
     """SIGTERM: the dashboard stops the pads it drives before it exits.
     SIGKILL: nothing of the dashboard is left to stop the robot, so the
-    bridge's motion watchdog does."""
+    bridge's motion watchdog does. (Both dashboards start at once; the
+    second only idles, with no page, until the first is gone.)"""
     mcu = stack.mcu
-    for sig, by_watchdog in ((15, False), (9, True)):
-        async with Dashboard(stack.daemon.prefix, stack.daemon.zport) as dash:
+    dashes = [Dashboard(stack.daemon.prefix, stack.daemon.zport) for _ in range(2)]
+    async with contextlib.AsyncExitStack() as started:
+        for dash in dashes:
+            await dash.start()
+            started.push_async_exit(dash)
+        await asyncio.gather(*(dash.wait_http() for dash in dashes))
+        for dash, (sig, by_watchdog) in zip(dashes, ((15, False), (9, True)), strict=True):
             page = await stack.browser.page(dash.url)
             await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
             stops_before = (await stack.status())["watchdog_stops"]
