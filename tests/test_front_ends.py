@@ -5,6 +5,7 @@ exit 1, never a traceback."""
 
 from __future__ import annotations
 
+import asyncio
 import socket
 
 import pytest
@@ -19,8 +20,10 @@ def _one_line(err: str, *words: str) -> bool:
 @pytest.mark.parametrize("command", ["exporter", "foxglove"])
 async def test_a_bad_listen_address_a_busy_port_or_no_zenoh_is_one_line(command):
     nowhere = ["--connect", endpoint(free_port())]
-    for bad in ("nonsense", "127.0.0.1:65536", "127.0.0.1:", "127.0.0.1:0", ":9464", ":8765"):
-        code, _out, err = await run_cli(command, "--listen", bad, *nowhere)
+    bads = ("nonsense", "127.0.0.1:65536", "127.0.0.1:", "127.0.0.1:0", ":9464", ":8765")
+    # Side by side: each is a process of its own that must refuse at once.
+    results = await asyncio.gather(*(run_cli(command, "--listen", bad, *nowhere) for bad in bads))
+    for bad, (code, _out, err) in zip(bads, results, strict=True):
         assert code == 2, (bad, err)
         assert _one_line(err, "--listen"), err
 

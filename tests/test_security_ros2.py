@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import msgspec
 import pytest
@@ -227,10 +228,13 @@ def test_registry_without_ros2_fields_loads_and_cli_errors_are_one_line(tmp_path
         (["r1", "--role", "robot", "--prefix", "0/robot7"], "cannot start with a number"),
         (["r1", "--role", "robot", "--prefix", "12"], "cannot start with a number"),
     ]
-    for args, text in bad:
-        r = cli("certs", "issue", str(d), *args)
+    # Side by side: each must be refused before it writes anything, so none
+    # can see another's files.
+    with ThreadPoolExecutor(len(bad)) as pool:
+        refused = list(pool.map(lambda case: cli("certs", "issue", str(d), *case[0]), bad))
+    for (args, text), r in zip(bad, refused, strict=True):
         assert r.returncode == 1 and r.stderr.count("\n") == 1 and text in r.stderr, (args, r.stderr)
-        assert not (d / "r1.pem").exists()  # refused before anything is written
+    assert not (d / "r1.pem").exists()  # refused before anything is written
     assert cli("certs", "issue", str(d), "r1", "--role", "robot", "--ros2-namespace", "/robot7/").returncode == 0
     r = cli("certs", "issue", str(d), "r2", "--role", "robot", "--ros2-namespace", "robot7")
     assert r.returncode == 1 and "already robot r1's" in r.stderr
