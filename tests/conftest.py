@@ -1,4 +1,6 @@
+import os
 import sys
+import tempfile
 from pathlib import Path
 
 # Make tests/harness.py and friends importable from every test module.
@@ -19,6 +21,22 @@ SHARED_VECTORS = Path(__file__).resolve().parent.parent.parent / "shared" / "pro
 @pytest.fixture(scope="session")
 def vectors():
     return _json.loads(VECTORS.read_text())
+
+
+def pytest_configure(config):
+    """With PYTHONDONTWRITEBYTECODE set (no bytecode next to the sources),
+    every process the suite starts compiled the project from source again,
+    and every xdist worker rewrote every test module again: a third of a
+    CLI's start, 3 s of CPU per worker. Its bytecode goes to a cache of its
+    own instead (PYTHONPYCACHEPREFIX, in the temp directory), still nothing
+    next to the sources; what the processes do is the same."""
+    if not os.environ.get("PYTHONDONTWRITEBYTECODE") or os.environ.get("PYTHONPYCACHEPREFIX"):
+        return
+    prefix = str(Path(tempfile.gettempdir()) / f"mcub-pycache-{os.getuid()}")
+    os.environ.pop("PYTHONDONTWRITEBYTECODE")
+    os.environ["PYTHONPYCACHEPREFIX"] = prefix  # the workers and every child
+    sys.dont_write_bytecode = False  # and this process, for what it has yet to import
+    sys.pycache_prefix = prefix
 
 
 #: Scopes of a fixture that one worker builds and its tests then share.
