@@ -331,8 +331,7 @@ async def start_robot(stack: contextlib.AsyncExitStack, router: Router, prefix: 
 
 
 async def wait_telemetry(robot: Robot, timeout: float = 30.0) -> None:
-    """Until the bridge has telemetry (2026-02 firmware sends none for its
-    first 6 s, its IMU calibration)."""
+    """Until the bridge has telemetry."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout
     while True:
@@ -351,8 +350,9 @@ async def fleet(tmp_path_factory):
     async with Router() as router, contextlib.AsyncExitStack() as stack:
         r1 = await start_robot(stack, router, f"{group}/r1", tmp / "tty1", revision="2025-11", serial=(0x11, 0x22, 0x33),
                                battery1_voltage=11.5, seed=31)  # fmt: skip
+        # No test here is about the 2026-02 boot silence: r2 skips it.
         r2 = await start_robot(stack, router, f"{group}/r2", tmp / "tty2", revision="2026-02", serial=(0xA1, 0xB2, 0xC3),
-                               battery1_voltage=12.75, seed=32)  # fmt: skip
+                               battery1_voltage=12.75, seed=32, boot_delay=0)  # fmt: skip
         dash = await stack.enter_async_context(Dashboard(f"{group}/*", router.zport))
         browser = await stack.enter_async_context(Browser())
         for r in (r1, r2):
