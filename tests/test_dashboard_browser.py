@@ -496,6 +496,7 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     await page.get_by_role("option", name="motor 2").click()
     await page.get_by_label("Step test duration (s)").fill("1.5")
     n = len(mcu.commands)
+    watchdog_stops = (await stack.status())["watchdog_stops"]
     await page.get_by_role("button", name="Run step test").click()
     result = page.get_by_test_id("step-result")
     await expect(result).to_contain_text("rise time", timeout=30_000)
@@ -503,11 +504,16 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     assert re.search(r"rise time \d+\.\d{3} s · overshoot \d+\.\d % · steady-state error [+-]\d+\.\d{3} rad/s", text), text
     # Read from what the MCU received, not waited for after the click: on a
     # loaded machine the click can return after the whole 1.5 s step.
-    sent = [c for _, c in mcu.commands[n:]]
+    received = mcu.commands[n:]
+    sent = [c for _, c in received]
     steps = [c for c in sent if isinstance(c, Motor) and c.velocity == 2.0]
     # Level 1's pid_speed (2 rad/s) on motor 2 (index 1), repeated for the watchdog.
     assert steps and all(c.motor == 1 for c in steps), sent
-    assert len(steps) >= 5, "the step is repeated (10 Hz) so the watchdog stays fed"
+    # Repeated (10 Hz) so the watchdog (2 s here) stays fed: how often a
+    # loaded machine lets the page send varies, a watchdog stop would not.
+    step_times = [t for t, c in received if c in steps]
+    assert len(steps) >= 2 and max(b - a for a, b in zip(step_times, step_times[1:])) < 1.0, step_times
+    assert (await stack.status())["watchdog_stops"] == watchdog_stops
     last_step = max(i for i, c in enumerate(sent) if c in steps)
     after = sent[last_step + 1:]
     assert any(isinstance(c, Motor) and c.motor == 1 and c.velocity == 0 for c in after)
