@@ -169,6 +169,15 @@ async def test_garbage_flood_every_frame_published_once_in_order():
         async with RunningBridge(path, motion_timeout=0, data_congestion="block") as rb:
             with rb.subscribe("data", maxlen=frames + 10) as sub:
                 await until(lambda: rb.bridge.link.connected, 5)
+                # The subscription reaches the bridge some time after it is
+                # declared, and a frame published before is not for it: a
+                # marker frame, written until one arrives, says it has.
+                marker = 0xFFFFFFFF
+                while True:
+                    os.write(master, _data_frame(marker, rng))
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await sub.next(0.2)
+                        break
 
                 def writer():
                     view = memoryview(bytes(stream))
@@ -184,7 +193,9 @@ async def test_garbage_flood_every_frame_published_once_in_order():
                         sample = await sub.next(5)
                     except asyncio.TimeoutError:
                         break
-                    received.append(json.loads(sample.payload.to_bytes())["response_time"])
+                    seq = json.loads(sample.payload.to_bytes())["response_time"]
+                    if seq != marker:  # markers written before the first one arrived
+                        received.append(seq)
                     max_buffered = max(max_buffered, decoder.buffered)
                 elapsed = time.monotonic() - t0
                 th.join(5)
