@@ -404,6 +404,27 @@ async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
     await page.close()
 
 
+async def test_a_nan_odometry_from_the_mcu_is_shown_and_the_page_stays_live(stack: Stack):
+    """A save_pid that lands within a millisecond of a PID tick makes the
+    firmware's next tick divide by a zero dt (HAL_GetTick stands still while
+    the flash is written): the odometry is NaN from then on, until
+    reset_transform, and the bridge publishes it as null. The page shows it
+    and goes on showing every later frame, not "stalled"."""
+    mcu = stack.mcu
+    page = await stack.open()
+    pose = list(mcu.model.transform)
+    try:
+        mcu.model.transform[:] = [math.nan, math.nan, math.nan]
+        await expect(page.locator('[data-value="tx"]')).to_have_text("nan")
+        await expect(page.locator('[data-value="tr"]')).to_have_text("nan")
+        mcu.model.transform[:] = [1.5, -0.25, 0.5]  # what reset_transform and driving would give
+        await expect(page.locator('[data-value="tx"]')).to_have_text("1.500")
+        await expect(page.get_by_test_id("bridge-state")).to_have_text("connected")
+    finally:
+        mcu.model.transform[:] = pose
+    await page.close()
+
+
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
     mcu = stack.mcu
     page = await stack.open()
@@ -467,6 +488,10 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     await expect(page.get_by_role("log", name="Messages")).to_contain_text("saved to flash")
     assert mcu.model.saved is not None and mcu.model.saved.p[2][1] == f32(1.7)
     assert mcu.flash_writes >= writes
+    # A save within a millisecond of a PID tick leaves the firmware's
+    # odometry NaN (see the NaN test); the next tests on this stack want a pose.
+    ok, _ = await query(stack.daemon.session, f"{stack.daemon.prefix}/cmd/reset_transform")
+    assert ok
     await page.close()
 
 

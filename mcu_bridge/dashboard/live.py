@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import time
@@ -25,7 +26,7 @@ import zenoh
 from ..client import McuClient
 from ..common.status import BridgeStatus
 from ..common.zenoh_async import Subscription
-from ..protocol import McuData, McuMagCalibrationData, McuPid, McuSerialNumber
+from ..protocol import McuData, McuMagCalibrationData, McuPid, McuSerialNumber, decode_frame_json
 from .analysis import RingBuffer
 
 log = logging.getLogger("mcu_bridge.dashboard")
@@ -130,7 +131,9 @@ class RobotLink:
         self._subs: list[Subscription] = []
         self._arrivals: dict[str, _StampedSubscription] = {}  # "data", "status", ...
         self._tasks: list[asyncio.Task] = []
-        self._decode_data = msgspec.json.Decoder(McuData).decode
+        # NaN on the wire (the firmware divides by a zero dt now and then) is
+        # null in the JSON: the frame is still a frame, not a stalled page.
+        self._decode_data = functools.partial(decode_frame_json, type=McuData)
         self._decode_status = msgspec.json.Decoder(BridgeStatus).decode
 
     async def start(self) -> None:
