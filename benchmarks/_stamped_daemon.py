@@ -27,14 +27,18 @@ daemon exits.
 
     MCU_BENCH_FRAME_STAMPS=FILE python benchmarks/_stamped_daemon.py run ARGS...
 
-stamps each frame's way through the event-loop thread instead, in that
-thread's CPU time (time.thread_time_ns: what each stage costs, not how
-long it waited): the selector's select() in and out, the transport's read
-callback in and out, FrameDecoder.feed in and out, FramePublisher.on_frames
-(Bridge._on_frames in older daemons) in and out, and the put
-(FramePublisher._put, or Bridge._put) in and out. `frame_profile` turns them into
-per-stage medians. The wrappers cost a few µs each: the profile says where the
-time goes, the plain daemon (query.py) says how long it takes.
+stamps each frame's way through the thread that reads the serial port
+instead, in that thread's CPU time (time.thread_time_ns: what each stage
+costs, not how long it waited). In a daemon with a serial reader thread
+(serial_link._Reader): its poll() in and out, FrameDecoder.feed in and
+out, FramePublisher.on_frames in and out, and the put (FramePublisher._put)
+in and out. In older daemons, which read on the event loop: the
+selector's select() in and out, the transport's read callback in and out,
+FrameDecoder.feed, FramePublisher.on_frames (Bridge._on_frames in older
+still) and the put (FramePublisher._put, or Bridge._put). `frame_profile`
+turns them into per-stage medians. The wrappers cost a few µs each: the
+profile says where the time goes, the plain daemon (resources.py) says
+what it costs.
 """
 
 from __future__ import annotations
@@ -148,15 +152,40 @@ def install() -> None:
         _wrap(owner, "_reply", before="reply", after="replied")
 
 
+class _StampedPoll:
+    """select.poll() whose poll() notes poll_in and poll_out (the reader
+    thread makes its poller from the `select` its module sees)."""
+
+    def __init__(self) -> None:
+        import select
+
+        self._poller = select.poll()
+
+    def register(self, *a) -> None:
+        self._poller.register(*a)
+
+    def poll(self, *a):
+        _note_cpu("poll_in")
+        try:
+            return self._poller.poll(*a)
+        finally:
+            _note_cpu("poll_out")
+
+
 def install_frames() -> None:
+    import select
     import selectors
+    import types
 
     from mcu_bridge.daemon import bridge, serial_link
     from mcu_bridge.protocol import decoder
 
     n = _note_cpu
-    _wrap(selectors.EpollSelector, "select", before="select_in", after="select_out", note=n)
-    _wrap(serial_link._SerialTransport, "_read_ready", before="read_in", after="read_out", note=n)
+    if hasattr(serial_link, "_Reader"):  # the read path on a thread of its own
+        serial_link.select = types.SimpleNamespace(poll=_StampedPoll, POLLIN=select.POLLIN)
+    else:  # the read path on the event loop
+        _wrap(selectors.EpollSelector, "select", before="select_in", after="select_out", note=n)
+        _wrap(serial_link._SerialTransport, "_read_ready", before="read_in", after="read_out", note=n)
     _wrap(decoder.FrameDecoder, "feed", before="feed_in", after="feed_out", note=n)
     publisher = _daemon_module("publisher")
     if publisher is not None:  # the frame publisher, bound by the Bridge at its start
@@ -167,50 +196,68 @@ def install_frames() -> None:
         _wrap(bridge.Bridge, "_put", before="put_in", after="put_out", note=n)
 
 
-# (label, from, to): one frame's way through the event-loop thread.
-FRAME_SPANS = [
+#: The total's label, the same for both read paths, so a before/after table pairs them.
+TOTAL = "total per frame on the thread that reads the port"
+
+# (label, from, to): one frame's way through the event-loop thread (older daemons).
+LOOP_SPANS = [
     ("select(): epoll_wait and the wake-up", "select_in", "select_out"),
     ("asyncio: events -> the transport's read callback", "select_out", "read_in"),
     ("os.read and the hand-over to the decoder", "read_in", "feed_in"),
     ("FrameDecoder.feed", "feed_in", "feed_out"),
-    ("decoder -> Bridge._on_frames", "feed_out", "frames_in"),
+    ("decoder -> on_frames", "feed_out", "frames_in"),
     ("JSON encode, sequence, attachment", "frames_in", "put_in"),
     ("Zenoh put", "put_in", "put_out"),
     ("after the put, back out of the read callback", "put_out", "read_out"),
     ("asyncio: back to the next select()", "read_out", "select_in"),
 ]
+# ... and through the serial reader thread.
+THREAD_SPANS = [
+    ("poll(): waiting for the port, and the wake-up", "poll_in", "poll_out"),
+    ("os.read and the hand-over to the decoder", "poll_out", "feed_in"),
+    ("FrameDecoder.feed", "feed_in", "feed_out"),
+    ("decoder -> on_frames", "feed_out", "frames_in"),
+    ("JSON encode, sequence, attachment", "frames_in", "put_in"),
+    ("Zenoh put", "put_in", "put_out"),
+    ("after the put, back to the next poll()", "put_out", "poll_in"),
+]
 
 
 def frame_profile(stamps: list, skip: int = 50) -> list[dict]:
     """Per-stage CPU medians (us) over the frames that went the whole way
-    (a read callback holding exactly one put), after the first `skip`."""
+    (one wait, one read, exactly one put, back to the next wait), after the
+    first `skip`. The read path is the reader thread's where the stamps
+    have poll(), else the event loop's."""
     import statistics
 
+    threaded = any(stage == "poll_in" for stage, _ in stamps)
+    wait_in, wait_out, whole = ("poll_in", "poll_out", "frames_out") if threaded else ("select_in", "select_out", "read_out")
+    spans = THREAD_SPANS if threaded else LOOP_SPANS
     frames = []
     cur: dict = {}
-    prev_select: tuple | None = None
+    prev_wait: tuple | None = None
     for stage, ns in stamps:
-        if stage == "select_in":
-            if cur.get("read_out") is not None and cur.get("puts") == 1:
-                cur["select_in"] = ns
+        if stage == wait_in:
+            if cur.get(whole) is not None and cur.get("puts") == 1:
+                cur[wait_in] = ns
                 frames.append(cur)
             cur = {}
-            prev_select = (stage, ns)
+            prev_wait = (stage, ns)
             continue
-        if stage == "select_out" and prev_select is not None:
-            cur = {"select_in0": prev_select[1], "select_out": ns, "puts": 0}
+        if stage == wait_out and prev_wait is not None:
+            cur = {"wait_in0": prev_wait[1], wait_out: ns, "puts": 0}
             continue
         if stage == "put_in":
             cur["puts"] = cur.get("puts", 0) + 1
         cur.setdefault(stage, ns)
     frames = frames[skip:]
     rows = []
-    for label, a, b in FRAME_SPANS:
-        a = "select_in0" if a == "select_in" else a
+    for label, a, b in spans:
+        a = "wait_in0" if a == wait_in else a
         v = [f[b] - f[a] for f in frames if a in f and b in f]
         rows.append({"span": label, "n": len(v), "p50_us": round(statistics.median(v) / 1e3, 1) if v else None})
-    totals = [f["select_in"] - f["select_in0"] for f in frames]
-    rows.append({"span": "total per frame on the event-loop thread", "n": len(totals),
+    totals = [f[wait_in] - f["wait_in0"] for f in frames]
+    rows.append({"span": TOTAL, "n": len(totals),
                  "p50_us": round(statistics.median(totals) / 1e3, 1) if totals else None})
     return rows
 

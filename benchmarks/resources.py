@@ -17,8 +17,9 @@ over the run, as % of one core; memory is VmRSS at the end and VmHWM (peak
 RSS). Before the stream, every process is measured idle (connected, one
 subscriber, no frames), with the daemon's per-thread wake-ups: which
 threads wake, how often, and what each wake-up costs. Last, one frame's
-CPU on the event-loop thread, stage by stage (thread CPU time, from the
-stamped daemon, _stamped_daemon.py), in a run of its own. With run.py --before REF, the daemon of git REF runs beside them too
+CPU on the thread that reads the port (the daemon's serial reader thread;
+the event loop in daemons before it), stage by stage (thread CPU time,
+from the stamped daemon, _stamped_daemon.py), in a run of its own. With run.py --before REF, the daemon of git REF runs beside them too
 (`bridge_before`): a before/after comparison in the same run. Both the relay and
 the bare publisher import the same libraries (msgspec, mcu_bridge.protocol
 for the payloads) as the daemon.
@@ -39,7 +40,7 @@ TARGET_VS_RELAY = 1.0
 
 
 def frame_costs(count: int, before: str | None = None) -> list[dict]:
-    """One frame's CPU on the daemon's event-loop thread, by stage, at 100 Hz
+    """One frame's CPU on the daemon's thread that reads the port, by stage, at 100 Hz
     (the stamped daemon: _stamped_daemon.frame_profile). `before`: of the
     daemon of that git ref."""
     import json
@@ -156,7 +157,7 @@ def render(r: dict) -> str:
     t += "\n" + table("4c. daemon threads at 100 Hz (run 1)", ["thread", "wake-ups/s", "% core", "us/wake-up"], rows)
     before = {x["span"]: x["p50_us"] for x in r["frame_costs_before"] or []}
     rows = [[x["span"], x["n"], x["p50_us"], before.get(x["span"])] for x in r["frame_costs"]]
-    t += "\n" + table("4d. one frame's CPU on the event-loop thread (stamped daemon, us)",
+    t += "\n" + table("4d. one frame's CPU on the thread that reads the port (stamped daemon, us)",
                        ["stage", "frames", "p50", f"p50, {r['before_ref']}"], rows)
     return t
 

@@ -196,6 +196,7 @@ class Bridge:
             on_flash_write=self.link.hold_silence,
         )
         self.publisher.router = self.router  # reply frames reach it from the first frame on
+        self.publisher.loop = self._loop  # ... on the loop: frames come on the link's reader thread
         self._spawn(self.link.run(), "serial-link")
         if self.notifier.enabled:
             self._spawn(self._tell_systemd(), "systemd")

@@ -3,15 +3,19 @@
 Every frame type has its key (`FRAME_KEY`) under the prefix, and every
 sample carries a per-key sequence number and the receive time in its
 attachment. Each key's congestion control is a setting: "drop" puts run
-right here on the loop (they never block), "block" puts on a thread of
-their own, bounded so that a subscriber which blocks for good cannot make
-the bridge's memory grow.
+right here (they never block), "block" puts on a thread of their own,
+bounded so that a subscriber which blocks for good cannot make the
+bridge's memory grow.
 
 Reply frames (everything but McuData) also go to the command router, which
 waits for them, from the first frame on: before Zenoh is up too.
 
 This is the hot path: `on_frames` is the serial link's callback, called on
-the loop for every chunk read. Nothing on it waits.
+the link's reader thread for every chunk read, not on the event loop.
+Nothing on it waits, and it hands the loop only what the loop owns: reply
+frames (for the router and the serial number) and the end of a stall, in
+one call per chunk that has any; a McuData frame costs the loop nothing.
+Everything it counts has this one writer; the loop only reads.
 """
 
 from __future__ import annotations
@@ -47,71 +51,88 @@ class FramePublisher:
         self._status = status  # the StatusReporter: its stall flag, its change event
         self._seq: dict[str, int] = {}
         self._encoder = msgspec.json.Encoder()
+        # Replaced whole, never changed in place: the reader thread may be
+        # looking at them while the loop declares or undeclares.
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._blocking: set[str] = set()
-        self._pool_pending = 0
-        # Puts that may block (congestion control "block") run here, never on the loop.
+        self._blocking: frozenset[str] = frozenset()
+        # "block" puts waiting = submitted - done, each counted by one thread.
+        self._pool_submitted = 0
+        self._pool_done = 0
+        # Puts that may block (congestion control "block") run here, never on the reader.
         self._put_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="zenoh-put")
-        self._loop: asyncio.AbstractEventLoop | None = None
+        #: The event loop, where reply frames go: set by the bridge before the link runs.
+        self.loop: asyncio.AbstractEventLoop | None = None
 
     def declare(self, session: zenoh.Session, prefix: str, *, data_congestion: str, reply_congestion: str) -> None:
         """A publisher per frame key: from now on frames are published."""
-        self._loop = asyncio.get_running_loop()
+        publishers, blocking = {}, set()
         for frame_type, key in FRAME_KEY.items():
             mode = data_congestion if frame_type is McuData else reply_congestion
-            self._publishers[key] = session.declare_publisher(
+            publishers[key] = session.declare_publisher(
                 f"{prefix}/{key}", encoding=JSON, congestion_control=_CONGESTION[mode]
             )
             if mode == "block":
-                self._blocking.add(key)
+                blocking.add(key)
+        self._blocking = frozenset(blocking)
+        self._publishers = publishers  # last: the reader publishes from here on
 
     def on_frames(self, frames: list, rx_ns: int) -> None:
-        if not self._publishers:  # Zenoh not up yet: replies still reach the router
+        """On the serial reader thread: publish, and hand reply frames to the loop."""
+        publishers = self._publishers
+        replies = None
+        if not publishers:  # Zenoh not up yet: replies still reach the router
+            replies = [f for f in frames if type(f) is not McuData]
+        else:
+            ros2 = self.ros2
+            blocking = self._blocking
+            encode = self._encoder.encode
+            seqs = self._seq
             for frame in frames:
-                if type(frame) is not McuData:
-                    self._on_reply_frame(frame)
-            return
-        ros2 = self.ros2
-        for frame in frames:
-            key = FRAME_KEY[type(frame)]
-            payload = self._encoder.encode(frame)
-            seq = self._seq.get(key, 0) + 1
-            self._seq[key] = seq
-            pub = self._publishers[key]
-            att = attachment(seq, rx_ns)
-            if key in self._blocking:
-                if self._pool_pending >= MAX_PENDING_PUTS:
-                    # A subscriber that blocks "block" puts for good must not
-                    # make the bridge's memory grow: beyond the bound, drop.
-                    self.publishes_dropped += 1
-                    continue
-                self._pool_pending += 1
-                self._put_pool.submit(self._put_pooled, pub, payload, att)
-            else:
-                self._put(pub, payload, att)
-            self.frames_published += 1
-            if ros2 is not None and key == "data":
-                ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
-            if key != "data":
-                self._on_reply_frame(frame)
+                key = FRAME_KEY[type(frame)]
+                seq = seqs.get(key, 0) + 1
+                seqs[key] = seq
+                att = attachment(seq, rx_ns)
+                if key in blocking:
+                    if self._pool_submitted - self._pool_done >= MAX_PENDING_PUTS:
+                        # A subscriber that blocks "block" puts for good must not
+                        # make the bridge's memory grow: beyond the bound, drop.
+                        self.publishes_dropped += 1
+                    else:
+                        self._pool_submitted += 1
+                        self._put_pool.submit(self._put_pooled, publishers[key], encode(frame), att)
+                        self.frames_published += 1
+                else:
+                    self._put(publishers[key], encode(frame), att)
+                    self.frames_published += 1
+                if key == "data":
+                    if ros2 is not None:
+                        ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
+                elif replies is None:
+                    replies = [frame]
+                else:
+                    replies.append(frame)
+        if replies or self._status.stalled:
+            try:
+                self.loop.call_soon_threadsafe(self._on_loop, replies)
+            except RuntimeError:
+                pass  # the loop is closed: shutting down
+
+    def _on_loop(self, replies: list | None) -> None:
+        """On the loop, for a chunk that had reply frames or ended a stall."""
         status = self._status
         if status.stalled:
             status.frames_resumed()
-
-    def _on_reply_frame(self, frame) -> None:
-        self.router.on_frame(frame)
-        if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
-            self.serial_number = frame.serial_number
-            self._status.dirty.set()
+        for frame in replies or ():
+            self.router.on_frame(frame)
+            if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
+                self.serial_number = frame.serial_number
+                status.dirty.set()
 
     def _put_pooled(self, pub, payload: bytes, attachment: bytes) -> None:
         try:
             self._put(pub, payload, attachment)
         finally:
-            self._loop.call_soon_threadsafe(self._put_done)
-
-    def _put_done(self) -> None:
-        self._pool_pending -= 1
+            self._pool_done += 1  # (this pool's one thread is its only writer)
 
     def _put(self, pub, payload: bytes, attachment: bytes) -> None:
         try:
@@ -126,7 +147,7 @@ class FramePublisher:
             await asyncio.wait_for(asyncio.to_thread(self._put_pool.shutdown, wait=True, cancel_futures=True), timeout)
 
     def undeclare(self) -> None:
-        for pub in self._publishers.values():
+        publishers, self._publishers = self._publishers, {}  # first: the reader stops publishing
+        for pub in publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()
-        self._publishers.clear()

@@ -1,13 +1,18 @@
 """SerialLink: owns the serial port. Reads frames, writes commands, reconnects.
 
 The bytes are handled by the sans-IO FrameDecoder; this module only moves
-them. Reading happens in the transport's read callback (the event loop's
-single reader for the fd), which feeds the decoder and hands complete frames
-to `on_frames`; it never awaits, so a slow consumer cannot stall it. Writing
-happens in one writer task that sends one command per write and waits until
-the transport's buffer is empty before taking the next, because the firmware
-only looks at the start of each USB packet: two commands in one write would
-lose the second.
+them. Reading happens on a thread of its own (`_Reader`): it waits in
+poll() on the port, reads, feeds the decoder and hands complete frames to
+`on_frames`, all without the event loop, so a frame costs no loop wake-up
+(at 100 Hz that wake-up, asyncio's select and dispatch, was a third of the
+daemon's CPU per frame). What must stay safe stays on the loop: the writer,
+the reconnects, the silence watch, and whatever `on_frames` hands over.
+The thread reads its own duplicate of the port's fd, so the transport may
+close the port at any time; the link waits for the thread to end before it
+opens the port again. Writing happens in one writer task on the loop that
+sends one command per write and waits until the transport's buffer is
+empty before taking the next, because the firmware only looks at the start
+of each USB packet: two commands in one write would lose the second.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ import collections
 import contextlib
 import logging
 import os
+import select
+import threading
 import time
 from collections.abc import Callable
 
@@ -35,6 +42,15 @@ USB_IDS = ((0x0483, 0x5740), (0x1209, 0x7689))
 #: The 2026-02 firmware sends no telemetry for about 6 s after USB comes up
 #: (IMU calibration): a silence timeout does not count that window.
 BOOT_GRACE = 7.0
+
+#: The reader thread's poll() timeout (ms): how often an idle reader looks
+#: whether it was asked to stop, should its wake-up byte ever be lost.
+READER_POLL_MS = 1000
+#: How long the link waits for the reader thread to end before it gives up
+#: on the port (the thread ends within a read; this bounds a bug).
+READER_JOIN_TIMEOUT = 5.0
+#: Bytes read at most per read: fewer wake-ups at high rates.
+READ_SIZE = 65536
 
 
 class NotConnected(Exception):
@@ -98,9 +114,6 @@ class _Protocol(asyncio.Protocol):
         self.drained = asyncio.Event()
         self.drained.set()
 
-    def data_received(self, data: bytes) -> None:
-        self.link._on_bytes(data)
-
     def connection_lost(self, exc) -> None:
         self.drained.set()
         if not self.lost.done():
@@ -114,12 +127,10 @@ class _Protocol(asyncio.Protocol):
 
 
 class _SerialTransport(serial_asyncio.SerialTransport):
-    """pyserial-asyncio's transport, reading the fd directly.
-
-    Its own read callback goes through `Serial.read()`, which adds a
-    select(), a Timeout object and a copy to every wake-up; on the 100 Hz
-    (or faster) path that was most of the bridge's latency over a bare
-    Zenoh publisher. Writing, closing and flow control are unchanged."""
+    """pyserial-asyncio's transport for writing, closing and flow control;
+    its reading is a thread's (`_Reader`), straight from the fd. (Its own
+    read callback went through `Serial.read()`, which adds a select(), a
+    Timeout object and a copy to every read.)"""
 
     def write(self, data) -> None:
         # Write at once when nothing is queued, as asyncio's own transports
@@ -140,18 +151,141 @@ class _SerialTransport(serial_asyncio.SerialTransport):
             data = data[n:]
         super().write(data)  # queue the rest; the transport finishes it and pauses us meanwhile
 
-    def _read_ready(self) -> None:
+    # The read path is not the loop's: instead of a reader on the selector,
+    # a thread of its own (_Reader), started and stopped where asyncio would
+    # add and remove the reader (after connection_made; on close and abort).
+
+    _reader: _Reader | None = None
+
+    def _ensure_reader(self) -> None:
+        if self._reader is None and not self._closing:
+            link = self._protocol.link
+            try:
+                self._reader = _Reader(self._serial.fd, link._on_bytes, self._reader_ended, self._loop)
+                self._reader.start()
+            except (OSError, RuntimeError) as e:  # out of fds or threads: a link that cannot read is down
+                self._reader = None
+                self._close(exc=serial.SerialException(f"cannot start the serial reader: {e}"))
+                return
+            self._has_reader = True
+
+    def _remove_reader(self) -> None:
+        if self._has_reader:
+            self._reader.stop()
+            self._has_reader = False
+
+    def _reader_ended(self, exc: BaseException | None, fault: bool) -> None:
+        """On the loop: the reader thread ended by itself. An I/O error or
+        the end of file closes the link as a failed read did on the loop; an
+        exception that is a bug in the read path ends it for good (the link
+        raises it, as it raises a writer's)."""
+        if fault:
+            link = self._protocol.link if self._protocol is not None else None
+            if self._closing or link is None:  # the link is going anyway: nobody raises it, so say it
+                log.error("the serial reader failed", exc_info=exc)
+            elif link._fault is None:
+                link._fault = exc
+            exc = serial.SerialException(f"serial reader failed: {type(exc).__name__}: {exc}")
+        if not self._closing:
+            self._close(exc=exc)
+
+
+class _Reader:
+    """The serial read path, on a thread of its own.
+
+    It polls a duplicate of the port's fd (its own: closing the port
+    cannot make it read a recycled fd number) and a wake-up pipe, reads
+    what came, and calls `on_bytes` with it, on this thread. It ends when
+    `stop()` is called (from the loop) or when the port fails; then, on
+    the loop, `on_end(exc, fault)` (unless stopped) and `done` is set.
+    Nothing else of the loop is touched per read."""
+
+    def __init__(self, fd: int, on_bytes: Callable[[bytes], None], on_end, loop: asyncio.AbstractEventLoop) -> None:
+        self._on_bytes = on_bytes
+        self._on_end = on_end
+        self._loop = loop
+        self._stopping = False
+        self._fd = os.dup(fd)
+        self._wake_r, self._wake_w = os.pipe()
+        #: Set on the loop once the thread has ended and closed its fds.
+        self.done: asyncio.Future = loop.create_future()
+        self._thread = threading.Thread(target=self._run, name="serial-reader", daemon=True)
+
+    def start(self) -> None:
         try:
-            data = os.read(self._serial.fd, self._max_read_size)
-        except (BlockingIOError, InterruptedError):
+            self._thread.start()
+        except BaseException:
+            for f in (self._fd, self._wake_r, self._wake_w):
+                os.close(f)
+            self._wake_w = None
+            raise
+
+    def stop(self) -> None:
+        """Ask the thread to end (from the loop; returns at once)."""
+        if self._stopping:
             return
-        except OSError as e:  # EIO: the device went away
-            self._close(exc=serial.SerialException(f"read failed: {e.strerror or e}"))
-            return
-        if data:
-            self._protocol.data_received(data)
-        else:
-            self._close(exc=serial.SerialException("device disconnected (end of file)"))
+        self._stopping = True
+        if self._wake_w is not None:
+            with contextlib.suppress(OSError):  # the thread ended already: the pipe has no reader
+                os.write(self._wake_w, b"x")
+
+    def _run(self) -> None:
+        _name_thread(b"serial-reader")
+        exc: BaseException | None = None
+        fault = False
+        fd = self._fd
+        try:
+            poller = select.poll()
+            poller.register(fd, select.POLLIN)
+            poller.register(self._wake_r, select.POLLIN)
+            wait, read, on_bytes = poller.poll, os.read, self._on_bytes
+            while True:
+                ready = wait(READER_POLL_MS)
+                if self._stopping:
+                    break
+                if not ready:
+                    continue
+                try:
+                    data = read(fd, READ_SIZE)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError as e:  # EIO: the device went away
+                    exc = serial.SerialException(f"read failed: {e.strerror or e}")
+                    break
+                if not data:
+                    exc = serial.SerialException("device disconnected (end of file)")
+                    break
+                on_bytes(data)
+        except BaseException as e:  # a bug in the read path: it must not end silently
+            exc, fault = e, True
+        finally:
+            # The pipe's write end is the loop's (stop() writes to it): it
+            # is closed there, so stop() never writes to a reused fd number.
+            for f in (fd, self._wake_r):
+                with contextlib.suppress(OSError):
+                    os.close(f)
+            with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+                self._loop.call_soon_threadsafe(self._ended, exc, fault)
+
+    def _ended(self, exc: BaseException | None, fault: bool) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self._wake_w)
+        self._wake_w = None
+        if not self._stopping or fault:
+            self._on_end(exc, fault)
+        if not self.done.done():
+            self.done.set_result(None)
+
+
+def _name_thread(name: bytes) -> None:
+    """Give the calling thread its name in the OS too (Linux: what top,
+    /proc/<pid>/task/*/comm and the benchmarks' thread tables show)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name[:15], 0, 0, 0)  # PR_SET_NAME
+    except Exception:
+        pass
 
 
 class SerialLink:
@@ -212,6 +346,8 @@ class SerialLink:
     # --- reading ----------------------------------------------------------
 
     def _on_bytes(self, data: bytes) -> None:
+        # On the reader thread. Every counter here and in the decoder has
+        # this one writer; the loop only reads them (the status).
         rx_ns = time.time_ns()  # before decoding: a large chunk takes a while
         self.bytes_in += len(data)
         frames = self.decoder.feed(data)
@@ -368,8 +504,6 @@ class SerialLink:
         # high=0: pause_writing fires on every write, resume_writing once the
         # buffer is empty again, so `drained` means "this command is out".
         transport.set_write_buffer_limits(high=0, low=0)
-        # Read more per callback than the default 1 KiB: fewer wakeups at high rates.
-        transport._max_read_size = 65536
         return device, transport, protocol
 
     async def run(self) -> None:
@@ -443,8 +577,24 @@ class SerialLink:
             with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
                 await asyncio.wait_for(asyncio.shield(protocol.lost), 1.0)
             self._transport = self._protocol = None
-            self.on_state(False)
+            try:
+                # The reader thread feeds the decoder and holds the port
+                # open: it must be gone before the link is reported down
+                # and the port is opened again.
+                await self._reader_gone(transport._reader)
+            finally:
+                self.on_state(False)
         return sum(self.decoder.frames.values()) > frames_before
+
+    async def _reader_gone(self, reader: _Reader | None) -> None:
+        if reader is None:
+            return
+        reader.stop()  # (the transport stopped it already when it closed)
+        with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
+            await asyncio.wait_for(asyncio.shield(reader.done), READER_JOIN_TIMEOUT)
+        if not reader.done.done():
+            # Two readers on one decoder would corrupt it: end the link instead.
+            raise RuntimeError(f"the serial reader thread did not end within {READER_JOIN_TIMEOUT} s")
 
     @property
     def telemetry_since_connect(self) -> bool:

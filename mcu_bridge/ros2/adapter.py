@@ -1,8 +1,9 @@
 """The Zenoh shell of the ROS 2 side: rmw_zenoh publishers, subscriptions and
 graph tokens on the bridge's own session.
 
-Frames come in from the bridge on the event loop (`on_data`); subscribed
-samples come in on Zenoh threads and are only handed to the loop. Every
+Frames come in from the bridge on its serial reader thread (`on_data`),
+which alone converts and puts them; subscribed samples come in on Zenoh
+threads and are only handed to the loop. Every
 command goes through the bridge's CommandRouter, like a Zenoh query: the
 same validation (the protocol's `parse_command`), read-only mode and motion
 watchdog apply.
@@ -11,7 +12,8 @@ A topic nobody subscribes to costs next to nothing: each publisher has a
 Zenoh matching listener, and while it says no subscriber matches, the frame
 is neither converted nor put (its graph token stays, so `ros2 topic list`
 still shows it). The listener runs on a Zenoh thread and only sets a flag;
-the loop reads it per frame, so the first subscriber gets the next frame.
+the reader thread reads it per frame, so the first subscriber gets the
+next frame.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ class _Publisher:
         self.listener = None
 
     def on_matching(self, status) -> None:
-        # On a Zenoh thread: one attribute store, read by the loop per frame.
+        # On a Zenoh thread: one attribute store, read by the reader thread per frame.
         self.matching = status.matching
 
 
@@ -110,12 +112,19 @@ class Ros2Adapter:
         # other order could leave a stale "no one" after a newer "someone".
         p.matching = p.pub.matching_status.matching
         p.listener = p.pub.declare_matching_listener(p.on_matching)
-        self._publishers[e.topic] = p
+        # A new dict, not a change in place: the loop may be reading it (the
+        # status) while the reader thread declares the IMU's publishers.
+        self._publishers = {**self._publishers, e.topic: p}
         return p
 
     def _declare_imu(self) -> None:
         late = entity_plan(self._opts, self._zid, imu=True)[-2:]
         self._imu_pair = [self._declare_publisher(e) for e in late]
+        if self._closed:  # close() ran meanwhile on the loop and missed these
+            for p in self._imu_pair:
+                for ent in (p.listener, p.token, p.pub):
+                    with contextlib.suppress(Exception):
+                        ent.undeclare()
 
     @property
     def published(self) -> dict[str, int]:
@@ -136,7 +145,7 @@ class Ros2Adapter:
         self._tokens.append(self._session.liveliness().declare_token(e.token))
         self.received[e.topic] = 0
 
-    # --- publishing (on the loop, from Bridge._on_frames) -----------------
+    # --- publishing (on the bridge's serial reader thread) ----------------
 
     def on_data(self, d: McuData, rx_ns: int) -> None:
         if self._closed:
