@@ -36,7 +36,7 @@ from _pubsub import pubsub_pair
 TARGET_CPU_PCT = 3.0
 TARGET_RSS_MB = 80.0
 TARGET_IDLE_PCT = 0.3
-TARGET_VS_RELAY = 1.0
+TARGET_VS_RELAY = 1.15  # issue #23: the data path within 15 % of the like-for-like relay
 
 
 def frame_costs(count: int, before: str | None = None) -> list[dict]:

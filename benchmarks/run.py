@@ -146,41 +146,73 @@ MEASURES = {
 }
 
 
-def targets(res: dict) -> dict:
+#: Issue #23's command target: delivery and reply, p50 and p99, against the command relay.
+COMMAND_VS_RELAY = 1.15
+
+
+def _target(value, met, detail: str | None = None) -> dict:
+    t = {"value": value, "met": bool(met) and value is not None}
+    if detail:
+        t["detail"] = detail
+    return t
+
+
+def _ros2_targets(r2: dict) -> dict:
+    """The two ROS 2 cost targets, each against `run` beside it: the worst
+    of the firmware scenarios ros2.py ran (2025-11, and 2026-02 with its
+    IMU and /tf), met only if every scenario met it."""
+    scenarios = [r2] + ([r2["imu_tf"]] if isinstance(r2.get("imu_tf"), dict) else [])
     t = {}
+    for key, met_key, limit, what in (
+        ("no_reader_cpu_ratio", "no_reader_cpu_target_met", ros2.TARGET_NO_READER_CPU_RATIO, "no_reader"),
+        ("cpu_ratio", "cpu_target_met", ros2.TARGET_CPU_RATIO, "all_read"),
+    ):
+        values = [x.get(key) for x in scenarios]
+        worst = None if None in values else max(values)
+        detail = ", ".join(f"{name} {v}x" for name, v in zip(("2025-11", "2026-02 +tf"), values))
+        t[f"ros2_{what}_cpu_le_{limit:g}x_run"] = _target(
+            worst, worst is not None and all(x.get(met_key) for x in scenarios), detail)
+    return t
+
+
+def targets(res: dict) -> dict:
+    """Issue #23's targets, each a ratio against its baseline measured in
+    the same run; a target whose measure did not run is left out."""
+    from _common import ratio
+
+    t = {}
+    r2 = res.get("ros2")
+    if r2 and "error" not in r2:
+        t.update(_ros2_targets(r2))
     r = res.get("resources")
     if r and "error" not in r:
-        t["cpu_100hz_le_3pct"] = {"value": r["daemon_cpu_pct"], "met": r["cpu_target_met"]}
-        t["peak_rss_le_80mb"] = {"value": r["daemon_peak_rss_mb"], "met": r["rss_target_met"]}
-        t["idle_cpu_le_0.3pct"] = {"value": r["daemon_idle_cpu_pct"], "met": r["idle_target_met"]}
-        t["cpu_100hz_le_1.0x_relay_every_run"] = {"value": r["vs_relay_max"], "met": r["vs_relay_target_met"]}
-    lat = res.get("latency")
-    if lat and "error" not in lat:
-        for name, v in lat.items():
-            for q in ("p50", "p99"):
-                x = v[f"{q}_ratio"]
-                t[f"latency_{name}_{q}_within_2x_bare"] = {"value": x, "met": x is not None and x <= 2.0}
+        runs = ", ".join(f"{x['vs_relay']}x" for x in r["runs"])
+        t[f"data_cpu_100hz_le_{resources.TARGET_VS_RELAY:g}x_relay_every_run"] = _target(
+            r["vs_relay_max"], r["vs_relay_target_met"], f"daemon/relay per run: {runs}")
+    th = res.get("throughput")
+    if th and "error" not in th:
+        ours = th["sweeps"]["bridge_dropping"]["max_zero_loss_fps_first"]
+        relay = th["sweeps"]["relay_dropping"]["max_zero_loss_fps_first"]
+        t["loss_free_dropping_writer_ge_relay"] = _target(
+            ratio(ours, relay), ours >= relay, f"{ours:,} vs the relay's {relay:,} frames/s (first attempt)")
     q = res.get("query")
     if q and "error" not in q:
         for what in ("deliver", "reply"):
-            x = q[f"{what}_p50_ratio"]
-            t[f"query_{what}_p50_within_1.3x_bare"] = {"value": x, "met": x is not None and x <= 1.3}
-    r2 = res.get("ros2")
-    if r2 and "error" not in r2:
-        t["ros2_cpu_le_2x_plain"] = {"value": r2["cpu_ratio"], "met": r2["cpu_target_met"]}
-        t["ros2_odom_p50_le_1_5x_native"] = {"value": r2["odom_vs_native_p50"], "met": r2["latency_target_met"]}
-        x = r2["imu_tf"]
-        t["ros2_imu_tf_cpu_le_2x_plain"] = {"value": x["cpu_ratio"], "met": x["cpu_target_met"]}
-        t["ros2_imu_tf_odom_p50_le_1_5x_native"] = {"value": x["odom_vs_native_p50"], "met": x["latency_target_met"]}
-    th = res.get("throughput")
-    if th and "error" not in th:
-        t["zero_loss_ge_5000fps"] = {"value": th["max_zero_loss_fps"], "met": th["target_met"]}
+            for p in ("p50", "p99"):
+                # The command path's own key where query.py gives one, else
+                # the same ratio from its figures.
+                x = q.get(f"vs_relay_{what}_{p}_ratio")
+                if x is None:
+                    x = ratio(q["bridge"][what][f"{p}_us"], q["relay"][what][f"{p}_us"])
+                t[f"command_{what}_{p}_le_{COMMAND_VS_RELAY:g}x_relay"] = _target(
+                    x, x is not None and x <= COMMAND_VS_RELAY,
+                    f"{q['bridge'][what][f'{p}_us']} vs the relay's {q['relay'][what][f'{p}_us']} µs")
     return t
 
 
 def targets_render(t: dict) -> str:
-    rows = [[k, v["value"], "met" if v["met"] else "MISSED"] for k, v in t.items()]
-    return table("targets", ["target", "value", "result"], rows)
+    rows = [[k, v["value"], "met" if v["met"] else "MISSED", v.get("detail", "")] for k, v in t.items()]
+    return table("targets (issue #23: each against its baseline in this run)", ["target", "value", "result", "measured"], rows)
 
 
 def main(argv=None) -> int:
@@ -223,9 +255,9 @@ def main(argv=None) -> int:
         steal[name] = round(st1 - st0, 2) if st0 is not None and st1 is not None else None
         log(f"{name} done in {time.monotonic() - t0:.1f} s")
     t = targets(results)
+    results["targets"] = t  # (empty when no measure with a target ran)
     if t:
         print(targets_render(t))
-        results["targets"] = t
     results["meta"]["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     results["meta"]["machine"]["steal_s"] = steal
     results["meta"]["seconds"] = round(time.monotonic() - started, 1)

@@ -262,3 +262,87 @@ def test_dashboard_benchmark_writes_what_the_readme_block_reads(tmp_path):
     assert d["requests_outside_loopback"] == []
     text = " ".join(block_readme_dashboard(report.load(BENCH / "results.json", out)).split())
     assert f"**{d['page_fps']} frames/s**" in text and f"target at most {d['cpu_target_pct']:g} %" in text
+
+
+# --- the targets of issue #23 (benchmarks/run.py) ---------------------------------
+
+import run as bench_run  # noqa: E402
+from report_sections.run import block_targets  # noqa: E402
+
+ISSUE_23_TARGETS = {
+    "ros2_no_reader_cpu_le_1.1x_run",
+    "ros2_all_read_cpu_le_1.4x_run",
+    "data_cpu_100hz_le_1.15x_relay_every_run",
+    "loss_free_dropping_writer_ge_relay",
+    "command_deliver_p50_le_1.15x_relay",
+    "command_deliver_p99_le_1.15x_relay",
+    "command_reply_p50_le_1.15x_relay",
+    "command_reply_p99_le_1.15x_relay",
+}
+
+
+def _issue_23_results() -> dict:
+    """The committed results with the figures a run made since the #23
+    targets would hold too (the no-reader daemon of the ROS 2 measure)."""
+    res = copy.deepcopy(RESULTS)
+    for x in (res["ros2"], res["ros2"]["imu_tf"]):
+        x["no_reader_cpu_ratio"], x["no_reader_cpu_target_met"] = 1.05, True
+    return res
+
+
+def test_targets_are_exactly_the_issues_each_against_its_same_run_baseline():
+    res = _issue_23_results()
+    t = bench_run.targets(res)
+    assert set(t) == ISSUE_23_TARGETS
+    th = res["throughput"]["sweeps"]
+    ours, relay = th["bridge_dropping"]["max_zero_loss_fps_first"], th["relay_dropping"]["max_zero_loss_fps_first"]
+    assert t["loss_free_dropping_writer_ge_relay"]["value"] == round(ours / relay, 2)
+    assert t["loss_free_dropping_writer_ge_relay"]["met"] == (ours >= relay)
+    assert f"{ours:,}" in t["loss_free_dropping_writer_ge_relay"]["detail"]
+    q = res["query"]
+    for what in ("deliver", "reply"):
+        for p in ("p50", "p99"):
+            x = t[f"command_{what}_{p}_le_1.15x_relay"]
+            assert x["value"] == round(q["bridge"][what][f"{p}_us"] / q["relay"][what][f"{p}_us"], 2)
+            assert x["met"] == (x["value"] <= 1.15)
+    assert t["data_cpu_100hz_le_1.15x_relay_every_run"]["value"] == res["resources"]["vs_relay_max"]
+    assert t["ros2_all_read_cpu_le_1.4x_run"]["value"] == max(res["ros2"]["cpu_ratio"], res["ros2"]["imu_tf"]["cpu_ratio"])
+    # Only measures that ran have targets; none of the stale names is left.
+    assert set(bench_run.targets({"meta": {}, "resources": res["resources"]})) == {"data_cpu_100hz_le_1.15x_relay_every_run"}
+    assert not {"ros2_cpu_le_2x_plain", "cpu_100hz_le_1.0x_relay_every_run", "zero_loss_ge_5000fps"} & set(t)
+
+
+def test_each_target_is_met_only_within_its_threshold():
+    res = _issue_23_results()
+    r = res["resources"]
+    r["runs"] = [dict(r["runs"][0], vs_relay=1.1), dict(r["runs"][0], vs_relay=1.16)]
+    r["vs_relay_max"], r["vs_relay_target_met"] = 1.16, False
+    sw = res["throughput"]["sweeps"]
+    sw["bridge_dropping"]["max_zero_loss_fps_first"], sw["relay_dropping"]["max_zero_loss_fps_first"] = 40000, 20000
+    q = res["query"]
+    q["bridge"]["reply"]["p99_us"], q["relay"]["reply"]["p99_us"] = 1150.0, 1000.0
+    q["bridge"]["deliver"]["p50_us"], q["relay"]["deliver"]["p50_us"] = 1160.0, 1000.0
+    del q["vs_relay_deliver_p50_ratio"]  # (the committed file has it: then it is computed from the figures)
+    q["vs_relay_reply_p50_ratio"] = 0.99  # the command path's own key wins where query.py gives one
+    res["ros2"]["imu_tf"]["no_reader_cpu_ratio"], res["ros2"]["imu_tf"]["no_reader_cpu_target_met"] = 1.2, False
+    t = bench_run.targets(res)
+    assert t["data_cpu_100hz_le_1.15x_relay_every_run"] == {
+        "value": 1.16, "met": False, "detail": "daemon/relay per run: 1.1x, 1.16x"}
+    assert t["loss_free_dropping_writer_ge_relay"]["value"] == 2.0 and t["loss_free_dropping_writer_ge_relay"]["met"]
+    assert t["command_reply_p99_le_1.15x_relay"]["value"] == 1.15 and t["command_reply_p99_le_1.15x_relay"]["met"]
+    assert t["command_deliver_p50_le_1.15x_relay"]["value"] == 1.16 and not t["command_deliver_p50_le_1.15x_relay"]["met"]
+    assert t["command_reply_p50_le_1.15x_relay"]["value"] == 0.99
+    assert t["ros2_no_reader_cpu_le_1.1x_run"]["value"] == 1.2 and not t["ros2_no_reader_cpu_le_1.1x_run"]["met"]
+    # The targets table shows what each ratio was made of.
+    out = block_targets({"targets": t})
+    assert "daemon/relay per run: 1.1x, 1.16x" in out and "**missed**" in out and "40,000 vs the relay's 20,000" in out
+
+
+def test_ros2_conversion_rows_name_what_the_run_timed():
+    res = copy.deepcopy(RESULTS)
+    c = res["ros2"]["cdr_cost"]
+    assert "templates_us" not in c  # the committed run timed the templates as the bridge's encoding
+    assert "templates + reused buffers | " + fmt(c["ours_us"]) in block_ros2(res)
+    c["ours_us"], c["templates_us"] = 3.4, 21.9
+    out = block_ros2(res)
+    assert "precompiled layouts (the bridge) | 3.40" in out and "templates + reused buffers | 21.9" in out

@@ -61,24 +61,38 @@ def block_ros2(res: dict) -> str:
     if not r:
         return MISSING
     cpu, lat = [], []
+    # Results files since the no-reader daemon ran beside the other two have its column.
+    no_reader = any("no_reader_cpu_ratio" in x for _, x in _ros2_scenarios(r))
     for tag, x in _ros2_scenarios(r):
-        cpu.append([tag, _topics(x), pct(_cpu(x, "plain")), pct(_cpu(x, "ros2_native")), fmt(x.get("cpu_ratio")),
-                    _target(x, "cpu_ratio_target", "cpu_target_met")])
+        row = [tag, _topics(x), pct(_cpu(x, "plain")), pct(_cpu(x, "ros2_native")), fmt(x.get("cpu_ratio")),
+               _target(x, "cpu_ratio_target", "cpu_target_met")]
+        if no_reader:
+            row += [pct(_cpu(x, "ros2_no_reader")), fmt(x.get("no_reader_cpu_ratio")),
+                    _target(x, "no_reader_cpu_ratio_target", "no_reader_cpu_target_met")]
+        cpu.append(row)
         odom = x.get("ros2_odom") or {}
         lat.append([tag, *(f"{fmt(_lat(x, p))} / {fmt(_lat(x, p, 'p99_us'))}" for p in ("plain", "ros2_native", "ros2_odom")),
                     fmt(x.get("odom_vs_native_p50")), _target(x, "latency_ratio_target", "latency_target_met"),
                     f"{fmt(odom.get('unmatched'))} / {fmt(odom.get('stamp_mismatch'))}"])
     parts = [f"Daemon CPU, {_ros2_run(r)}:", "",
-             md_table(["scenario", "ROS topics", "CPU `run`", "CPU `run --ros2`", "`--ros2` / `run`", "target"], cpu,
-                      "lrrrrl"),
+             md_table(["scenario", "ROS topics", "CPU `run`", "CPU `run --ros2`", "`--ros2` / `run`", "target"]
+                      + (["CPU `run --ros2`, no ROS reader", "no reader / `run`", "target"] if no_reader else []), cpu,
+                      "lrrrrl" + ("rrl" if no_reader else "")),
              "", "Serial → subscriber latency, µs:", "",
              md_table(["scenario", "p50 / p99 `run` data", "p50 / p99 `--ros2` data", "p50 / p99 odom",
                        "odom / same daemon's data, p50", "target", "odom samples unmatched / stamp mismatches"], lat,
                       "lrrrrll")]
     c = r.get("cdr_cost")
     if c:
+        # The bridge's own encoding: precompiled layouts since the run that
+        # also timed the templates (`templates_us`); before it, the templates.
+        if "templates_us" in c:
+            ours = [["odom + joint_states + system, precompiled layouts (the bridge)", fmt(c.get("ours_us"))],
+                    ["the same with rosbags templates + reused buffers", fmt(c.get("templates_us"))]]
+        else:
+            ours = [["odom + joint_states + system, templates + reused buffers", fmt(c.get("ours_us"))]]
         parts += ["", md_table([f"per-frame conversion cost, {fmt(c.get('frames'))} frames in-process", "µs per frame"], [
-            ["odom + joint_states + system, templates + reused buffers", fmt(c.get("ours_us"))],
+            *ours,
             ["the same with rosbags serialize_cdr (fresh buffers)", fmt(c.get("serialize_cdr_us"))],
             ["native path: msgspec JSON encode of the McuData", fmt(c.get("json_us"))],
         ])]

@@ -28,4 +28,7 @@ def block_targets(res: dict) -> str:
     if not t:
         return MISSING
     rows = [[f"`{k}`", fmt(v["value"]), "met" if v["met"] else "**missed**"] for k, v in t.items()]
+    if any("detail" in v for v in t.values()):  # what each ratio was made of (results files since the #23 targets)
+        rows = [row + [v.get("detail", "")] for row, v in zip(rows, t.values())]
+        return md_table(["target", "this run", "result", "measured in this run"], rows, "lrll")
     return md_table(["target", "this run", "result"], rows, "lrl")
