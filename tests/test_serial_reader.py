@@ -311,3 +311,66 @@ async def test_a_bug_in_the_read_path_ends_the_link_with_it():
     finally:
         os.close(master)
         os.close(slave)
+
+
+# --- a stall is the reader's to tell -------------------------------------------
+
+
+async def test_frames_streaming_wake_the_status_loop_for_nothing_but_its_interval():
+    """The stall deadline is no wake-up on the loop any more: while frames
+    stream, the status loop (10 s interval here) does not wake at all over
+    a window of 150 frames (it woke every 0.5 s to look for a stall)."""
+    async with VirtualMcu(seed=57, rate_hz=100) as mcu, RunningBridge(mcu.path, status_interval=10.0) as rb:
+        await rb.wait_connected()
+        link = rb.bridge.link
+        await until(lambda: link.telemetry_since_connect, 10, "telemetry")
+        wakes = []
+        real = rb.bridge.reporter.poll_links
+
+        def counting() -> None:
+            wakes.append(link.decoder.frames["D"])
+            real()
+
+        rb.bridge.reporter.poll_links = counting
+        start = link.decoder.frames["D"]
+        await until(lambda: link.decoder.frames["D"] >= start + 150, 15, "150 more frames")
+        assert wakes == [], wakes
+        assert not rb.bridge.reporter.stalled
+
+
+async def test_a_stall_is_told_while_only_garbage_comes():
+    """Bytes that hold no frame are no telemetry: the reader tells the stall
+    all the same, about STALL_AFTER after the last frame, and the next
+    frame ends it."""
+    from mcu_bridge.daemon.status_reporter import STALL_AFTER
+
+    master, slave, path = raw_pty()
+    rng = random.Random(58)
+    try:
+        async with RunningBridge(path, motion_timeout=0, status_interval=10.0) as rb:
+            await until(lambda: rb.bridge.link is not None and rb.bridge.link.connected, 5, "the link open")
+            link = rb.bridge.link
+            with rb.subscribe("status") as sub:
+                for seq in range(5):
+                    os.write(master, encode_frame(random_data(rng, seq)))
+                await until(lambda: link.decoder.frames["D"] == 5, 5, "5 frames")
+                garbage = bytes(rng.randrange(0, 0xAA) for _ in range(64))  # no header byte in it
+                deadline = asyncio.get_running_loop().time() + 5
+                while True:
+                    assert asyncio.get_running_loop().time() < deadline, "no stall told within 5 s of garbage"
+                    os.write(master, garbage)
+                    try:
+                        st = json.loads((await sub.next(0.05)).payload.to_bytes())
+                    except asyncio.TimeoutError:
+                        continue
+                    if st["stalled"]:
+                        break
+                assert STALL_AFTER <= st["last_frame_age_s"] < STALL_AFTER + 1.0, st["last_frame_age_s"]
+                assert st["bytes_discarded"] > 0 and st["frames"]["D"] == 5
+                os.write(master, encode_frame(random_data(rng, 5)))
+                while st["stalled"]:
+                    st = json.loads((await sub.next(5)).payload.to_bytes())
+                assert st["frames"]["D"] == 6
+    finally:
+        os.close(master)
+        os.close(slave)

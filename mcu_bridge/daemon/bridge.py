@@ -60,7 +60,7 @@ from .prefix_guard import PrefixGuard
 from .publisher import FramePublisher
 from .router import STOP, CommandRouter
 from .serial_link import SerialLink
-from .status_reporter import StatusReporter
+from .status_reporter import STALL_AFTER, StatusReporter
 
 log = logging.getLogger(__name__)
 
@@ -181,6 +181,9 @@ class Bridge:
             silence_timeout=cfg.silence_timeout,
             # Stop on every connect; a read-only bridge only watches.
             connect_command=None if cfg.read_only else STOP.encode(),
+            # The reader tells the status of a stall, just past it (no early, empty wake-up).
+            on_quiet=self.reporter.dirty.set,
+            quiet_after=STALL_AFTER + 0.01,
         )
         self.router = CommandRouter(
             self.link.send,

@@ -161,7 +161,7 @@ class _SerialTransport(serial_asyncio.SerialTransport):
         if self._reader is None and not self._closing:
             link = self._protocol.link
             try:
-                self._reader = _Reader(self._serial.fd, link._on_bytes, self._reader_ended, self._loop)
+                self._reader = _Reader(self._serial.fd, link, self._reader_ended, self._loop)
                 self._reader.start()
             except (OSError, RuntimeError) as e:  # out of fds or threads: a link that cannot read is down
                 self._reader = None
@@ -195,13 +195,14 @@ class _Reader:
 
     It polls a duplicate of the port's fd (its own: closing the port
     cannot make it read a recycled fd number) and a wake-up pipe, reads
-    what came, and calls `on_bytes` with it, on this thread. It ends when
-    `stop()` is called (from the loop) or when the port fails; then, on
-    the loop, `on_end(exc, fault)` (unless stopped) and `done` is set.
-    Nothing else of the loop is touched per read."""
+    what came, and hands it to the link (`_on_bytes`), on this thread. A
+    poll that times out is how it sees the MCU go quiet (the link's
+    `on_quiet`). It ends when `stop()` is called (from the loop) or when
+    the port fails; then, on the loop, `on_end(exc, fault)` (unless
+    stopped) and `done` is set. Nothing of the loop is touched per read."""
 
-    def __init__(self, fd: int, on_bytes: Callable[[bytes], None], on_end, loop: asyncio.AbstractEventLoop) -> None:
-        self._on_bytes = on_bytes
+    def __init__(self, fd: int, link: SerialLink, on_end, loop: asyncio.AbstractEventLoop) -> None:
+        self._link = link
         self._on_end = on_end
         self._loop = loop
         self._stopping = False
@@ -238,12 +239,18 @@ class _Reader:
             poller = select.poll()
             poller.register(fd, select.POLLIN)
             poller.register(self._wake_r, select.POLLIN)
-            wait, read, on_bytes = poller.poll, os.read, self._on_bytes
+            link = self._link
+            wait, read, on_bytes = poller.poll, os.read, link._on_bytes
+            # While the link waits to see whether the MCU went quiet, poll()
+            # times out when it would have; else at the idle period.
+            quiet_ms = max(1, round(link.quiet_after * 1000)) if link.on_quiet is not None else READER_POLL_MS
             while True:
-                ready = wait(READER_POLL_MS)
+                ready = wait(READER_POLL_MS if link._quiet_told else quiet_ms)
                 if self._stopping:
                     break
                 if not ready:
+                    if link.on_quiet is not None:
+                        link._check_quiet()
                     continue
                 try:
                     data = read(fd, READ_SIZE)
@@ -308,10 +315,20 @@ class SerialLink:
         silence_timeout: float = 0.0,
         min_backoff: float = 0.05,
         connect_command: bytes | None = None,
+        on_quiet: Callable[[], None] | None = None,
+        quiet_after: float = 0.5,
     ) -> None:
         self.port = port
         self.on_frames = on_frames
         self.on_state = on_state
+        #: Called on the loop once no frame has come for `quiet_after`
+        #: seconds since the last one (or since the connect), and again only
+        #: after a frame came: the reader thread tells, so nothing on the
+        #: loop has to wake up while frames stream to look for a stall.
+        self.on_quiet = on_quiet
+        self.quiet_after = quiet_after
+        self._quiet_told = False  # (the reader thread's)
+        self._loop_of_reader: asyncio.AbstractEventLoop | None = None
         self.max_backoff = max_backoff
         self.min_backoff = min_backoff
         self.write_timeout = write_timeout
@@ -353,7 +370,23 @@ class SerialLink:
         frames = self.decoder.feed(data)
         if frames:
             self.last_frame_time = time.monotonic()
+            self._quiet_told = False
             self.on_frames(frames, rx_ns)
+        elif self.on_quiet is not None and not self._quiet_told:
+            self._check_quiet()  # bytes, but no frame among them
+
+    def _check_quiet(self) -> bool:
+        """On the reader thread: tell the loop (once) that no frame came
+        for `quiet_after`. True if it was told, now or before."""
+        if not self._quiet_told:
+            last = self.last_frame_time or self.connected_since
+            if last is None or time.monotonic() - last <= self.quiet_after:
+                return False
+            self._quiet_told = True
+            loop = self._loop_of_reader
+            with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+                loop.call_soon_threadsafe(self.on_quiet)
+        return True
 
     # --- writing ----------------------------------------------------------
 
@@ -543,6 +576,8 @@ class SerialLink:
         self.tried.set()
         self.connected_since = time.monotonic()
         self.last_frame_time = None
+        self._quiet_told = False
+        self._loop_of_reader = asyncio.get_running_loop()
         self.last_error = None
         log.info("serial link up on %s", device)
         writer = asyncio.create_task(self._writer(transport, protocol), name="serial-writer")

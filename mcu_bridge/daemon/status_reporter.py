@@ -1,10 +1,11 @@
 """StatusReporter: what the bridge says about itself on `<prefix>/status`.
 
 It builds the `BridgeStatus` document from the bridge's parts and publishes
-it on every change and at least every `status_interval` seconds. Two of
-the things it reports it watches itself, since no event tells of them: the
-serial link going quiet (stalled, after STALL_AFTER without a frame) and
-the session's Zenoh links coming and going.
+it on every change and at least every `status_interval` seconds. The
+serial link going quiet (stalled, after STALL_AFTER without a frame) is
+told by the link's reader thread (`SerialLink.on_quiet`), so nothing here
+wakes up while frames stream; the session's Zenoh links coming and going
+it watches itself, since no event tells of them.
 
 Everyone else says "something changed" through `dirty`.
 """
@@ -142,9 +143,10 @@ class StatusReporter:
         """Publish on change, and at least every `status_interval` seconds.
 
         It sleeps until the next moment something can change without an
-        event telling it (the periodic publication, the link counting as
-        stalled, a Zenoh link to poll), not on a fixed tick: idle, a bridge
-        with no Zenoh links to watch wakes once per interval."""
+        event telling it (the periodic publication, a Zenoh link to poll),
+        not on a fixed tick: idle or streaming, a bridge with no Zenoh
+        links to watch wakes once per interval. A stall is an event: the
+        link's reader tells it (`dirty`), STALL_AFTER after the last frame."""
         interval = self._cfg.status_interval
         # Zenoh links come and go without an event in the Python API: poll
         # them where links are expected. (The start window that the first
@@ -158,10 +160,6 @@ class StatusReporter:
             if poll is not None:
                 wake = min(wake, now + poll)
             link = self._bridge.link
-            if link is not None and link.connected and not self.stalled:
-                last = link.last_frame_time or link.connected_since
-                if last is not None:
-                    wake = min(wake, last + STALL_AFTER + 0.01)  # just past it: no early, empty wake-up
             if not dirty.is_set() and wake > now:
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(wake - now):
