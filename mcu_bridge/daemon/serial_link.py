@@ -625,11 +625,17 @@ class SerialLink:
         if reader is None:
             return
         reader.stop()  # (the transport stopped it already when it closed)
-        with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
+        try:
             await asyncio.wait_for(asyncio.shield(reader.done), READER_JOIN_TIMEOUT)
-        if not reader.done.done():
+        except asyncio.TimeoutError:
             # Two readers on one decoder would corrupt it: end the link instead.
-            raise RuntimeError(f"the serial reader thread did not end within {READER_JOIN_TIMEOUT} s")
+            raise RuntimeError(f"the serial reader thread did not end within {READER_JOIN_TIMEOUT} s") from None
+        except asyncio.CancelledError:
+            # Cancelled (the shutdown): the thread ends within a read; give
+            # it that moment, bounded, then end cancelled, as asked.
+            with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.shield(reader.done), 1.0)
+            raise
 
     @property
     def telemetry_since_connect(self) -> bool:
