@@ -30,7 +30,8 @@ daemon exits.
 stamps each frame's way through the thread that reads the serial port
 instead, in that thread's CPU time (time.thread_time_ns: what each stage
 costs, not how long it waited). In a daemon with a serial reader thread
-(serial_link._Reader): its poll() in and out, FrameDecoder.feed in and
+(serial_link._Reader): its reads (os.read, in and out: while frames
+stream they block) and its poll() in and out, FrameDecoder.feed in and
 out, FramePublisher.on_frames in and out, and the put (FramePublisher._put)
 in and out. In older daemons, which read on the event loop: the
 selector's select() in and out, the transport's read callback in and out,
@@ -48,6 +49,7 @@ import functools
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -182,7 +184,19 @@ def install_frames() -> None:
 
     n = _note_cpu
     if hasattr(serial_link, "_Reader"):  # the read path on a thread of its own
-        serial_link.select = types.SimpleNamespace(poll=_StampedPoll, POLLIN=select.POLLIN)
+        serial_link.select = types.SimpleNamespace(**{**vars(select), "poll": _StampedPoll})
+        real_read = os.read
+
+        def read(fd, size):
+            if threading.current_thread().name != "serial-reader":
+                return real_read(fd, size)
+            n("tread_in")
+            try:
+                return real_read(fd, size)
+            finally:
+                n("tread_out")
+
+        serial_link.os = types.SimpleNamespace(**{**vars(os), "read": read})
     else:  # the read path on the event loop
         _wrap(selectors.EpollSelector, "select", before="select_in", after="select_out", note=n)
         _wrap(serial_link._SerialTransport, "_read_ready", before="read_in", after="read_out", note=n)
@@ -191,6 +205,23 @@ def install_frames() -> None:
     if publisher is not None:  # the frame publisher, bound by the Bridge at its start
         _wrap(publisher.FramePublisher, "on_frames", before="frames_in", after="frames_out", note=n)
         _wrap(publisher.FramePublisher, "_put", before="put_in", after="put_out", note=n)
+        declare = publisher.FramePublisher.declare
+
+        def stamped_declare(self, *a, **kw):
+            declare(self, *a, **kw)
+            put = getattr(self, "_data_put", None)  # McuData's put, called directly where it never blocks
+            if put is not None:
+
+                def data_put(*pa, **pkw):
+                    n("put_in")
+                    try:
+                        return put(*pa, **pkw)
+                    finally:
+                        n("put_out")
+
+                self._data_put = data_put
+
+        publisher.FramePublisher.declare = stamped_declare
     else:  # older daemons: the Bridge itself
         _wrap(bridge.Bridge, "_on_frames", before="frames_in", after="frames_out", note=n)
         _wrap(bridge.Bridge, "_put", before="put_in", after="put_out", note=n)
@@ -211,7 +242,17 @@ LOOP_SPANS = [
     ("after the put, back out of the read callback", "put_out", "read_out"),
     ("asyncio: back to the next select()", "read_out", "select_in"),
 ]
-# ... and through the serial reader thread.
+# ... through the serial reader thread while frames stream (one blocking read per chunk) ...
+READ_SPANS = [
+    ("os.read: waiting for the port, and the wake-up", "tread_in", "tread_out"),
+    ("the hand-over to the decoder", "tread_out", "feed_in"),
+    ("FrameDecoder.feed", "feed_in", "feed_out"),
+    ("decoder -> on_frames", "feed_out", "frames_in"),
+    ("JSON encode, sequence, attachment", "frames_in", "put_in"),
+    ("Zenoh put", "put_in", "put_out"),
+    ("after the put, back to the next read", "put_out", "tread_in"),
+]
+# ... and through a reader thread that polled before each read (the first of them).
 THREAD_SPANS = [
     ("poll(): waiting for the port, and the wake-up", "poll_in", "poll_out"),
     ("os.read and the hand-over to the decoder", "poll_out", "feed_in"),
@@ -227,12 +268,17 @@ def frame_profile(stamps: list, skip: int = 50) -> list[dict]:
     """Per-stage CPU medians (us) over the frames that went the whole way
     (one wait, one read, exactly one put, back to the next wait), after the
     first `skip`. The read path is the reader thread's where the stamps
-    have poll(), else the event loop's."""
+    have its reads or its poll(), else the event loop's."""
+    import collections
     import statistics
 
-    threaded = any(stage == "poll_in" for stage, _ in stamps)
-    wait_in, wait_out, whole = ("poll_in", "poll_out", "frames_out") if threaded else ("select_in", "select_out", "read_out")
-    spans = THREAD_SPANS if threaded else LOOP_SPANS
+    counts = collections.Counter(stage for stage, _ in stamps)
+    if counts["tread_in"] and counts["poll_in"] < counts["tread_in"] / 2:  # blocking reads on the reader thread
+        wait_in, wait_out, whole, spans = "tread_in", "tread_out", "frames_out", READ_SPANS
+    elif counts["poll_in"]:  # a poll() before each read on the reader thread
+        wait_in, wait_out, whole, spans = "poll_in", "poll_out", "frames_out", THREAD_SPANS
+    else:  # the event loop's read callback
+        wait_in, wait_out, whole, spans = "select_in", "select_out", "read_out", LOOP_SPANS
     frames = []
     cur: dict = {}
     prev_wait: tuple | None = None

@@ -14,7 +14,9 @@ import json
 import logging
 import os
 import random
+import select
 import threading
+import types
 
 import pytest
 from harness import RunningBridge, query, raw_pty, until
@@ -174,9 +176,24 @@ async def test_status_counters_are_exact_after_a_stream_with_garbage(monkeypatch
         async with RunningBridge(path, motion_timeout=0, data_congestion="block") as rb:
             await until(lambda: rb.bridge.link is not None and rb.bridge.link.connected, 5, "the link open")
             with rb.subscribe("data", maxlen=len(stream)) as sub:
+                # A put made before the subscription reached the bridge is
+                # not delivered: marker frames until one arrives, first.
+                marker = 10**9
+                while True:
+                    os.write(master, encode_frame(random_data(rng, marker)))
+                    try:
+                        if json.loads((await sub.next(0.5)).payload.to_bytes())["response_time"] == marker:
+                            break
+                    except asyncio.TimeoutError:
+                        pass
+                await until(lambda: sum(rb.bridge.link.decoder.frames.values()) == rb.bridge.publisher.frames_published,
+                            5, "the markers published")
+                sub._items.clear()
+                chunks.clear()
+                before = dict(rb.bridge.link.decoder.frames), rb.bridge.publisher.frames_published
                 writer = threading.Thread(target=_write_all, args=(master, stream, rng.randrange(2**32)), daemon=True)
                 writer.start()
-                await until(lambda: rb.bridge.link.bytes_in >= len(stream), 15, "the whole stream read")
+                await until(lambda: b"".join(chunks).endswith(stream), 15, "the whole stream read")
                 writer.join(5)
                 ref = FrameDecoder()
                 frames = [f for c in chunks for f in ref.feed(c)]
@@ -185,13 +202,13 @@ async def test_status_counters_are_exact_after_a_stream_with_garbage(monkeypatch
                 while len(got) < len(data_frames):
                     got.append(json.loads((await sub.next(5)).payload.to_bytes())["response_time"])
             assert got == [f.response_time for f in data_frames]
-            await until(lambda: rb.bridge.publisher.frames_published == len(frames), 5, "every frame published")
+            await until(lambda: rb.bridge.publisher.frames_published - before[1] == len(frames), 5, "every frame published")
             ok, status = await query(rb.session, f"{rb.prefix}/status")
             assert ok
             assert b"".join(chunks) == stream
-            assert status["frames"] == dict(ref.frames)
+            assert {k: v - before[0][k] for k, v in status["frames"].items()} == dict(ref.frames)
             assert (status["bytes_discarded"], status["resyncs"]) == (ref.bytes_discarded, ref.resyncs)
-            assert status["frames_published"] == len(frames) == sum(ref.frames.values())
+            assert status["frames_published"] - before[1] == len(frames) == sum(ref.frames.values())
             assert status["publishes_dropped"] == 0
             assert ref.frames["D"] >= 600 and ref.bytes_discarded > 0
             assert {k: v for k, v in ref.frames.items() if k != "D"} != {"S": 0, "P": 0, "G": 0}
@@ -372,5 +389,53 @@ async def test_a_stall_is_told_while_only_garbage_comes():
                     st = json.loads((await sub.next(5)).payload.to_bytes())
                 assert st["frames"]["D"] == 6
     finally:
+        os.close(master)
+        os.close(slave)
+
+
+async def test_while_frames_stream_the_reader_blocks_in_read_not_in_poll(monkeypatch):
+    """One system call per chunk, as the shortest relay makes: while bytes
+    keep coming the reader blocks in read() (VTIME bounds it) and polls
+    only once it has gone a VTIME without any."""
+    from mcu_bridge.daemon import serial_link
+
+    polls = []
+
+    class CountingPoll:
+        def __init__(self) -> None:
+            self._p = select.poll()
+
+        def register(self, *a) -> None:
+            self._p.register(*a)
+
+        def poll(self, *a):
+            polls.append(a)
+            return self._p.poll(*a)
+
+    monkeypatch.setattr(serial_link, "select", types.SimpleNamespace(**{**vars(select), "poll": CountingPoll}))
+    master, slave, path = raw_pty()
+    rng = random.Random(59)
+    frames = [encode_frame(random_data(rng, i)) for i in range(300)]
+    stop = threading.Event()
+
+    def paced():
+        for f in frames:  # about 1 kHz, one frame per write
+            if stop.wait(0.001):
+                return
+            os.write(master, f)
+
+    try:
+        link = RecordingLink(path)
+        async with running(link):
+            writer = threading.Thread(target=paced, daemon=True)
+            writer.start()
+            await until(lambda: len(link.delivered) == len(frames), 15, "every frame read")
+            writer.join(5)
+        assert len(link.chunks) >= 100  # (the writer's pace, whatever the machine's load merges)
+        # The first poll waits for the first bytes; a loaded machine's pause
+        # over a VTIME between two writes costs one more.
+        assert len(polls) <= 1 + len(link.chunks) // 10, (len(polls), len(link.chunks))
+    finally:
+        stop.set()
         os.close(master)
         os.close(slave)

@@ -21,8 +21,10 @@ import asyncio
 import collections
 import contextlib
 import logging
+import math
 import os
 import select
+import termios
 import threading
 import time
 from collections.abc import Callable
@@ -51,6 +53,9 @@ READER_POLL_MS = 1000
 READER_JOIN_TIMEOUT = 5.0
 #: Bytes read at most per read: fewer wake-ups at high rates.
 READ_SIZE = 65536
+#: While bytes come, a blocking read returns after this long without any
+#: (deciseconds, the tty's VTIME): how late a stop may be noticed then.
+VTIME_DECISECONDS = 1
 
 
 class NotConnected(Exception):
@@ -193,20 +198,30 @@ class _SerialTransport(serial_asyncio.SerialTransport):
 class _Reader:
     """The serial read path, on a thread of its own.
 
-    It polls a duplicate of the port's fd (its own: closing the port
-    cannot make it read a recycled fd number) and a wake-up pipe, reads
-    what came, and hands it to the link (`_on_bytes`), on this thread. A
-    poll that times out is how it sees the MCU go quiet (the link's
+    It reads a file description of its own on the port (opened anew, so
+    closing the port cannot make it read a recycled fd number, and its
+    blocking mode is its own) and hands what came to the link
+    (`_on_bytes`), on this thread. Nothing of the loop is touched per read.
+
+    While bytes come it makes one blocking read per chunk, as the shortest
+    relay does: a read returns with what came, or after VTIME (0.1 s) with
+    nothing (VMIN 0). Then it waits in poll() on the port and a wake-up
+    pipe instead, until bytes come again: idle, it costs nothing, and
+    `stop()` wakes it at once (while streaming, within a read). A poll
+    that times out is how it sees the MCU go quiet (the link's
     `on_quiet`). It ends when `stop()` is called (from the loop) or when
     the port fails; then, on the loop, `on_end(exc, fault)` (unless
-    stopped) and `done` is set. Nothing of the loop is touched per read."""
+    stopped) and `done` is set."""
 
     def __init__(self, fd: int, link: SerialLink, on_end, loop: asyncio.AbstractEventLoop) -> None:
         self._link = link
         self._on_end = on_end
         self._loop = loop
         self._stopping = False
-        self._fd = os.dup(fd)
+        self._fd, own = _reopen(fd)
+        #: Whether reads may block (a file description of its own, VMIN 0
+        #: and VTIME set on the tty), else it only polls.
+        self._can_block = own and _set_read_timeout(self._fd, VTIME_DECISECONDS)
         self._wake_r, self._wake_w = os.pipe()
         #: Set on the loop once the thread has ended and closed its fds.
         self.done: asyncio.Future = loop.create_future()
@@ -240,12 +255,27 @@ class _Reader:
             poller.register(fd, select.POLLIN)
             poller.register(self._wake_r, select.POLLIN)
             link = self._link
-            wait, read, on_bytes = poller.poll, os.read, link._on_bytes
-            # While the link waits to see whether the MCU went quiet, poll()
-            # times out when it would have; else at the idle period.
-            quiet_ms = max(1, round(link.quiet_after * 1000)) if link.on_quiet is not None else READER_POLL_MS
-            while True:
-                ready = wait(READER_POLL_MS if link._quiet_told else quiet_ms)
+            read, on_bytes = os.read, link._on_bytes
+            streaming = False  # reading blocking, while bytes come
+            while not self._stopping:
+                if streaming:
+                    try:
+                        data = read(fd, READ_SIZE)
+                    except OSError as e:  # EIO: the device went away
+                        exc = serial.SerialException(f"read failed: {e.strerror or e}")
+                        break
+                    if data:
+                        on_bytes(data)
+                        continue
+                    # Nothing for VTIME, or the end of file: a hung-up tty
+                    # says so at once.
+                    if _hung_up(fd):
+                        exc = serial.SerialException("device disconnected (end of file)")
+                        break
+                    streaming = False
+                    os.set_blocking(fd, False)
+                    continue
+                ready = poller.poll(self._poll_timeout_ms())
                 if self._stopping:
                     break
                 if not ready:
@@ -256,13 +286,16 @@ class _Reader:
                     data = read(fd, READ_SIZE)
                 except (BlockingIOError, InterruptedError):
                     continue
-                except OSError as e:  # EIO: the device went away
+                except OSError as e:
                     exc = serial.SerialException(f"read failed: {e.strerror or e}")
                     break
                 if not data:
                     exc = serial.SerialException("device disconnected (end of file)")
                     break
                 on_bytes(data)
+                if self._can_block:
+                    streaming = True
+                    os.set_blocking(fd, True)
         except BaseException as e:  # a bug in the read path: it must not end silently
             exc, fault = e, True
         finally:
@@ -274,6 +307,14 @@ class _Reader:
             with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
                 self._loop.call_soon_threadsafe(self._ended, exc, fault)
 
+    def _poll_timeout_ms(self) -> int:
+        """Until the link would count the MCU as quiet, or the idle period."""
+        link = self._link
+        if link.on_quiet is None or link._quiet_told:
+            return READER_POLL_MS
+        last = link.last_frame_time or link.connected_since or time.monotonic()
+        return max(1, min(READER_POLL_MS, math.ceil((last + link.quiet_after - time.monotonic()) * 1000) + 1))
+
     def _ended(self, exc: BaseException | None, fault: bool) -> None:
         with contextlib.suppress(OSError):
             os.close(self._wake_w)
@@ -282,6 +323,44 @@ class _Reader:
             self._on_end(exc, fault)
         if not self.done.done():
             self.done.set_result(None)
+
+
+def _reopen(fd: int) -> tuple[int, bool]:
+    """(fd, own): a new file description on the file open at `fd`
+    (Linux's /proc/self/fd), whose blocking mode is its own, not the
+    transport's, which must never block; where that cannot be had, a
+    duplicate of `fd` (own False: then the reader only polls)."""
+    try:
+        new = os.open(f"/proc/self/fd/{fd}", os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return os.dup(fd), False
+    if os.path.sameopenfile(new, fd):
+        return new, True
+    os.close(new)  # (not the same file: never read another one)
+    return os.dup(fd), False
+
+
+def _set_read_timeout(fd: int, deciseconds: int) -> bool:
+    """VMIN 0 and VTIME on the tty, so a blocking read returns after
+    `deciseconds` without bytes. They bear on blocking reads only, which
+    only the reader makes (the transport's fd is non-blocking). False if
+    the fd is no tty."""
+    try:
+        attrs = termios.tcgetattr(fd)
+        attrs[6][termios.VMIN] = 0
+        attrs[6][termios.VTIME] = deciseconds
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (termios.error, OSError):
+        return False
+    return True
+
+
+def _hung_up(fd: int) -> bool:
+    """After a read that returned nothing: whether the tty was hung up (the
+    device went away) rather than the read timed out."""
+    p = select.poll()
+    p.register(fd, select.POLLIN)
+    return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in p.poll(0))
 
 
 def _name_thread(name: bytes) -> None:
