@@ -29,7 +29,7 @@ import msgspec
 import zenoh
 
 from ..protocol import FRAME_KEY, McuData, McuSerialNumber
-from .zenoh_glue import JSON, attachment
+from .zenoh_glue import ATTACHMENT, JSON, attachment
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
 log = logging.getLogger(__name__)
@@ -49,8 +49,12 @@ class FramePublisher:
         self.frames_published = 0
         self.publishes_dropped = 0
         self._status = status  # the StatusReporter: its stall flag, its change event
-        self._seq: dict[str, int] = {}
-        self._encoder = msgspec.json.Encoder()
+        self._seq: dict[str, int] = {}  # per key, but McuData's: _data_seq
+        self._data_seq = 0
+        self._encode = msgspec.json.Encoder().encode
+        #: The put of <prefix>/data while its puts never block ("drop"): the
+        #: usual frame's whole way, with nothing looked up per frame.
+        self._data_put = None
         # Replaced whole, never changed in place: the reader thread may be
         # looking at them while the loop declares or undeclares.
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -74,48 +78,60 @@ class FramePublisher:
             if mode == "block":
                 blocking.add(key)
         self._blocking = frozenset(blocking)
-        self._publishers = publishers  # last: the reader publishes from here on
+        self._publishers = publishers  # the reader publishes from here on
+        if "data" not in blocking:
+            self._data_put = publishers["data"].put
 
     def on_frames(self, frames: list, rx_ns: int) -> None:
         """On the serial reader thread: publish, and hand reply frames to the loop."""
-        publishers = self._publishers
         replies = None
-        if not publishers:  # Zenoh not up yet: replies still reach the router
-            replies = [f for f in frames if type(f) is not McuData]
-        else:
-            ros2 = self.ros2
-            blocking = self._blocking
-            encode = self._encoder.encode
-            seqs = self._seq
-            for frame in frames:
-                key = FRAME_KEY[type(frame)]
-                seq = seqs.get(key, 0) + 1
-                seqs[key] = seq
-                att = attachment(seq, rx_ns)
-                if key in blocking:
-                    if self._pool_submitted - self._pool_done >= MAX_PENDING_PUTS:
-                        # A subscriber that blocks "block" puts for good must not
-                        # make the bridge's memory grow: beyond the bound, drop.
-                        self.publishes_dropped += 1
-                    else:
-                        self._pool_submitted += 1
-                        self._put_pool.submit(self._put_pooled, publishers[key], encode(frame), att)
-                        self.frames_published += 1
-                else:
-                    self._put(publishers[key], encode(frame), att)
+        data_put = self._data_put
+        for frame in frames:
+            if type(frame) is McuData:
+                if data_put is not None:  # the usual frame: a put that never blocks, right here
+                    self._data_seq = seq = self._data_seq + 1
+                    try:
+                        data_put(self._encode(frame), attachment=ATTACHMENT % (seq, rx_ns))
+                    except Exception as e:  # a closing session must not kill the reader
+                        log.debug("put failed: %s", e)
                     self.frames_published += 1
-                if key == "data":
-                    if ros2 is not None:
-                        ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
-                elif replies is None:
-                    replies = [frame]
-                else:
-                    replies.append(frame)
-        if replies or self._status.stalled:
+                elif self._publishers:
+                    self._data_seq += 1
+                    self._publish(frame, "data", self._data_seq, rx_ns)
+                if self.ros2 is not None:
+                    self.ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
+                continue
+            if self._publishers:  # (Zenoh not up yet: replies still reach the router)
+                key = FRAME_KEY[type(frame)]
+                seq = self._seq[key] = self._seq.get(key, 0) + 1
+                self._publish(frame, key, seq, rx_ns)
+            if replies is None:
+                replies = [frame]
+            else:
+                replies.append(frame)
+        if replies is not None or self._status.stalled:
             try:
                 self.loop.call_soon_threadsafe(self._on_loop, replies)
             except RuntimeError:
                 pass  # the loop is closed: shutting down
+
+    def _publish(self, frame, key: str, seq: int, rx_ns: int) -> None:
+        """Every frame but the usual one: its key's congestion control decides."""
+        pub = self._publishers.get(key)
+        if pub is None:  # undeclared meanwhile (the shutdown)
+            return
+        att = attachment(seq, rx_ns)
+        if key in self._blocking:
+            if self._pool_submitted - self._pool_done >= MAX_PENDING_PUTS:
+                # A subscriber that blocks "block" puts for good must not
+                # make the bridge's memory grow: beyond the bound, drop.
+                self.publishes_dropped += 1
+                return
+            self._pool_submitted += 1
+            self._put_pool.submit(self._put_pooled, pub, self._encode(frame), att)
+        else:
+            self._put(pub, self._encode(frame), att)
+        self.frames_published += 1
 
     def _on_loop(self, replies: list | None) -> None:
         """On the loop, for a chunk that had reply frames or ended a stall."""
@@ -147,7 +163,8 @@ class FramePublisher:
             await asyncio.wait_for(asyncio.to_thread(self._put_pool.shutdown, wait=True, cancel_futures=True), timeout)
 
     def undeclare(self) -> None:
-        publishers, self._publishers = self._publishers, {}  # first: the reader stops publishing
+        self._data_put = None  # first: the reader stops publishing
+        publishers, self._publishers = self._publishers, {}
         for pub in publishers.values():
             with contextlib.suppress(Exception):
                 pub.undeclare()

@@ -25,10 +25,14 @@ def on_loop(loop: asyncio.AbstractEventLoop, handler, *args):
     return callback
 
 
+#: The attachment of every sample, `ATTACHMENT % (seq, rx_ns)`: host-side
+#: metadata rides there so the payload keeps the contract's exact shape, a
+#: per-key sequence number and the receive time.
+ATTACHMENT = b'{"seq":%d,"rx_ns":%d}'
+
+
 def attachment(seq: int, rx_ns: int) -> bytes:
-    # Host-side metadata rides in the attachment so the payload keeps the
-    # contract's exact shape: a per-key sequence number and the receive time.
-    return b'{"seq":%d,"rx_ns":%d}' % (seq, rx_ns)
+    return ATTACHMENT % (seq, rx_ns)
 
 
 def zenoh_links(session: zenoh.Session | None) -> int:
