@@ -181,9 +181,9 @@ class Bridge:
             silence_timeout=cfg.silence_timeout,
             # Stop on every connect; a read-only bridge only watches.
             connect_command=None if cfg.read_only else STOP.encode(),
-            # The reader tells the status of a stall, just past it (no early, empty wake-up).
-            on_quiet=self.reporter.dirty.set,
-            quiet_after=STALL_AFTER + 0.01,
+            # The reader tells the status when a stall begins and ends.
+            on_quiet=self.reporter.quiet_changed,
+            quiet_after=STALL_AFTER,
         )
         self.router = CommandRouter(
             self.link.send,

@@ -13,8 +13,8 @@ waits for them, from the first frame on: before Zenoh is up too.
 This is the hot path: `on_frames` is the serial link's callback, called on
 the link's reader thread for every chunk read, not on the event loop.
 Nothing on it waits, and it hands the loop only what the loop owns: reply
-frames (for the router and the serial number) and the end of a stall, in
-one call per chunk that has any; a McuData frame costs the loop nothing.
+frames (for the router and the serial number), in one call per chunk that
+has any; a McuData frame costs the loop nothing.
 Everything it counts has this one writer; the loop only reads.
 """
 
@@ -48,7 +48,7 @@ class FramePublisher:
         self.serial_number: str | None = None
         self.frames_published = 0
         self.publishes_dropped = 0
-        self._status = status  # the StatusReporter: its stall flag, its change event
+        self._status = status  # the StatusReporter: its change event
         self._seq: dict[str, int] = {}  # per key, but McuData's: _data_seq
         self._data_seq = 0
         self._encode = msgspec.json.Encoder().encode
@@ -109,9 +109,9 @@ class FramePublisher:
                 replies = [frame]
             else:
                 replies.append(frame)
-        if replies is not None or self._status.stalled:
+        if replies is not None:
             try:
-                self.loop.call_soon_threadsafe(self._on_loop, replies)
+                self.loop.call_soon_threadsafe(self._on_replies, replies)
             except RuntimeError:
                 pass  # the loop is closed: shutting down
 
@@ -133,16 +133,13 @@ class FramePublisher:
             self._put(pub, self._encode(frame), att)
         self.frames_published += 1
 
-    def _on_loop(self, replies: list | None) -> None:
-        """On the loop, for a chunk that had reply frames or ended a stall."""
-        status = self._status
-        if status.stalled:
-            status.frames_resumed()
-        for frame in replies or ():
+    def _on_replies(self, replies: list) -> None:
+        """On the loop: the reply frames of a chunk, to the router."""
+        for frame in replies:
             self.router.on_frame(frame)
             if isinstance(frame, McuSerialNumber) and frame.serial_number != self.serial_number:
                 self.serial_number = frame.serial_number
-                status.dirty.set()
+                self._status.dirty.set()
 
     def _put_pooled(self, pub, payload: bytes, attachment: bytes) -> None:
         try:

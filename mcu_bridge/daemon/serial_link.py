@@ -400,13 +400,14 @@ class SerialLink:
         self.port = port
         self.on_frames = on_frames
         self.on_state = on_state
-        #: Called on the loop once no frame has come for `quiet_after`
-        #: seconds since the last one (or since the connect), and again only
-        #: after a frame came: the reader thread tells, so nothing on the
-        #: loop has to wake up while frames stream to look for a stall.
+        #: Called on the loop with True once no frame has come for
+        #: `quiet_after` seconds since the last one (or since the connect),
+        #: and with False at the next frame: the reader thread tells, so
+        #: nothing on the loop has to wake up while frames stream to look
+        #: for a stall, nor look at each frame to see one end. (`quiet`.)
         self.on_quiet = on_quiet
         self.quiet_after = quiet_after
-        self._quiet_told = False  # (the reader thread's)
+        self._quiet_told = False  # (written by the reader thread only)
         self._loop_of_reader: asyncio.AbstractEventLoop | None = None
         self.max_backoff = max_backoff
         self.min_backoff = min_backoff
@@ -449,23 +450,33 @@ class SerialLink:
         frames = self.decoder.feed(data)
         if frames:
             self.last_frame_time = time.monotonic()
-            self._quiet_told = False
+            if self._quiet_told:  # the first frame after a quiet spell
+                self._quiet_told = False
+                self._tell_quiet(False)
             self.on_frames(frames, rx_ns)
         elif self.on_quiet is not None and not self._quiet_told:
             self._check_quiet()  # bytes, but no frame among them
+
+    @property
+    def quiet(self) -> bool:
+        """Connected, and no frame for `quiet_after` since the last one (or
+        since the connect), as the reader has told (`on_quiet`)."""
+        return self.connected and self._quiet_told
 
     def _check_quiet(self) -> bool:
         """On the reader thread: tell the loop (once) that no frame came
         for `quiet_after`. True if it was told, now or before."""
         if not self._quiet_told:
             last = self.last_frame_time or self.connected_since
-            if last is None or time.monotonic() - last <= self.quiet_after:
+            if last is None or time.monotonic() - last < self.quiet_after:
                 return False
             self._quiet_told = True
-            loop = self._loop_of_reader
-            with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
-                loop.call_soon_threadsafe(self.on_quiet)
+            self._tell_quiet(True)
         return True
+
+    def _tell_quiet(self, quiet: bool) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+            self._loop_of_reader.call_soon_threadsafe(self.on_quiet, quiet)
 
     # --- writing ----------------------------------------------------------
 

@@ -1,11 +1,12 @@
 """StatusReporter: what the bridge says about itself on `<prefix>/status`.
 
 It builds the `BridgeStatus` document from the bridge's parts and publishes
-it on every change and at least every `status_interval` seconds. The
-serial link going quiet (stalled, after STALL_AFTER without a frame) is
-told by the link's reader thread (`SerialLink.on_quiet`), so nothing here
-wakes up while frames stream; the session's Zenoh links coming and going
-it watches itself, since no event tells of them.
+it on every change and at least every `status_interval` seconds. A stall
+(no frame for STALL_AFTER) is the serial link's to tell: its reader thread
+sees it begin and end (`SerialLink.quiet`, `on_quiet`), so nothing here
+wakes up while frames stream, nor looks at each frame. The session's
+Zenoh links coming and going it watches itself, since no event tells of
+them.
 
 Everyone else says "something changed" through `dirty`.
 """
@@ -72,9 +73,8 @@ class StatusReporter:
                 self._publisher.undeclare()
             self._publisher = None
 
-    def frames_resumed(self) -> None:
-        """Frames came in while stalled: no longer, and say so now."""
-        self.stalled = False
+    def quiet_changed(self, quiet: bool) -> None:
+        """The link's reader says a stall began (True) or ended: publish now."""
         self.dirty.set()
 
     def status(self) -> BridgeStatus:
@@ -146,7 +146,7 @@ class StatusReporter:
         event telling it (the periodic publication, a Zenoh link to poll),
         not on a fixed tick: idle or streaming, a bridge with no Zenoh
         links to watch wakes once per interval. A stall is an event: the
-        link's reader tells it (`dirty`), STALL_AFTER after the last frame."""
+        link's reader tells it (`quiet_changed`), as it begins and ends."""
         interval = self._cfg.status_interval
         # Zenoh links come and go without an event in the Python API: poll
         # them where links are expected. (The start window that the first
@@ -167,8 +167,7 @@ class StatusReporter:
             now = time.monotonic()
             if link is not None:
                 self.rate.sample(now, link.decoder.frames["D"])
-                last = link.last_frame_time or link.connected_since
-                stalled = bool(link.connected and last is not None and now - last > STALL_AFTER)
+                stalled = link.quiet
                 if stalled != self.stalled:
                     self.stalled = stalled
                     dirty.set()
