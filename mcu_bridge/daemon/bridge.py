@@ -62,7 +62,7 @@ from .prefix_guard import PrefixGuard
 from .publisher import FramePublisher
 from .router import STOP, CommandRouter
 from .serial_link import SerialLink
-from .status_reporter import StatusReporter
+from .status_reporter import STALL_AFTER, StatusReporter
 
 log = logging.getLogger(__name__)
 
@@ -183,6 +183,9 @@ class Bridge:
             silence_timeout=cfg.silence_timeout,
             # Stop on every connect; a read-only bridge only watches.
             connect_command=None if cfg.read_only else STOP.encode(),
+            # The reader tells the status when a stall begins and ends.
+            on_quiet=self.reporter.quiet_changed,
+            quiet_after=STALL_AFTER,
         )
         self.router = CommandRouter(
             self.link.send,
@@ -198,6 +201,7 @@ class Bridge:
             on_flash_write=self.link.hold_silence,
         )
         self.publisher.router = self.router  # reply frames reach it from the first frame on
+        self.publisher.loop = self._loop  # ... on the loop: frames come on the link's reader thread
         self._spawn(self.link.run(), "serial-link")
         if self.notifier.enabled:
             self._spawn(self._tell_systemd(), "systemd")

@@ -1,13 +1,18 @@
 """SerialLink: owns the serial port. Reads frames, writes commands, reconnects.
 
 The bytes are handled by the sans-IO FrameDecoder; this module only moves
-them. Reading happens in the transport's read callback (the event loop's
-single reader for the fd), which feeds the decoder and hands complete frames
-to `on_frames`; it never awaits, so a slow consumer cannot stall it. Writing
-happens in one writer task that sends one command per write and waits until
-the transport's buffer is empty before taking the next, because the firmware
-only looks at the start of each USB packet: two commands in one write would
-lose the second.
+them. Reading happens on a thread of its own (`_Reader`): it waits in
+poll() on the port, reads, feeds the decoder and hands complete frames to
+`on_frames`, all without the event loop, so a frame costs no loop wake-up
+(at 100 Hz that wake-up, asyncio's select and dispatch, was a third of the
+daemon's CPU per frame). What must stay safe stays on the loop: the writer,
+the reconnects, the silence watch, and whatever `on_frames` hands over.
+The thread reads its own duplicate of the port's fd, so the transport may
+close the port at any time; the link waits for the thread to end before it
+opens the port again. Writing happens in one writer task on the loop that
+sends one command per write and waits until the transport's buffer is
+empty before taking the next, because the firmware only looks at the start
+of each USB packet: two commands in one write would lose the second.
 """
 
 from __future__ import annotations
@@ -16,7 +21,11 @@ import asyncio
 import collections
 import contextlib
 import logging
+import math
 import os
+import select
+import termios
+import threading
 import time
 from collections.abc import Callable
 
@@ -35,6 +44,18 @@ USB_IDS = ((0x0483, 0x5740), (0x1209, 0x7689))
 #: The 2026-02 firmware sends no telemetry for about 6 s after USB comes up
 #: (IMU calibration): a silence timeout does not count that window.
 BOOT_GRACE = 7.0
+
+#: The reader thread's poll() timeout (ms): how often an idle reader looks
+#: whether it was asked to stop, should its wake-up byte ever be lost.
+READER_POLL_MS = 1000
+#: How long the link waits for the reader thread to end before it gives up
+#: on the port (the thread ends within a read; this bounds a bug).
+READER_JOIN_TIMEOUT = 5.0
+#: Bytes read at most per read: fewer wake-ups at high rates.
+READ_SIZE = 65536
+#: While bytes come, a blocking read returns after this long without any
+#: (deciseconds, the tty's VTIME): how late a stop may be noticed then.
+VTIME_DECISECONDS = 1
 
 
 class NotConnected(Exception):
@@ -98,9 +119,6 @@ class _Protocol(asyncio.Protocol):
         self.drained = asyncio.Event()
         self.drained.set()
 
-    def data_received(self, data: bytes) -> None:
-        self.link._on_bytes(data)
-
     def connection_lost(self, exc) -> None:
         self.drained.set()
         if not self.lost.done():
@@ -114,12 +132,10 @@ class _Protocol(asyncio.Protocol):
 
 
 class _SerialTransport(serial_asyncio.SerialTransport):
-    """pyserial-asyncio's transport, reading the fd directly.
-
-    Its own read callback goes through `Serial.read()`, which adds a
-    select(), a Timeout object and a copy to every wake-up; on the 100 Hz
-    (or faster) path that was most of the bridge's latency over a bare
-    Zenoh publisher. Writing, closing and flow control are unchanged."""
+    """pyserial-asyncio's transport for writing, closing and flow control;
+    its reading is a thread's (`_Reader`), straight from the fd. (Its own
+    read callback went through `Serial.read()`, which adds a select(), a
+    Timeout object and a copy to every read.)"""
 
     def write(self, data) -> None:
         # Write at once when nothing is queued, as asyncio's own transports
@@ -140,18 +156,222 @@ class _SerialTransport(serial_asyncio.SerialTransport):
             data = data[n:]
         super().write(data)  # queue the rest; the transport finishes it and pauses us meanwhile
 
-    def _read_ready(self) -> None:
+    # The read path is not the loop's: instead of a reader on the selector,
+    # a thread of its own (_Reader), started and stopped where asyncio would
+    # add and remove the reader (after connection_made; on close and abort).
+
+    _reader: _Reader | None = None
+
+    def _ensure_reader(self) -> None:
+        if self._reader is None and not self._closing:
+            link = self._protocol.link
+            try:
+                self._reader = _Reader(self._serial.fd, link, self._reader_ended, self._loop)
+                self._reader.start()
+            except (OSError, RuntimeError) as e:  # out of fds or threads: a link that cannot read is down
+                self._reader = None
+                self._close(exc=serial.SerialException(f"cannot start the serial reader: {e}"))
+                return
+            self._has_reader = True
+
+    def _remove_reader(self) -> None:
+        if self._has_reader:
+            self._reader.stop()
+            self._has_reader = False
+
+    def _reader_ended(self, exc: BaseException | None, fault: bool) -> None:
+        """On the loop: the reader thread ended by itself. An I/O error or
+        the end of file closes the link as a failed read did on the loop; an
+        exception that is a bug in the read path ends it for good (the link
+        raises it, as it raises a writer's)."""
+        if fault:
+            link = self._protocol.link if self._protocol is not None else None
+            if self._closing or link is None:  # the link is going anyway: nobody raises it, so say it
+                log.error("the serial reader failed", exc_info=exc)
+            elif link._fault is None:
+                link._fault = exc
+            exc = serial.SerialException(f"serial reader failed: {type(exc).__name__}: {exc}")
+        if not self._closing:
+            self._close(exc=exc)
+
+
+class _Reader:
+    """The serial read path, on a thread of its own.
+
+    It reads a file description of its own on the port (opened anew, so
+    closing the port cannot make it read a recycled fd number, and its
+    blocking mode is its own) and hands what came to the link
+    (`_on_bytes`), on this thread. Nothing of the loop is touched per read.
+
+    While bytes come it makes one blocking read per chunk, as the shortest
+    relay does: a read returns with what came, or after VTIME (0.1 s) with
+    nothing (VMIN 0). Then it waits in poll() on the port and a wake-up
+    pipe instead, until bytes come again: idle, it costs nothing, and
+    `stop()` wakes it at once (while streaming, within a read). A poll
+    that times out is how it sees the MCU go quiet (the link's
+    `on_quiet`). It ends when `stop()` is called (from the loop) or when
+    the port fails; then, on the loop, `on_end(exc, fault)` (unless
+    stopped) and `done` is set."""
+
+    def __init__(self, fd: int, link: SerialLink, on_end, loop: asyncio.AbstractEventLoop) -> None:
+        self._link = link
+        self._on_end = on_end
+        self._loop = loop
+        self._stopping = False
+        self._fd, own = _reopen(fd)
+        #: Whether reads may block (a file description of its own, VMIN 0
+        #: and VTIME set on the tty), else it only polls.
+        self._can_block = own and _set_read_timeout(self._fd, VTIME_DECISECONDS)
+        self._wake_r, self._wake_w = os.pipe()
+        #: Set on the loop once the thread has ended and closed its fds.
+        self.done: asyncio.Future = loop.create_future()
+        self._thread = threading.Thread(target=self._run, name="serial-reader", daemon=True)
+
+    def start(self) -> None:
         try:
-            data = os.read(self._serial.fd, self._max_read_size)
-        except (BlockingIOError, InterruptedError):
+            self._thread.start()
+        except BaseException:
+            for f in (self._fd, self._wake_r, self._wake_w):
+                os.close(f)
+            self._wake_w = None
+            raise
+
+    def stop(self) -> None:
+        """Ask the thread to end (from the loop; returns at once)."""
+        if self._stopping:
             return
-        except OSError as e:  # EIO: the device went away
-            self._close(exc=serial.SerialException(f"read failed: {e.strerror or e}"))
-            return
-        if data:
-            self._protocol.data_received(data)
-        else:
-            self._close(exc=serial.SerialException("device disconnected (end of file)"))
+        self._stopping = True
+        if self._wake_w is not None:
+            with contextlib.suppress(OSError):  # the thread ended already: the pipe has no reader
+                os.write(self._wake_w, b"x")
+
+    def _run(self) -> None:
+        _name_thread(b"serial-reader")
+        exc: BaseException | None = None
+        fault = False
+        fd = self._fd
+        try:
+            poller = select.poll()
+            poller.register(fd, select.POLLIN)
+            poller.register(self._wake_r, select.POLLIN)
+            link = self._link
+            read, on_bytes = os.read, link._on_bytes
+            streaming = False  # reading blocking, while bytes come
+            while not self._stopping:
+                if streaming:
+                    try:
+                        data = read(fd, READ_SIZE)
+                    except OSError as e:  # EIO: the device went away
+                        exc = serial.SerialException(f"read failed: {e.strerror or e}")
+                        break
+                    if data:
+                        on_bytes(data)
+                        continue
+                    # Nothing for VTIME, or the end of file: a hung-up tty
+                    # says so at once.
+                    if _hung_up(fd):
+                        exc = serial.SerialException("device disconnected (end of file)")
+                        break
+                    streaming = False
+                    os.set_blocking(fd, False)
+                    continue
+                ready = poller.poll(self._poll_timeout_ms())
+                if self._stopping:
+                    break
+                if not ready:
+                    if link.on_quiet is not None:
+                        link._check_quiet()
+                    continue
+                try:
+                    data = read(fd, READ_SIZE)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError as e:
+                    exc = serial.SerialException(f"read failed: {e.strerror or e}")
+                    break
+                if not data:
+                    exc = serial.SerialException("device disconnected (end of file)")
+                    break
+                on_bytes(data)
+                if self._can_block:
+                    streaming = True
+                    os.set_blocking(fd, True)
+        except BaseException as e:  # a bug in the read path: it must not end silently
+            exc, fault = e, True
+        finally:
+            # The pipe's write end is the loop's (stop() writes to it): it
+            # is closed there, so stop() never writes to a reused fd number.
+            for f in (fd, self._wake_r):
+                with contextlib.suppress(OSError):
+                    os.close(f)
+            with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+                self._loop.call_soon_threadsafe(self._ended, exc, fault)
+
+    def _poll_timeout_ms(self) -> int:
+        """Until the link would count the MCU as quiet, or the idle period."""
+        link = self._link
+        if link.on_quiet is None or link._quiet_told:
+            return READER_POLL_MS
+        last = link.last_frame_time or link.connected_since or time.monotonic()
+        return max(1, min(READER_POLL_MS, math.ceil((last + link.quiet_after - time.monotonic()) * 1000) + 1))
+
+    def _ended(self, exc: BaseException | None, fault: bool) -> None:
+        with contextlib.suppress(OSError):
+            os.close(self._wake_w)
+        self._wake_w = None
+        if not self._stopping or fault:
+            self._on_end(exc, fault)
+        if not self.done.done():
+            self.done.set_result(None)
+
+
+def _reopen(fd: int) -> tuple[int, bool]:
+    """(fd, own): a new file description on the file open at `fd`
+    (Linux's /proc/self/fd), whose blocking mode is its own, not the
+    transport's, which must never block; where that cannot be had, a
+    duplicate of `fd` (own False: then the reader only polls)."""
+    try:
+        new = os.open(f"/proc/self/fd/{fd}", os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return os.dup(fd), False
+    if os.path.sameopenfile(new, fd):
+        return new, True
+    os.close(new)  # (not the same file: never read another one)
+    return os.dup(fd), False
+
+
+def _set_read_timeout(fd: int, deciseconds: int) -> bool:
+    """VMIN 0 and VTIME on the tty, so a blocking read returns after
+    `deciseconds` without bytes. They bear on blocking reads only, which
+    only the reader makes (the transport's fd is non-blocking). False if
+    the fd is no tty."""
+    try:
+        attrs = termios.tcgetattr(fd)
+        attrs[6][termios.VMIN] = 0
+        attrs[6][termios.VTIME] = deciseconds
+        termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except (termios.error, OSError):
+        return False
+    return True
+
+
+def _hung_up(fd: int) -> bool:
+    """After a read that returned nothing: whether the tty was hung up (the
+    device went away) rather than the read timed out."""
+    p = select.poll()
+    p.register(fd, select.POLLIN)
+    return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in p.poll(0))
+
+
+def _name_thread(name: bytes) -> None:
+    """Give the calling thread its name in the OS too (Linux: what top,
+    /proc/<pid>/task/*/comm and the benchmarks' thread tables show)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name[:15], 0, 0, 0)  # PR_SET_NAME
+    except Exception:
+        pass
 
 
 class SerialLink:
@@ -174,10 +394,21 @@ class SerialLink:
         silence_timeout: float = 0.0,
         min_backoff: float = 0.05,
         connect_command: bytes | None = None,
+        on_quiet: Callable[[], None] | None = None,
+        quiet_after: float = 0.5,
     ) -> None:
         self.port = port
         self.on_frames = on_frames
         self.on_state = on_state
+        #: Called on the loop with True once no frame has come for
+        #: `quiet_after` seconds since the last one (or since the connect),
+        #: and with False at the next frame: the reader thread tells, so
+        #: nothing on the loop has to wake up while frames stream to look
+        #: for a stall, nor look at each frame to see one end. (`quiet`.)
+        self.on_quiet = on_quiet
+        self.quiet_after = quiet_after
+        self._quiet_told = False  # (written by the reader thread only)
+        self._loop_of_reader: asyncio.AbstractEventLoop | None = None
         self.max_backoff = max_backoff
         self.min_backoff = min_backoff
         self.write_timeout = write_timeout
@@ -212,12 +443,40 @@ class SerialLink:
     # --- reading ----------------------------------------------------------
 
     def _on_bytes(self, data: bytes) -> None:
+        # On the reader thread. Every counter here and in the decoder has
+        # this one writer; the loop only reads them (the status).
         rx_ns = time.time_ns()  # before decoding: a large chunk takes a while
         self.bytes_in += len(data)
         frames = self.decoder.feed(data)
         if frames:
             self.last_frame_time = time.monotonic()
+            if self._quiet_told:  # the first frame after a quiet spell
+                self._quiet_told = False
+                self._tell_quiet(False)
             self.on_frames(frames, rx_ns)
+        elif self.on_quiet is not None and not self._quiet_told:
+            self._check_quiet()  # bytes, but no frame among them
+
+    @property
+    def quiet(self) -> bool:
+        """Connected, and no frame for `quiet_after` since the last one (or
+        since the connect), as the reader has told (`on_quiet`)."""
+        return self.connected and self._quiet_told
+
+    def _check_quiet(self) -> bool:
+        """On the reader thread: tell the loop (once) that no frame came
+        for `quiet_after`. True if it was told, now or before."""
+        if not self._quiet_told:
+            last = self.last_frame_time or self.connected_since
+            if last is None or time.monotonic() - last < self.quiet_after:
+                return False
+            self._quiet_told = True
+            self._tell_quiet(True)
+        return True
+
+    def _tell_quiet(self, quiet: bool) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closed: shutting down
+            self._loop_of_reader.call_soon_threadsafe(self.on_quiet, quiet)
 
     # --- writing ----------------------------------------------------------
 
@@ -369,8 +628,6 @@ class SerialLink:
         # high=0: pause_writing fires on every write, resume_writing once the
         # buffer is empty again, so `drained` means "this command is out".
         transport.set_write_buffer_limits(high=0, low=0)
-        # Read more per callback than the default 1 KiB: fewer wakeups at high rates.
-        transport._max_read_size = 65536
         return device, transport, protocol
 
     async def run(self) -> None:
@@ -410,6 +667,8 @@ class SerialLink:
         self.tried.set()
         self.connected_since = time.monotonic()
         self.last_frame_time = None
+        self._quiet_told = False
+        self._loop_of_reader = asyncio.get_running_loop()
         self.last_error = None
         log.info("serial link up on %s", device)
         writer = asyncio.create_task(self._writer(transport, protocol), name="serial-writer")
@@ -444,8 +703,30 @@ class SerialLink:
             with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
                 await asyncio.wait_for(asyncio.shield(protocol.lost), 1.0)
             self._transport = self._protocol = None
-            self.on_state(False)
+            try:
+                # The reader thread feeds the decoder and holds the port
+                # open: it must be gone before the link is reported down
+                # and the port is opened again.
+                await self._reader_gone(transport._reader)
+            finally:
+                self.on_state(False)
         return sum(self.decoder.frames.values()) > frames_before
+
+    async def _reader_gone(self, reader: _Reader | None) -> None:
+        if reader is None:
+            return
+        reader.stop()  # (the transport stopped it already when it closed)
+        try:
+            await asyncio.wait_for(asyncio.shield(reader.done), READER_JOIN_TIMEOUT)
+        except asyncio.TimeoutError:
+            # Two readers on one decoder would corrupt it: end the link instead.
+            raise RuntimeError(f"the serial reader thread did not end within {READER_JOIN_TIMEOUT} s") from None
+        except asyncio.CancelledError:
+            # Cancelled (the shutdown): the thread ends within a read; give
+            # it that moment, bounded, then end cancelled, as asked.
+            with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.shield(reader.done), 1.0)
+            raise
 
     @property
     def telemetry_since_connect(self) -> bool:

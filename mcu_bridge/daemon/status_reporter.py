@@ -1,10 +1,12 @@
 """StatusReporter: what the bridge says about itself on `<prefix>/status`.
 
 It builds the `BridgeStatus` document from the bridge's parts and publishes
-it on every change and at least every `status_interval` seconds. Two of
-the things it reports it watches itself, since no event tells of them: the
-serial link going quiet (stalled, after STALL_AFTER without a frame) and
-the session's Zenoh links coming and going.
+it on every change and at least every `status_interval` seconds. A stall
+(no frame for STALL_AFTER) is the serial link's to tell: its reader thread
+sees it begin and end (`SerialLink.quiet`, `on_quiet`), so nothing here
+wakes up while frames stream, nor looks at each frame. The session's
+Zenoh links coming and going it watches itself, since no event tells of
+them.
 
 Everyone else says "something changed" through `dirty`.
 """
@@ -71,9 +73,8 @@ class StatusReporter:
                 self._publisher.undeclare()
             self._publisher = None
 
-    def frames_resumed(self) -> None:
-        """Frames came in while stalled: no longer, and say so now."""
-        self.stalled = False
+    def quiet_changed(self, quiet: bool) -> None:
+        """The link's reader says a stall began (True) or ended: publish now."""
         self.dirty.set()
 
     def status(self) -> BridgeStatus:
@@ -142,9 +143,10 @@ class StatusReporter:
         """Publish on change, and at least every `status_interval` seconds.
 
         It sleeps until the next moment something can change without an
-        event telling it (the periodic publication, the link counting as
-        stalled, a Zenoh link to poll), not on a fixed tick: idle, a bridge
-        with no Zenoh links to watch wakes once per interval."""
+        event telling it (the periodic publication, a Zenoh link to poll),
+        not on a fixed tick: idle or streaming, a bridge with no Zenoh
+        links to watch wakes once per interval. A stall is an event: the
+        link's reader tells it (`quiet_changed`), as it begins and ends."""
         interval = self._cfg.status_interval
         # Zenoh links come and go without an event in the Python API: poll
         # them where links are expected. (The start window that the first
@@ -158,10 +160,6 @@ class StatusReporter:
             if poll is not None:
                 wake = min(wake, now + poll)
             link = self._bridge.link
-            if link is not None and link.connected and not self.stalled:
-                last = link.last_frame_time or link.connected_since
-                if last is not None:
-                    wake = min(wake, last + STALL_AFTER + 0.01)  # just past it: no early, empty wake-up
             if not dirty.is_set() and wake > now:
                 with contextlib.suppress(TimeoutError):
                     async with asyncio.timeout(wake - now):
@@ -169,8 +167,7 @@ class StatusReporter:
             now = time.monotonic()
             if link is not None:
                 self.rate.sample(now, link.decoder.frames["D"])
-                last = link.last_frame_time or link.connected_since
-                stalled = bool(link.connected and last is not None and now - last > STALL_AFTER)
+                stalled = link.quiet
                 if stalled != self.stalled:
                     self.stalled = stalled
                     dirty.set()
