@@ -1,4 +1,4 @@
-"""The golden vectors (/work/shared/protocol-vectors.json, copied as the
+"""The golden vectors (the shared protocol-vectors.json, copied as the
 project's reference): every frame decodes to exactly the given JSON and
 re-encodes to the same bytes; every command encodes to exactly the given hex;
 every invalid command is refused with a message naming what is wrong."""
