@@ -213,19 +213,20 @@ class Bridge:
         p = self.prefix
         await self.guard.check_free(s)
 
-        self.publisher.declare(s, p, data_congestion=cfg.data_congestion, reply_congestion=cfg.reply_congestion)
+        if cfg.ros2.enabled:
+            from ..ros2.adapter import Ros2Adapter
+
+            self.ros2 = Ros2Adapter(s, cfg.ros2, self.router, loop=self._loop)
+            log.info("ROS 2 (rmw_zenoh): domain %d, node %s", cfg.ros2.domain_id, self.ros2.status().node)
+        # With the ROS 2 side, so that from the first frame published the
+        # reader counts each frame for <p>/data and every ROS topic alike.
+        self.publisher.declare(s, p, data_congestion=cfg.data_congestion, reply_congestion=cfg.reply_congestion, ros2=self.ros2)
         self.reporter.declare(s, p)
         self.guard.declare_alive(s)
         if self.link.connected and self._connected_token is None:
             self._connected_token = s.liveliness().declare_token(f"{p}/connected")
         self.server.serve(s, self.router)
         self.guard.watch(s, self.zid)
-        if cfg.ros2.enabled:
-            from ..ros2.adapter import Ros2Adapter
-
-            self.ros2 = Ros2Adapter(s, cfg.ros2, self.router, loop=self._loop)
-            self.publisher.ros2 = self.ros2
-            log.info("ROS 2 (rmw_zenoh): domain %d, node %s", cfg.ros2.domain_id, self.ros2.status().node)
 
         self._spawn(self.reporter.run(), "status")
         log.info(

@@ -67,8 +67,9 @@ class FramePublisher:
         #: The event loop, where reply frames go: set by the bridge before the link runs.
         self.loop: asyncio.AbstractEventLoop | None = None
 
-    def declare(self, session: zenoh.Session, prefix: str, *, data_congestion: str, reply_congestion: str) -> None:
-        """A publisher per frame key: from now on frames are published."""
+    def declare(self, session: zenoh.Session, prefix: str, *, data_congestion: str, reply_congestion: str, ros2=None) -> None:
+        """A publisher per frame key (and the ROS 2 side, if any): from now
+        on frames are published."""
         publishers, blocking = {}, set()
         for frame_type, key in FRAME_KEY.items():
             mode = data_congestion if frame_type is McuData else reply_congestion
@@ -78,6 +79,7 @@ class FramePublisher:
             if mode == "block":
                 blocking.add(key)
         self._blocking = frozenset(blocking)
+        self.ros2 = ros2  # before the publishers: a frame the reader counts is counted for both
         self._publishers = publishers  # the reader publishes from here on
         if "data" not in blocking:
             self._data_put = publishers["data"].put
@@ -98,8 +100,11 @@ class FramePublisher:
                 elif self._publishers:
                     self._data_seq += 1
                     self._publish(frame, "data", self._data_seq, rx_ns)
-                if self.ros2 is not None:
-                    self.ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
+                else:
+                    continue  # Zenoh not up yet: nothing published, nothing counted
+                ros2 = self.ros2
+                if ros2 is not None:
+                    ros2.on_data(frame, rx_ns)  # after the native put: its latency stays as it was
                 continue
             if self._publishers:  # (Zenoh not up yet: replies still reach the router)
                 key = FRAME_KEY[type(frame)]
