@@ -322,7 +322,8 @@ def test_each_target_is_met_only_within_its_threshold():
     q = res["query"]
     q["bridge"]["reply"]["p99_us"], q["relay"]["reply"]["p99_us"] = 1150.0, 1000.0
     q["bridge"]["deliver"]["p50_us"], q["relay"]["deliver"]["p50_us"] = 1160.0, 1000.0
-    del q["vs_relay_deliver_p50_ratio"]  # (the committed file has it: then it is computed from the figures)
+    for key in [k for k in q if k.startswith("vs_relay_")]:
+        del q[key]  # without query.py's own ratios they are computed from the figures
     q["vs_relay_reply_p50_ratio"] = 0.99  # the command path's own key wins where query.py gives one
     res["ros2"]["imu_tf"]["no_reader_cpu_ratio"], res["ros2"]["imu_tf"]["no_reader_cpu_target_met"] = 1.2, False
     t = bench_run.targets(res)
@@ -341,7 +342,7 @@ def test_each_target_is_met_only_within_its_threshold():
 def test_ros2_conversion_rows_name_what_the_run_timed():
     res = copy.deepcopy(RESULTS)
     c = res["ros2"]["cdr_cost"]
-    assert "templates_us" not in c  # the committed run timed the templates as the bridge's encoding
+    c.pop("templates_us", None)  # a results file from before the precompiled layouts timed the templates as the bridge's
     assert "templates + reused buffers | " + fmt(c["ours_us"]) in block_ros2(res)
     c["ours_us"], c["templates_us"] = 3.4, 21.9
     out = block_ros2(res)
