@@ -204,3 +204,34 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
             status_sub.undeclare()
             relay.close()
         assert code == 0, f"the congested querier exited {code}: {querier.log.tail()}"
+
+
+class _StuckReplies:
+    """A ReplySender whose threads are all stuck behind congested queriers."""
+
+    def __init__(self, pending: int) -> None:
+        self.pending = pending
+        self.submitted: list = []
+
+    def submit(self, fn, *args) -> None:
+        self.submitted.append(fn)
+
+
+def test_error_replies_are_bounded_like_every_other_reply():
+    """Invalid, unknown and wildcard requests from a congested querier get
+    no reply once MAX_PENDING_REPLIES are waiting: each would queue a body
+    behind the stuck ones. They are dropped (the query's end only), and
+    still counted as invalid."""
+    from mcu_bridge.common.requests import RequestError
+    from mcu_bridge.daemon import command_server as cs
+
+    server = cs.CommandServer("p", status=lambda: None)
+    server._replies = stuck = _StuckReplies(cs.MAX_PENDING_REPLIES)
+    server._on_command(RequestError("invalid_request", "velocity: expected a number"), object())
+    server._on_other("p/cmd/no_such_command", object())
+    server._on_other("p/cmd/*", object())
+    assert stuck.submitted == [cs._finish] * 3
+    assert server.replies_dropped == 3 and server.invalid_requests == 3
+    stuck.pending = cs.MAX_PENDING_REPLIES - 1  # room again: the error is answered
+    server._on_other("p/cmd/no_such_command", object())
+    assert stuck.submitted[-1] is cs._send_reply_err and server.replies_dropped == 3

@@ -439,3 +439,45 @@ async def test_while_frames_stream_the_reader_blocks_in_read_not_in_poll(monkeyp
         stop.set()
         os.close(master)
         os.close(slave)
+
+
+async def test_a_reader_thread_that_hangs_still_shows_as_a_stall():
+    """The reader tells a stall, but a reader that hangs (a consumer call
+    that never returns) tells nothing: the status still says stalled, on
+    its next publication, from the time of the last frame."""
+    from mcu_bridge.daemon.status_reporter import STALL_AFTER
+
+    master, slave, path = raw_pty()
+    rng = random.Random(59)
+    release = threading.Event()
+    try:
+        async with RunningBridge(path, motion_timeout=0, status_interval=0.5) as rb:
+            await until(lambda: rb.bridge.link is not None and rb.bridge.link.connected, 5, "the link open")
+            link = rb.bridge.link
+            for seq in range(3):
+                os.write(master, encode_frame(random_data(rng, seq)))
+            await until(lambda: link.decoder.frames["D"] == 3, 5, "3 frames")
+            publish = link.on_frames
+
+            def hang(frames, rx_ns):  # on the reader thread: it stops there
+                release.wait(30)
+                publish(frames, rx_ns)
+
+            link.on_frames = hang
+            with rb.subscribe("status") as sub:
+                os.write(master, encode_frame(random_data(rng, 3)))
+                await until(lambda: link.decoder.frames["D"] == 4, 5, "the frame that hangs the reader")
+                for seq in range(4, 8):  # read by nobody now
+                    os.write(master, encode_frame(random_data(rng, seq)))
+                deadline = asyncio.get_running_loop().time() + 10
+                while True:
+                    st = json.loads((await sub.next(5)).payload.to_bytes())
+                    if st["stalled"]:
+                        break
+                    assert asyncio.get_running_loop().time() < deadline, "a hung reader never showed as a stall"
+                assert st["last_frame_age_s"] >= STALL_AFTER and st["state"] == "connected", st
+            release.set()
+    finally:
+        release.set()
+        os.close(master)
+        os.close(slave)

@@ -201,6 +201,9 @@ class CommandServer:
         self._submit_reply(_send_reply, query, payload)
 
     def _reply_err(self, query: zenoh.Query, err: RequestError) -> None:
+        if self._replies.pending >= MAX_PENDING_REPLIES:
+            self._drop(query)  # an error's body queued behind a congested querier is as much as any reply's
+            return
         self._submit_reply(_send_reply_err, query, err.to_json())
 
     def _submit_reply(self, fn, query, body: bytes) -> None:

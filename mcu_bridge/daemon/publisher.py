@@ -132,8 +132,12 @@ class FramePublisher:
                 # make the bridge's memory grow: beyond the bound, drop.
                 self.publishes_dropped += 1
                 return
+            try:
+                self._put_pool.submit(self._put_pooled, pub, self._encode(frame), att)
+            except RuntimeError:  # the pool is shut: a reader that outlived the shutdown's wait
+                self.publishes_dropped += 1
+                return
             self._pool_submitted += 1
-            self._put_pool.submit(self._put_pooled, pub, self._encode(frame), att)
         else:
             self._put(pub, self._encode(frame), att)
         self.frames_published += 1

@@ -460,8 +460,15 @@ class SerialLink:
     @property
     def quiet(self) -> bool:
         """Connected, and no frame for `quiet_after` since the last one (or
-        since the connect), as the reader has told (`on_quiet`)."""
-        return self.connected and self._quiet_told
+        since the connect), as the reader has told (`on_quiet`), or as the
+        clock says: a reader thread that hangs tells nothing, and its
+        silence must still show as a stall."""
+        if not self.connected:
+            return False
+        if self._quiet_told:
+            return True
+        last = self.last_frame_time or self.connected_since
+        return last is not None and time.monotonic() - last >= self.quiet_after
 
     def _check_quiet(self) -> bool:
         """On the reader thread: tell the loop (once) that no frame came

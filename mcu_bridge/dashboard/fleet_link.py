@@ -164,5 +164,8 @@ class FleetLink:
             if not task.cancelled() and task.exception() is not None:
                 e = task.exception()
                 log.warning("dashboard: closing the fleet: %s: %s", type(e).__name__, e)
-        await self.client.close()
+        try:
+            await asyncio.wait_for(self.client.close(), CLOSE_TIMEOUT)
+        except TimeoutError:
+            log.warning("dashboard: the fleet's Zenoh session did not close within %g s", CLOSE_TIMEOUT)
         log.info("dashboard: fleet closed (%d robot link%s)", len(links), "" if len(links) == 1 else "s")
