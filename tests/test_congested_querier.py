@@ -155,7 +155,11 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
             drives = [t for t, c in got if c == MOTION and t < t_stop]
             assert len(drives) >= 10, f"only {len(drives)} motion commands reached the MCU before the stop"
             t_last = drives[-1]
-            assert 0.9 * WATCHDOG <= t_stop - t_last <= 1.35 * WATCHDOG, (
+            # Late is what congestion could do. Early is not measurable here:
+            # the watchdog counts from when the router took the command, and
+            # under this flood it reaches the MCU up to the writer queue's delay
+            # later (0.4 s seen on a loaded machine); test_bridge pins 0.9-1.35 x.
+            assert 0 < t_stop - t_last <= 1.35 * WATCHDOG, (
                 f"the watchdog's stop came {t_stop - t_last:.3f} s after the last motion command "
                 f"(motion_timeout {WATCHDOG} s) while a querier was congested"
             )
