@@ -588,6 +588,7 @@ async def test_standalone_sigint_and_pts_path():
         line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), 10)
         assert line.startswith("/dev/pts/")
         c = Client(line.strip())
+        made = os.stat(line.strip()).st_ctime_ns
         try:
             a, b = await c.frame(), await c.frame()
             assert b.response_time > a.response_time  # a counter (a late reader may miss a flushed backlog)
@@ -600,7 +601,10 @@ async def test_standalone_sigint_and_pts_path():
             proc.kill()
             proc.wait(5)
     assert proc.returncode == 0
-    assert not os.path.exists(line.strip())
+    # Gone, or another process's new pty under the same number (pty numbers
+    # are reused at once, and tests run side by side).
+    with contextlib.suppress(FileNotFoundError):
+        assert os.stat(line.strip()).st_ctime_ns != made, "the simulator's pty outlived it"
 
 
 @pytest.mark.parametrize(
