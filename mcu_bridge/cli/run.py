@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import signal
 import sys
 
 from ..common.config import add_run_arguments, load_config
@@ -33,8 +34,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     async def main() -> None:
         stop = asyncio.Event()
         install_stop(stop)
+        # The loop's handler is in place: a Ctrl-C that waited is its now.
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         await Bridge(cfg).run(stop)
 
+    # A Ctrl-C inside asyncio.run's own set-up would leave a half-made loop
+    # that prints a traceback as it is collected: it waits until main() has
+    # the loop's handler in place (then it is a clean stop, exit 0).
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         asyncio.run(main())
     except ConfigError as e:
@@ -48,6 +55,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         code, line = plain_error(e)
         print(f"mcu-bridge: {line}", file=sys.stderr)
         return code
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     return 0
 
 
