@@ -9,11 +9,13 @@ the bridge's task, and a shutdown that does not finish within
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import itertools
 import json
 import os
 import random
 import socket
+import tempfile
 import time
 import tty
 import uuid
@@ -42,16 +44,34 @@ async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
         await asyncio.sleep(0.01)
 
 
+#: Ports 20000-31999 (below the kernel's ephemeral range, so no outgoing
+#: connection takes one between `free_port` and its bind), in blocks.
+_PORT_BASE, _BLOCK, _BLOCKS = 20000, 1000, 12
+
+
 def _port_block() -> range:
-    """Ports this process hands out: below the kernel's ephemeral range (so no
-    outgoing connection takes one between `free_port` and its bind), and one
-    block per pytest-xdist worker (so two workers never pick the same)."""
+    """The block of ports this process hands out, held with a file lock for
+    the life of the process: two xdist workers, or the workers of two pytest
+    runs side by side, never hand out the same port."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
-    n = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
-    base = 20000 + (n % 6) * 2000
-    return range(base, base + 2000)
+    first = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
+    folder = os.path.join(tempfile.gettempdir(), "mcub-test-ports")
+    os.makedirs(folder, exist_ok=True)
+    for i in range(_BLOCKS):
+        n = (first + i) % _BLOCKS
+        fd = os.open(os.path.join(folder, f"{n}.lock"), os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        _HELD.append(fd)  # the lock lasts as long as this fd stays open
+        base = _PORT_BASE + n * _BLOCK
+        return range(base, base + _BLOCK)
+    raise RuntimeError(f"all {_BLOCKS} test port blocks are held by other test processes")
 
 
+_HELD: list[int] = []
 _PORTS = _port_block()
 _next_port = itertools.count(random.randrange(len(_PORTS)))
 
