@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import itertools
 import json
 import struct
@@ -142,6 +143,8 @@ class FoxgloveClient:
         while True:
             self._changed.clear()  # before the check: a message after it sets it again
             value = pred()
+            if inspect.isawaitable(value):
+                raise TypeError("the predicate returned an awaitable: pass a sync predicate")
             if value:
                 return value
             left = deadline - time.monotonic()

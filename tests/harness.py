@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import fcntl
+import inspect
 import itertools
 import json
 import os
@@ -38,10 +39,20 @@ SHUTDOWN_WITHIN = 5.0
 async def until(pred, timeout: float = 5.0, what: str = "condition") -> None:
     """Wait for `pred()` to hold (polling every 10 ms); AssertionError after `timeout`."""
     deadline = time.monotonic() + timeout
-    while not pred():
+    while not truth(pred()):
         if time.monotonic() > deadline:
             raise AssertionError(f"{what} not met within {timeout} s")
         await asyncio.sleep(0.01)
+
+
+def truth(value):
+    """`value`, refused if it is an awaitable: a predicate that returns a
+    coroutine (a lambda around an async check) would always look true."""
+    if inspect.isawaitable(value):
+        if inspect.iscoroutine(value):
+            value.close()
+        raise TypeError("the predicate returned an awaitable: await it, or pass a sync predicate")
+    return value
 
 
 #: Ports 20000-31999 (below the kernel's ephemeral range, so no outgoing

@@ -74,14 +74,27 @@ f32 = st.floats(width=32, allow_nan=False, allow_infinity=False) | st.integers(0
 u32 = st.integers(min_value=0, max_value=2**32 - 1)
 
 
+def _finite_f32s(raw: bytes) -> list[float]:
+    """The float32s whose bit patterns are `raw`; the 1 in 256 patterns that
+    are NaN or infinite get their exponent's top bit cleared (finite again)."""
+    n = len(raw) // 4
+    words = [w & ~0x40000000 if w & 0x7F800000 == 0x7F800000 else w for w in struct.unpack(f"<{n}I", raw)]
+    return list(struct.unpack(f"<{n}f", struct.pack(f"<{n}I", *words)))
+
+
+@functools.cache
 def _f32_list(n: int):
-    return st.lists(f32, min_size=n, max_size=n)
+    """n float32s: three times in four from one block of random bytes (any
+    byte, markers included, at about a tenth of the cost of n draws of
+    `f32`), else n draws of `f32` (its edge values and shrinking)."""
+    block = st.binary(min_size=4 * n, max_size=4 * n).map(_finite_f32s)
+    return st.one_of(block, block, block, st.lists(f32, min_size=n, max_size=n))
 
 
-dofs = st.builds(McuDof, f32, f32, f32)
-powers = st.builds(McuPower, f32, f32)
-axes = st.builds(McuAxis, f32, f32, f32)
-imus = st.builds(McuImuData, axes, axes, axes, axes, axes, axes)
+dofs = _f32_list(3).map(lambda v: McuDof(*v))
+powers = _f32_list(2).map(lambda v: McuPower(*v))
+axes = _f32_list(3).map(lambda v: McuAxis(*v))
+imus = _f32_list(18).map(lambda v: McuImuData(*(McuAxis(*v[i : i + 3]) for i in range(0, 18, 3))))
 
 
 # The strategies below are built once per argument (functools.cache) and

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import math
 import os
 import re
@@ -56,9 +57,15 @@ class Stack:
     dashboard: Dashboard
     browser: Browser
 
-    async def open(self):
+    async def open(self, *, plots: bool = True):
+        """A page, connected. A test about something else than the live plots
+        pauses them (the page's own button): their redraws are most of a
+        page's CPU, about half a core here, and the suite runs pages side by side."""
         page = await self.browser.page(self.dashboard.url)
         await wait_connected(page, self.dashboard)
+        if not plots:
+            await page.get_by_role("button", name="Pause plots").click()
+            await expect(page.get_by_test_id("plot-note")).to_contain_text("PAUSED")
         return page
 
     async def status(self) -> dict:
@@ -193,18 +200,19 @@ async def page_with_badge_history(browser: Browser, url: str):
 
 
 async def wait_for(cond, timeout: float = 20.0, what: str = "condition"):
+    """Until `cond()` is true; `cond` may be async, or return an awaitable
+    (a lambda around an async check), which is awaited, never taken as true."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout
     while True:
-        if asyncio.iscoroutinefunction(cond):
+        value = cond()
+        if inspect.isawaitable(value):
             # A look at the page is bounded too: one that never answers is a
             # failure that says what it waited for, not a hang.
             try:
-                value = await asyncio.wait_for(cond(), max(1.0, deadline - loop.time()))
+                value = await asyncio.wait_for(value, max(1.0, deadline - loop.time()))
             except TimeoutError:
                 raise AssertionError(f"timed out waiting for {what} (the page did not answer)") from None
-        else:
-            value = cond()
         if value:
             return value
         assert loop.time() < deadline, f"timed out waiting for {what}"
@@ -264,6 +272,46 @@ async def test_header_serial_number_live_battery_and_plots(stack: Stack):
     assert ok
     # Every sample reaches the plot buffer: ~1,000 in 10 s at 100 Hz, none lost.
     await expect(page.get_by_test_id("plot-note")).to_contain_text(re.compile(r"plot buffer: \d{3,4} samples .* 0 lost"))
+    await page.close()
+
+
+async def test_pause_holds_the_plots_still_while_values_go_on_and_resume_draws_what_came(stack: Stack):
+    mcu = stack.mcu
+    source = mcu.model.battery1_voltage
+    page = await stack.open()
+    value = page.locator('[data-value="b1v"]')
+
+    async def battery_near(v: float) -> bool:
+        text = await value.inner_text()
+        return re.fullmatch(r"\d+\.\d\d", text) is not None and abs(float(text) - v) < 0.1
+
+    async def plotted_near(v: float) -> bool:
+        data = (await plot_data(page, "batteries"))[0]
+        return bool(data) and abs(data[-1][1] - v) < 0.1
+
+    try:
+        mcu.set_battery(1, 12.0)
+        await wait_for(lambda: plotted_near(12.0), what="battery 1 plotted near 12 V")
+        await page.get_by_role("button", name="Pause plots").click()
+        resume = page.get_by_role("button", name="Resume plots")
+        await expect(resume).to_have_attribute("aria-pressed", "true")
+        await expect(page.get_by_test_id("plot-note")).to_contain_text("PAUSED")
+        frozen = [await plot_data(page, p) for p in ("wheel0", "batteries")]
+        # The markers that the page went on refreshing while paused: the
+        # value follows the battery twice, and the plots still show what they showed.
+        for v in (10.6, 11.3):
+            mcu.set_battery(1, v)
+            await wait_for(lambda v=v: battery_near(v), what=f"battery 1 value near {v} V while paused")
+        assert [await plot_data(page, p) for p in ("wheel0", "batteries")] == frozen
+        await resume.click()
+        await expect(page.get_by_role("button", name="Pause plots")).to_have_attribute("aria-pressed", "false")
+        await wait_for(lambda: plotted_near(11.3), what="battery 1 plotted near 11.3 V after resume")
+        # The samples of the pause are in the buffer, so in the plot: 10.6 V among them.
+        data = (await plot_data(page, "batteries"))[0]
+        assert any(abs(y - 10.6) < 0.1 for _, y in data), "the paused seconds are drawn on resume"
+        await expect(page.get_by_test_id("plot-note")).to_contain_text("plot buffer:")
+    finally:
+        mcu.set_battery(1, source)
     await page.close()
 
 
@@ -394,7 +442,7 @@ async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
     """Odometry counts turns (12.27 rad is two turns less 0.30 rad); the
     page shows the heading in (-pi, pi]."""
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     heading = mcu.model.transform[2]
     try:
         mcu.model.transform[2] = 12.27
@@ -427,7 +475,7 @@ async def test_a_nan_odometry_from_the_mcu_is_shown_and_the_page_stays_live(stac
 
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     on = page.get_by_role("button", name="Emergency stop", exact=True)
     off = page.get_by_role("button", name="Release emergency stop", exact=True)
     await expect(on).to_be_visible()
@@ -449,7 +497,7 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     m = mcu.model
     m.p[1][2], m.i[1][2], m.d[1][2] = f32(3.25), f32(0.125), f32(0.0625)
     m.pid_speed[2] = f32(9.5)
-    page = await stack.open()
+    page = await stack.open(plots=False)
     await page.get_by_role("button", name="Get PID").click()
     await expect(page.get_by_label("P level 2 motor 3", exact=True)).to_have_value("3.25")
     await expect(page.get_by_label("I level 2 motor 3", exact=True)).to_have_value("0.125")
@@ -496,7 +544,7 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
 
 
 async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
-    page = await stack.open()
+    page = await stack.open(plots=False)
     unnamed = await page.evaluate(
         """() => [...document.querySelectorAll('button, input, [role=button], [role=combobox], [role=checkbox], [role=tab]')]
              .filter(e => e.offsetParent !== null || e.getAttribute('role') === 'checkbox')
@@ -515,7 +563,7 @@ async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
 
 async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     await expect(page.get_by_label("P level 1 motor 1", exact=True)).not_to_have_value("")  # fetched on load
     await page.get_by_label("Step test motor").click()
     await page.get_by_role("option", name="motor 2").click()
@@ -568,11 +616,13 @@ async def hold_and_wait_moving(stack: Stack, page, name: str):
 
 async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     stops_before = (await stack.status())["watchdog_stops"]
     cmds = await hold_and_wait_moving(stack, page, "Drive forward")
     assert all(c.x > 0 and c.y == 0 and c.rotation == 0 for c in cmds)
-    assert max(mcu.model.motors_target_velocity) > 0
+    # Not an instant check: a page starved of CPU for 0.5 s lapses its hold
+    # (the pad sends one stop) and resumes it on the next heartbeat.
+    await wait_for(lambda: max(mcu.model.motors_target_velocity) > 0, what="the wheels driven while held")
     stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     await page.mouse.up()
     await stop
@@ -593,7 +643,7 @@ async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
 
 async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Rotate left")
     stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
@@ -610,7 +660,7 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
     closes no socket: the pad stops when the page's heartbeats stop, well
     before any socket timeout, and before the bridge's watchdog would."""
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Drive left")
     stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
@@ -653,7 +703,7 @@ async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
 
 async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     await page.get_by_role("tab", name="Magnetometer calibration").click()
     await page.get_by_role("button", name="Get calibration").click()
     await expect(page.get_by_test_id("mag-current")).to_contain_text("hard_iron_max [0.0, 0.0, 0.0]")

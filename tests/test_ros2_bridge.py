@@ -20,7 +20,7 @@ import time
 
 import pytest
 import ros2_peer as rp
-from harness import RunningBridge, endpoint, free_port, query
+from harness import RunningBridge, endpoint, free_port, query, truth
 from procs import HERE, Daemon, Router, reap, spawn
 
 from mcu_bridge.protocol import InverseKinematics, SoftwareEmergencyStop
@@ -53,7 +53,7 @@ def fq(namespace: str, topic: str) -> str:
 
 async def until(pred, timeout: float = 15.0, what: str = "condition"):
     deadline = time.monotonic() + timeout
-    while not (result := pred()):
+    while not (result := truth(pred())):
         if time.monotonic() > deadline:
             raise AssertionError(f"{what} not met in time")
         await asyncio.sleep(0.01)

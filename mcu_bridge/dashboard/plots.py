@@ -1,7 +1,10 @@
 """The live plots: each wheel's target and actual velocity and both
 batteries over the last HISTORY_S seconds. RobotLink keeps every sample;
 only the drawing is thinned (min/max per bucket, so spikes stay visible).
-A wheel's y axis spans at least +-1 rad/s (analysis.velocity_axis)."""
+A wheel's y axis spans at least +-1 rad/s (analysis.velocity_axis).
+"Pause plots" holds the curves still for reading (and spares the browser
+their redraws); the samples keep coming into the buffers, so "Resume
+plots" draws the last HISTORY_S seconds, the paused ones included."""
 
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ class Plots:
         self.chart_updates = chart_updates
         self._drawn_newest: float | None = None
         self.skipped = 0  # redraws skipped: the browser had not applied the last one
+        self.paused = False
 
     def build(self) -> None:
         with ui.card().classes("w-full"):
@@ -32,11 +36,23 @@ class Plots:
             self.battery_chart = line_chart("batteries", [("battery 1", "#2ca02c"), ("battery 2", "#9467bd")], y_name="V", height="160px")
             self.battery_chart.options["yAxis"]["splitNumber"] = 3  # 160 px: 5 labels, not 9 touching ones
             self.battery_chart.props('data-plot="batteries"')
-            self.note = ui.label("").classes("text-xs text-gray-600").props('data-testid="plot-note"')
+            with ui.row().classes("w-full items-center gap-2"):
+                self.pause_button = ui.button("Pause plots", on_click=self.toggle_pause).props('flat dense no-caps aria-pressed="false"')
+                self.note = ui.label("").classes("text-xs text-gray-600").props('data-testid="plot-note"')
+
+    def toggle_pause(self) -> None:
+        self.paused = not self.paused
+        self.pause_button.text = "Resume plots" if self.paused else "Pause plots"
+        self.pause_button.props(f'aria-pressed="{str(self.paused).lower()}"')
+        self._drawn_newest = None  # a resume redraws at once, whatever the last drawing was
 
     def refresh(self, st: BridgeState) -> None:
         if not st.live:
             self._not_live(st)
+        elif self.paused:
+            text = f"PAUSED: the plots hold still; the buffer keeps the last {HISTORY_S:g} s for Resume plots"
+            if self.note.text != text:
+                self.note.text = text
         elif self.chart_updates.busy:
             # The browser (or this process) is not keeping up: skip this
             # redraw rather than queue it; the next one shows the same data.
