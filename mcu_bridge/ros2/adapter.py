@@ -29,7 +29,7 @@ from ..common.requests import RequestError
 from ..common.status import Ros2Status
 from ..protocol import CommandError, McuData
 from . import messages as m
-from .attachment import AttachmentError, decode_attachment, encode_attachment
+from .attachment import GID_SIZE, AttachmentError, check_gid, decode_attachment, pack_attachment
 from .encoders import NS_PER_S, McuDataEncoders
 from .graph import Entity, entity_plan, identity
 from .names import PUBLISHER, SUBSCRIPTION, entity_gid
@@ -42,16 +42,17 @@ class _Publisher:
     and its counters. `seq` counts the frames meant for the topic, put or
     not (as the native keys count them); `count` the samples put."""
 
-    __slots__ = ("count", "encode", "gid", "listener", "matching", "pub", "seq", "token", "topic")
+    __slots__ = ("count", "encode", "gid", "listener", "matching", "pub", "put", "seq", "token", "topic")
 
     def __init__(self, entity: Entity, encode) -> None:
         self.topic = entity.topic
-        self.gid = entity_gid(entity.token)
+        self.gid = check_gid(entity_gid(entity.token))
         self.seq = 0
         self.count = 0
         self.encode = encode
         self.matching = False
         self.pub = None
+        self.put = None  # pub.put, bound once: the per-frame path calls it
         self.token = None
         self.listener = None
 
@@ -106,6 +107,7 @@ class Ros2Adapter:
         p.pub = self._session.declare_publisher(
             e.key, congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE
         )
+        p.put = p.pub.put
         p.token = self._session.liveliness().declare_token(e.token)
         # The status now, then the listener: it reports each change after it
         # (and the status once more if a subscriber matches already). The
@@ -166,7 +168,12 @@ class Ros2Adapter:
             self._put_matching(self._imu_pair, d, rx_ns)
 
     def _put_matching(self, publishers: list[_Publisher], d: McuData, rx_ns: int) -> None:
-        """The frame on each of these topics that a subscriber reads."""
+        """The frame on each of these topics that a subscriber reads.
+
+        At 100 Hz each frame finds this code cold (an encode or a put
+        costs several times what it does in a tight loop), so every Python
+        step per topic counts: one flat loop, the put bound once, the
+        attachment packed with no check (the GIDs are checked when made)."""
         now = 0
         for p in publishers:
             p.seq += 1
@@ -175,15 +182,13 @@ class Ros2Adapter:
             if not now:
                 now = time.time_ns()
                 sec, nsec = divmod(rx_ns, NS_PER_S)
-            self._put(p, p.encode(d, sec, nsec), now)
-
-    def _put(self, p: _Publisher, payload: bytes, now_ns: int) -> None:
-        try:
-            p.pub.put(payload, attachment=encode_attachment(p.seq, now_ns, p.gid))
-        except Exception as e:  # a closing session must not kill the reader
-            log.debug("ros2 put on %s failed: %s", p.topic, e)
-            return
-        p.count += 1
+            payload = p.encode(d, sec, nsec)
+            try:
+                p.put(payload, attachment=pack_attachment(p.seq, now, GID_SIZE, p.gid))
+            except Exception as e:  # a closing session must not kill the reader
+                log.debug("ros2 put on %s failed: %s", p.topic, e)
+                continue
+            p.count += 1
 
     # --- subscriptions (on the loop) ------------------------------------
 

@@ -28,10 +28,20 @@ class Attachment:
     gid: bytes
 
 
-def encode_attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+#: `pack(sequence_number, source_timestamp_ns, GID_SIZE, gid)`: the
+#: attachment with no check, for the per-frame path, whose GIDs are checked
+#: once (`check_gid`) when its publishers are made.
+pack_attachment = _LAYOUT.pack
+
+
+def check_gid(gid: bytes) -> bytes:
     if len(gid) != GID_SIZE:
         raise ValueError(f"a GID has {GID_SIZE} bytes, not {len(gid)}")
-    return _LAYOUT.pack(sequence_number, source_timestamp_ns, GID_SIZE, gid)
+    return gid
+
+
+def encode_attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+    return pack_attachment(sequence_number, source_timestamp_ns, GID_SIZE, check_gid(gid))
 
 
 def decode_attachment(data: bytes) -> Attachment:
