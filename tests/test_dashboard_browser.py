@@ -64,8 +64,7 @@ class Stack:
         page = await self.browser.page(self.dashboard.url)
         await wait_connected(page, self.dashboard)
         if not plots:
-            await page.get_by_role("button", name="Pause plots").click()
-            await expect(page.get_by_test_id("plot-note")).to_contain_text("PAUSED")
+            await pause_plots(page)
         return page
 
     async def status(self) -> dict:
@@ -83,6 +82,12 @@ async def wait_connected(page, dashboard: Dashboard, timeout: float = 30.0) -> N
     except AssertionError as e:
         detail = await page.get_by_test_id("bridge-detail").inner_text()
         raise AssertionError(f"{e}\nheader detail: {detail!r}\ndashboard log:\n{dashboard.output()[-3000:]}") from None
+
+
+async def pause_plots(page) -> None:
+    """Hold a connected page's live plots still, with its own button."""
+    await page.get_by_role("button", name="Pause plots").click()
+    await expect(page.get_by_test_id("plot-note")).to_contain_text("PAUSED")
 
 
 def is_stop(c) -> bool:
@@ -459,7 +464,7 @@ async def test_a_nan_odometry_from_the_mcu_is_shown_and_the_page_stays_live(stac
     reset_transform, and the bridge publishes it as null. The page shows it
     and goes on showing every later frame, not "stalled"."""
     mcu = stack.mcu
-    page = await stack.open()
+    page = await stack.open(plots=False)
     pose = list(mcu.model.transform)
     try:
         mcu.model.transform[:] = [math.nan, math.nan, math.nan]
@@ -689,6 +694,7 @@ async def test_the_robot_stops_when_the_dashboard_process_ends(stack: Stack):
         for dash, (sig, by_watchdog) in zip(dashes, ((15, False), (9, True)), strict=True):
             page = await stack.browser.page(dash.url)
             await expect(page.get_by_test_id("bridge-state")).to_have_text("connected", timeout=20_000)
+            await pause_plots(page)
             stops_before = (await stack.status())["watchdog_stops"]
             await hold_and_wait_moving(stack, page, "Drive right")
             stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))

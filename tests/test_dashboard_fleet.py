@@ -32,7 +32,7 @@ from browser import Browser, Dashboard
 from harness import endpoint, open_session, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, Router, reap
-from test_dashboard_browser import hold_and_wait_moving, is_stop, wait_connected, wait_for
+from test_dashboard_browser import hold_and_wait_moving, is_stop, pause_plots, wait_connected, wait_for
 
 from mcu_bridge.client import McuClient
 from mcu_bridge.client.discovery import fleet_row
@@ -359,6 +359,8 @@ async def fleet(tmp_path_factory):
             await wait_telemetry(r)
         # A robot page left open to the end: the shutdown closes its link too.
         robot_page = await browser.page(dash.url.rstrip("/") + robot_path(r1.prefix))
+        await wait_connected(robot_page, dash)
+        await pause_plots(robot_page)  # its redraws would cost half a core for the whole module
         yield Fleet(router, group, r1, r2, dash, browser)
         assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
         # SIGTERM ends it cleanly with exit 0, links and all, well within the
