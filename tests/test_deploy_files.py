@@ -13,7 +13,9 @@ import argparse
 import json
 import re
 import shlex
+import os
 import shutil
+import sys
 import subprocess
 import tomllib
 from fnmatch import fnmatch
@@ -337,7 +339,8 @@ def test_service_hardening_still_allows_the_serial_port():
 def test_service_loads_in_systemd(tmp_path):
     # systemd's own parser: a key it does not know or a value it cannot read
     # is a warning on stderr, which would silently drop that setting.
-    exe = shutil.which("mcu-bridge")
+    # The venv's script, found from its python even when the venv is not activated.
+    exe = shutil.which("mcu-bridge") or shutil.which("mcu-bridge", path=os.path.dirname(sys.executable))
     assert exe, "the mcu-bridge script is installed with the package"
     unit = tmp_path / "mcu-bridge.service"
     unit.write_text(SERVICE.read_text().replace("ExecStart=/usr/local/bin/mcu-bridge", f"ExecStart={exe}"))
