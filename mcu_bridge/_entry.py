@@ -5,7 +5,10 @@ a second; a Ctrl-C in that time must end the program quietly, not with a
 traceback, so the import itself happens inside the handler. SIGINT waits
 until the import is done: a KeyboardInterrupt raised while a native module
 runs Python code at import (msgspec.inspect, under protocol/) can crash the
-interpreter instead of unwinding it."""
+interpreter instead of unwinding it. Later imports (the parser's, the
+simulator's) are not held back; a Ctrl-C in them can come wrapped, as in
+Python 3.11's "Error calling __set_name__" RuntimeError, and still ends
+quietly."""
 
 import signal
 
@@ -20,3 +23,18 @@ def main() -> int:
         return cli_main()
     except KeyboardInterrupt:
         return 130
+    except Exception as e:
+        if _interrupted(e):
+            return 130
+        raise
+
+
+def _interrupted(e: BaseException) -> bool:
+    """A KeyboardInterrupt somewhere in what caused `e`."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False

@@ -333,3 +333,29 @@ async def test_mcu_client_raises_mcu_error_not_zerror():
             with pytest.raises(McuError) as e:
                 await robot.get_pid()
         assert e.value.code == "no_reply" and "no bridge serves" in e.value.message
+
+
+def test_a_ctrl_c_that_comes_wrapped_still_ends_quietly(monkeypatch):
+    """A Ctrl-C during a class's creation reaches the entry point wrapped
+    (Python 3.11: "Error calling __set_name__", a RuntimeError): exit 130,
+    no traceback. Any other error still propagates."""
+    import mcu_bridge.cli.main as cli
+    from mcu_bridge._entry import main
+
+    def interrupted_import():
+        class Descriptor:
+            def __set_name__(self, owner, name):
+                raise KeyboardInterrupt
+
+        class Model:  # noqa: F841 -- what importing sim/firmware.py does
+            field = Descriptor()
+
+    monkeypatch.setattr(cli, "main", interrupted_import)
+    assert main() == 130
+
+    def broken():
+        raise RuntimeError("a real bug")
+
+    monkeypatch.setattr(cli, "main", broken)
+    with pytest.raises(RuntimeError, match="a real bug"):
+        main()
