@@ -30,11 +30,12 @@ def main() -> int:
 
 
 def _interrupted(e: BaseException) -> bool:
-    """A KeyboardInterrupt somewhere in what caused `e`."""
+    """A KeyboardInterrupt somewhere in what caused `e` (an error raised
+    `from None` says its context is not its cause)."""
     seen = set()
     while e is not None and id(e) not in seen:
         if isinstance(e, KeyboardInterrupt):
             return True
         seen.add(id(e))
-        e = e.__cause__ or e.__context__
+        e = e.__cause__ if e.__cause__ is not None or e.__suppress_context__ else e.__context__
     return False

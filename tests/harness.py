@@ -57,38 +57,48 @@ def truth(value):
 
 #: Ports 20000-31999 (below the kernel's ephemeral range, so no outgoing
 #: connection takes one between `free_port` and its bind), in blocks.
-_PORT_BASE, _BLOCK, _BLOCKS = 20000, 1000, 12
+_PORT_BASE, _BLOCK, _BLOCKS = 20000, 500, 24
+#: How long a process waits for a block when every one is held.
+_BLOCK_WAIT_S = 60.0
 
 
 def _port_block() -> range:
     """The block of ports this process hands out, held with a file lock for
     the life of the process: two xdist workers, or the workers of two pytest
-    runs side by side, never hand out the same port."""
+    runs side by side, never hand out the same port. Taken at the first
+    `free_port()`, so a process that never asks for one holds none."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     first = int(worker[2:]) if worker.startswith("gw") and worker[2:].isdigit() else 0
     folder = os.path.join(tempfile.gettempdir(), "mcub-test-ports")
     os.makedirs(folder, exist_ok=True)
-    for i in range(_BLOCKS):
-        n = (first + i) % _BLOCKS
-        fd = os.open(os.path.join(folder, f"{n}.lock"), os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            continue
-        _HELD.append(fd)  # the lock lasts as long as this fd stays open
-        base = _PORT_BASE + n * _BLOCK
-        return range(base, base + _BLOCK)
-    raise RuntimeError(f"all {_BLOCKS} test port blocks are held by other test processes")
+    deadline = time.monotonic() + _BLOCK_WAIT_S
+    while True:
+        for i in range(_BLOCKS):
+            n = (first + i) % _BLOCKS
+            fd = os.open(os.path.join(folder, f"{n}.lock"), os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                continue
+            _HELD.append(fd)  # the lock lasts as long as this fd stays open
+            base = _PORT_BASE + n * _BLOCK
+            return range(base, base + _BLOCK)
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"all {_BLOCKS} test port blocks stayed held by other test processes for {_BLOCK_WAIT_S:g} s")
+        time.sleep(0.2)
 
 
 _HELD: list[int] = []
-_PORTS = _port_block()
-_next_port = itertools.count(random.randrange(len(_PORTS)))
+_PORTS: range | None = None
+_next_port = itertools.count(random.randrange(_BLOCK))
 
 
 def free_port() -> int:
     """A loopback TCP port nobody listens on (nor lingers on, in TIME_WAIT)."""
+    global _PORTS
+    if _PORTS is None:
+        _PORTS = _port_block()
     for _ in range(len(_PORTS)):
         port = _PORTS[next(_next_port) % len(_PORTS)]
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -87,8 +87,9 @@ def _f32_list(n: int):
     """n float32s: three times in four from one block of random bytes (any
     byte, markers included, at about a tenth of the cost of n draws of
     `f32`), else n draws of `f32` (its edge values and shrinking)."""
-    block = st.binary(min_size=4 * n, max_size=4 * n).map(_finite_f32s)
-    return st.one_of(block, block, block, st.lists(f32, min_size=n, max_size=n))
+    # Three distinct block strategies: one_of drops a repeated one (by identity).
+    blocks = [st.binary(min_size=4 * n, max_size=4 * n).map(_finite_f32s) for _ in range(3)]
+    return st.one_of(*blocks, st.lists(f32, min_size=n, max_size=n))
 
 
 dofs = _f32_list(3).map(lambda v: McuDof(*v))

@@ -24,7 +24,7 @@ import threading
 import time
 
 import pytest
-from harness import free_port, unique_prefix
+from harness import free_port, truth, unique_prefix
 from procs import Daemon, Output, reap, spawn
 
 from mcu_bridge.protocol import InverseKinematics
@@ -173,7 +173,7 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
             # replies wait), which it says in the status it keeps publishing.
             async def until_(pred, timeout: float, what: str) -> None:
                 deadline = time.monotonic() + timeout
-                while not pred():
+                while not truth(pred()):
                     assert time.monotonic() < deadline, what
                     await asyncio.sleep(0.05)
 

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from harness import RunningBridge, endpoint, free_port
+from harness import RunningBridge, endpoint, free_port, truth
 from procs import Daemon
 
 import mcu_bridge.dashboard
@@ -318,7 +318,7 @@ async def test_robot_link_keeps_every_sample_and_follows_the_bridge():
         try:
             async def until(cond, what):
                 for _ in range(400):
-                    if cond():
+                    if truth(cond()):
                         return
                     await asyncio.sleep(0.025)
                 raise AssertionError(f"timed out: {what}")

@@ -299,21 +299,25 @@ async def test_pause_holds_the_plots_still_while_values_go_on_and_resume_draws_w
         await wait_for(lambda: plotted_near(12.0), what="battery 1 plotted near 12 V")
         await page.get_by_role("button", name="Pause plots").click()
         resume = page.get_by_role("button", name="Resume plots")
-        await expect(resume).to_have_attribute("aria-pressed", "true")
+        await expect(resume).to_be_visible()
         await expect(page.get_by_test_id("plot-note")).to_contain_text("PAUSED")
         frozen = [await plot_data(page, p) for p in ("wheel0", "batteries")]
         # The markers that the page went on refreshing while paused: the
         # value follows the battery twice, and the plots still show what they showed.
-        for v in (10.6, 11.3):
+        set_at = {}
+        for v in (11.3, 10.6):
             mcu.set_battery(1, v)
+            set_at[v] = time.monotonic()
             await wait_for(lambda v=v: battery_near(v), what=f"battery 1 value near {v} V while paused")
         assert [await plot_data(page, p) for p in ("wheel0", "batteries")] == frozen
         await resume.click()
-        await expect(page.get_by_role("button", name="Pause plots")).to_have_attribute("aria-pressed", "false")
-        await wait_for(lambda: plotted_near(11.3), what="battery 1 plotted near 11.3 V after resume")
-        # The samples of the pause are in the buffer, so in the plot: 10.6 V among them.
+        await expect(page.get_by_role("button", name="Pause plots")).to_be_visible()
+        await wait_for(lambda: plotted_near(10.6), what="battery 1 plotted near 10.6 V after resume")
+        # The samples of the pause are in the buffer, so in the plot: 11.3 V
+        # among them (while that sample is still inside the plot's 10 s).
         data = (await plot_data(page, "batteries"))[0]
-        assert any(abs(y - 10.6) < 0.1 for _, y in data), "the paused seconds are drawn on resume"
+        if time.monotonic() - set_at[11.3] < 8.0:
+            assert any(abs(y - 11.3) < 0.1 for _, y in data), "the paused seconds are drawn on resume"
         await expect(page.get_by_test_id("plot-note")).to_contain_text("plot buffer:")
     finally:
         mcu.set_battery(1, source)
@@ -812,6 +816,11 @@ async def test_errors_and_disconnect_show_on_the_page(stack: Stack, tmp_path):
             await page.mouse.up()
             assert mcu.model.software_estop
             await expect(page.locator('[data-value="b2v"]')).to_have_text(re.compile(r"^\d+\.\d\d$"))
+            # Plots paused while the battery changes, and resumed only after
+            # the bridge is gone: they show what came before it went.
+            await pause_plots(page)
+            mcu.set_battery(1, 10.9)
+            await expect(page.locator('[data-value="b1v"]')).to_have_text(re.compile(r"^10\.(8|9)\d$"))
 
             # Counted from when the bridge is gone (its process has ended),
             # not from the signal: a loaded machine can take seconds to stop it.
@@ -819,6 +828,14 @@ async def test_errors_and_disconnect_show_on_the_page(stack: Stack, tmp_path):
             assert await reap(daemon.proc, 15) == 0
             await expect(state).to_have_text("disconnected", timeout=2000)
             await expect(page.locator('[data-value="b2v"]')).to_have_text("—")
+            await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
+            await page.get_by_role("button", name="Resume plots").click()
+
+            async def last_battery_drawn():
+                data = (await plot_data(page, "batteries"))[0]
+                return bool(data) and abs(data[-1][1] - 10.9) < 0.1
+
+            await wait_for(last_battery_drawn, what="the samples from before the bridge went, drawn on resume")
             await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shlex
-import os
 import shutil
-import sys
 import subprocess
+import sys
 import tomllib
 from fnmatch import fnmatch
 from pathlib import Path
@@ -339,8 +339,8 @@ def test_service_hardening_still_allows_the_serial_port():
 def test_service_loads_in_systemd(tmp_path):
     # systemd's own parser: a key it does not know or a value it cannot read
     # is a warning on stderr, which would silently drop that setting.
-    # The venv's script, found from its python even when the venv is not activated.
-    exe = shutil.which("mcu-bridge") or shutil.which("mcu-bridge", path=os.path.dirname(sys.executable))
+    # This python's own script first (the venv need not be activated), then PATH's.
+    exe = shutil.which("mcu-bridge", path=os.path.dirname(sys.executable)) or shutil.which("mcu-bridge")
     assert exe, "the mcu-bridge script is installed with the package"
     unit = tmp_path / "mcu-bridge.service"
     unit.write_text(SERVICE.read_text().replace("ExecStart=/usr/local/bin/mcu-bridge", f"ExecStart={exe}"))

@@ -24,7 +24,7 @@ import pytest
 import zenoh
 from cryptography import x509
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-from harness import free_port, unique_prefix
+from harness import free_port, truth, unique_prefix
 
 from mcu_bridge.common import session
 from mcu_bridge.fleet import certs
@@ -111,7 +111,7 @@ def until(check, timeout: float = 10.0, what: str = "condition"):
     after one may not reach it yet."""
     deadline = time.monotonic() + timeout
     while True:
-        result = check()
+        result = truth(check())
         if result:
             return result
         assert time.monotonic() < deadline, f"no {what} within {timeout} s"

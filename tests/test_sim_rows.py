@@ -17,6 +17,7 @@ import struct
 import time
 
 import pytest
+from harness import truth
 from test_sim import Client, send
 
 from mcu_bridge.protocol import (
@@ -108,7 +109,7 @@ async def first_after(mcu, c, name, args=None, *, last=None, timeout=2.0):
 
 async def until(cond, timeout: float = 3.0) -> None:
     deadline = time.monotonic() + timeout
-    while not cond():
+    while not truth(cond()):
         assert time.monotonic() < deadline, "condition not met in time"
         await asyncio.sleep(0.005)
 

@@ -359,3 +359,26 @@ def test_a_ctrl_c_that_comes_wrapped_still_ends_quietly(monkeypatch):
     monkeypatch.setattr(cli, "main", broken)
     with pytest.raises(RuntimeError, match="a real bug"):
         main()
+
+
+def test_what_counts_as_an_interrupted_error():
+    from mcu_bridge._entry import _interrupted
+
+    def chained(cause: bool, suppress: bool = False) -> BaseException:
+        try:
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as ki:
+                if cause:
+                    raise RuntimeError("wrapped") from ki
+                if suppress:
+                    raise RuntimeError("a real bug") from None
+                raise RuntimeError("while handling")
+        except RuntimeError as e:
+            return e
+
+    assert _interrupted(KeyboardInterrupt())
+    assert _interrupted(chained(cause=True))
+    assert _interrupted(chained(cause=False))  # raised while the Ctrl-C unwound
+    assert not _interrupted(chained(cause=False, suppress=True))
+    assert not _interrupted(RuntimeError("plain"))

@@ -9,6 +9,8 @@ import shlex
 import subprocess
 import uuid
 
+from harness import truth
+
 
 class Tmux:
     def __init__(self, command: list[str], *, width: int = 100, height: int = 30) -> None:
@@ -51,7 +53,7 @@ class Tmux:
         deadline = asyncio.get_running_loop().time() + timeout
         while True:
             text = self.screen()
-            if predicate(text):
+            if truth(predicate(text)):
                 return text
             if asyncio.get_running_loop().time() > deadline:
                 raise AssertionError(f"screen never matched; last screen:\n{text}")

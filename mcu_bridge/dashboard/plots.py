@@ -37,17 +37,19 @@ class Plots:
             self.battery_chart.options["yAxis"]["splitNumber"] = 3  # 160 px: 5 labels, not 9 touching ones
             self.battery_chart.props('data-plot="batteries"')
             with ui.row().classes("w-full items-center gap-2"):
-                self.pause_button = ui.button("Pause plots", on_click=self.toggle_pause).props('flat dense no-caps aria-pressed="false"')
+                self.pause_button = ui.button("Pause plots", on_click=self.toggle_pause).props("flat dense no-caps")
                 self.note = ui.label("").classes("text-xs text-gray-600").props('data-testid="plot-note"')
 
     def toggle_pause(self) -> None:
         self.paused = not self.paused
+        # Its name says what a click does (no aria-pressed: a toggle's name must not change too).
         self.pause_button.text = "Resume plots" if self.paused else "Pause plots"
-        self.pause_button.props(f'aria-pressed="{str(self.paused).lower()}"')
         self._drawn_newest = None  # a resume redraws at once, whatever the last drawing was
 
     def refresh(self, st: BridgeState) -> None:
         if not st.live:
+            if not self.paused and not self.chart_updates.busy:
+                self._draw()  # a resume after the bridge went: what came before it
             self._not_live(st)
         elif self.paused:
             text = f"PAUSED: the plots hold still; the buffer keeps the last {HISTORY_S:g} s for Resume plots"
