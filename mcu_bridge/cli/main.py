@@ -12,6 +12,7 @@ client helpers.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from .. import __version__
@@ -109,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         # Client commands get their prefix and endpoints from the same
         # sources as `run` (flags, MCU_BRIDGE_*, --config FILE) before they start.
         resolve_client_arguments(args)
+        # The entry point holds Ctrl-C while all of the above imports; one
+        # that waited is raised here, as a KeyboardInterrupt (exit 130).
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         return args.func(args)
     except KeyboardInterrupt:  # Ctrl-C before the command's own handlers are in place
         return 130

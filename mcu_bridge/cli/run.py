@@ -19,6 +19,18 @@ def add_parser(sub) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    # A Ctrl-C before the loop's handler is in place (while the daemon's
+    # modules import, or inside asyncio.run's own set-up, which would leave
+    # a half-made loop printing a traceback as it is collected) waits until
+    # main() has the handler: then it is a clean stop, exit 0.
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        return _run(args)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args)
     except ConfigError as e:
@@ -38,10 +50,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         await Bridge(cfg).run(stop)
 
-    # A Ctrl-C inside asyncio.run's own set-up would leave a half-made loop
-    # that prints a traceback as it is collected: it waits until main() has
-    # the loop's handler in place (then it is a clean stop, exit 0).
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         asyncio.run(main())
     except ConfigError as e:
@@ -55,8 +63,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         code, line = plain_error(e)
         print(f"mcu-bridge: {line}", file=sys.stderr)
         return code
-    finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     return 0
 
 
