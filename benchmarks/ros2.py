@@ -182,7 +182,10 @@ def _trio(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
     conf = f"{tmp}/ros2-{domain}.toml"
     with open(conf, "w") as f:
         f.write(f"[ros2]\npublish_tf = {'true' if publish_tf else 'false'}\n")
-    with Procs() as procs, Pty() as pty_a, Pty() as pty_b, Pty() as pty_c:
+    # The daemons end before their ptys close: a daemon that outlived its pty
+    # would retry /dev/pts/N, which the kernel hands to the next pty made on
+    # this machine (a test's simulator), and send it a stop.
+    with Pty() as pty_a, Pty() as pty_b, Pty() as pty_c, Procs() as procs:
         if imu:
             pty_a.frames = pty_b.frames = pty_c.frames = imu_frames()
         ros_args = ("--config", conf, "--ros2", "--ros2-domain-id", str(domain))
