@@ -68,8 +68,10 @@ class Browser:
     def context(self):
         return self._ctx
 
-    async def page(self, url: str):
-        page = await self._ctx.new_page()
+    async def page(self, url: str, timeout: float = 60.0):
+        """A new tab on `url`; bounded (playwright's new_page has no timeout
+        of its own), so a browser that cannot start a tab fails the test."""
+        page = await asyncio.wait_for(self._ctx.new_page(), timeout)
         await page.goto(url)
         return page
 

@@ -111,6 +111,21 @@ def readme_dashboard_argv(prefix: str, zport: int, http_port: int) -> list[str]:
     return ["--prefix", prefix, "--connect", endpoint(zport), "--http", f"127.0.0.1:{http_port}", *kept]
 
 
+@pytest_asyncio.fixture(loop_scope="module", autouse=True)
+async def no_task_outlives_its_test():
+    """The tests share one event loop per module: a task a test leaves
+    running (a hold that repeats a motor command, when pytest-timeout ends
+    the test inside the loop and its `finally` never runs) would drive the
+    robot under the next tests. It is cancelled after its test."""
+    before = asyncio.all_tasks()
+    yield
+    left = [t for t in asyncio.all_tasks() - before if t is not asyncio.current_task() and not t.done()]
+    for t in left:
+        t.cancel()
+    if left:
+        await asyncio.wait(left, timeout=5)
+
+
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def stack(tmp_path_factory):
     link = tmp_path_factory.mktemp("dash") / "tty"
