@@ -168,9 +168,11 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
             during = [t for t in data_at if t_last <= t <= t_stop]
             assert len(during) >= 0.5 * 100 * (t_stop - t_last), (len(during), t_stop - t_last)
 
-            # And that was under congestion indeed: the replies are stuck so
-            # long that the daemon drops queries unanswered (more than 2048
-            # replies wait), which it says in the status it keeps publishing.
+            # And that was under congestion indeed: the replies are stuck, so
+            # the daemon answers `busy` (512 in flight) or drops queries
+            # unanswered (2048 wait), which it says in the status it keeps
+            # publishing. (On a loaded machine the flood can be slow to reach
+            # 2048 before the querier's own lease closes the stuck link.)
             async def until_(pred, timeout: float, what: str) -> None:
                 deadline = time.monotonic() + timeout
                 while not truth(pred()):
@@ -179,21 +181,26 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
 
             first = [None]
 
-            def dropping() -> bool:
-                if statuses and statuses[-1]["replies_dropped"] > 0 and first[0] is None:
-                    first[0] = statuses[-1]["_t"]
-                return first[0] is not None and statuses[-1]["watchdog_stops"] >= 1
+            def congested() -> bool:
+                last = statuses[-1] if statuses else None
+                if last and (last["replies_dropped"] > 0 or last["queries_busy"] > 0) and first[0] is None:
+                    first[0] = last["_t"]
+                return first[0] is not None and last["watchdog_stops"] >= 1
 
-            await until_(dropping, 60, "no query dropped (no congestion), or no watchdog stop counted")
-            t_dropped = first[0]
+            try:
+                await until_(congested, 60, "no query answered busy or dropped (no congestion), or no watchdog stop counted")
+            except AssertionError as e:
+                counts = {k: statuses[-1][k] for k in ("replies_dropped", "queries_busy", "watchdog_stops")} if statuses else None
+                raise AssertionError(f"{e}; last status: {counts}") from None
+            t_congested = first[0]
             # The flood goes on, the link stays stuck: two more seconds of telemetry.
-            await until_(lambda: data_at and data_at[-1] > t_dropped + 2.0, 30, "telemetry stopped after the drops began")
+            await until_(lambda: data_at and data_at[-1] > t_congested + 2.0, 30, "telemetry stopped after the congestion began")
             t_end = data_at[-1]
             gaps = [b - a for a, b in itertools.pairwise(data_at) if t_flood <= b <= t_end]
             status_gaps = [b["_t"] - a["_t"] for a, b in itertools.pairwise(statuses) if t_flood <= b["_t"] <= t_end]
             print(
                 f"\nCONGESTION flood at 0: last motion +{t_last - t_flood:.2f} s, stop +{t_stop - t_flood:.2f} s, "
-                f"queries dropped from +{t_dropped - t_flood:.2f} s ({statuses[-1]['replies_dropped']} by "
+                f"congested from +{t_congested - t_flood:.2f} s ({statuses[-1]['replies_dropped']} dropped by "
                 f"+{statuses[-1]['_t'] - t_flood:.2f} s, {statuses[-1]['queries_busy']} busy), "
                 f"longest gap in telemetry {max(gaps):.3f} s, in status {max(status_gaps, default=0):.3f} s"
             )
