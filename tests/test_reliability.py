@@ -24,9 +24,11 @@ from procs import Daemon, reap, spawn
 
 from mcu_bridge.common.requests import RequestError, parse_request
 from mcu_bridge.common.zenoh_async import Subscription
+from mcu_bridge.daemon import serial_link
 from mcu_bridge.protocol import (
     COMMANDS,
     CommandDecoder,
+    FrameDecoder,
     Motor,
     SetPid,
     encode_frame,
@@ -140,7 +142,25 @@ def _data_frame(seq: int, rng: random.Random) -> bytes:
     return encode_frame(random_data(rng, seq))
 
 
-async def test_garbage_flood_every_frame_published_once_in_order():
+class _HeldWatch(FrameDecoder):
+    """A decoder that notes the most bytes it held back between feeds. It is
+    read after each feed, on the reader thread that feeds it: read from the
+    loop instead, `buffered` can catch a chunk half parsed (4095 was seen)."""
+
+    __slots__ = ("max_held",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.max_held = 0
+
+    def feed(self, data) -> list:
+        frames = super().feed(data)
+        self.max_held = max(self.max_held, self.buffered)
+        return frames
+
+
+async def test_garbage_flood_every_frame_published_once_in_order(monkeypatch):
+    monkeypatch.setattr(serial_link, "FrameDecoder", _HeldWatch)
     rng = random.Random(23)
     frames = 8000
     stream = bytearray()
@@ -161,7 +181,6 @@ async def test_garbage_flood_every_frame_published_once_in_order():
     tty.setraw(slave)
     path = os.ttyname(slave)
     received: list[int] = []
-    max_buffered = 0
     try:
         # "block": this test is about the decoder, so Zenoh must not drop samples
         # when the burst outruns this in-process subscriber (the production
@@ -188,6 +207,7 @@ async def test_garbage_flood_every_frame_published_once_in_order():
                 th = threading.Thread(target=writer, daemon=True)
                 th.start()
                 decoder = rb.bridge.link.decoder
+                assert isinstance(decoder, _HeldWatch)
                 while len(received) < frames:
                     try:
                         sample = await sub.next(5)
@@ -196,9 +216,9 @@ async def test_garbage_flood_every_frame_published_once_in_order():
                     seq = json.loads(sample.payload.to_bytes())["response_time"]
                     if seq != marker:  # markers written before the first one arrived
                         received.append(seq)
-                    max_buffered = max(max_buffered, decoder.buffered)
                 elapsed = time.monotonic() - t0
                 th.join(5)
+                max_buffered = decoder.max_held
                 # Nothing lost, nothing twice, nothing out of order; bogus frames never published.
                 assert received == list(range(frames))
                 assert decoder.buffered < 188 and max_buffered < 188
