@@ -113,14 +113,17 @@ async def measure(seconds: float) -> dict:
         await daemon.wait_state("connected")
         async with Dashboard(daemon.prefix, daemon.zport) as dash:
             pid = dash.proc.pid
-            await asyncio.sleep(3)  # imports and the Zenoh session settle
+            # Settling: the imports and the Zenoh session, then the page's first
+            # draws. No longer than a window: a one-second smoke run needs no more.
+            settle = min(3.0, seconds)
+            await asyncio.sleep(settle)
             idle = await cpu_pct(pid, seconds)
             async with Browser() as browser:
                 page = await browser.page(dash.url)
                 navigations = []
                 page.on("framenavigated", lambda f: navigations.append(f.url))
                 await page.get_by_test_id("bridge-state").filter(has_text="connected").wait_for(timeout=20_000)
-                await asyncio.sleep(2)
+                await asyncio.sleep(min(2.0, settle))
                 attached_task = asyncio.create_task(cpu_pct(pid, seconds))
                 try:
                     page_rates = await rates_and_browser_cpu(page, browser._dir, seconds)

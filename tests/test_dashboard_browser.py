@@ -24,7 +24,7 @@ from harness import endpoint, free_port, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, reap
 
-from mcu_bridge.dashboard.live import CONNECT_TIMEOUT_S
+from mcu_bridge.dashboard.live import CONNECT_TIMEOUT_S, HISTORY_S
 from mcu_bridge.protocol import (
     InverseKinematics,
     Motor,
@@ -388,8 +388,12 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
     """A wheel held at 2.5 rad/s: its plot's y axis spans at least 2 rad/s
     and holds the target well inside, so the encoder's quantisation noise
     stays a small ripple, not an oscillation over the whole plot."""
-    page = await stack.open()
+    # Paused while the 10 s window fills: the redraws of a live page are
+    # about half a core, and what is checked is the axis of the window that
+    # the resume draws (the same code as a live redraw).
+    page = await stack.open(plots=False)
     session, prefix = stack.daemon.session, stack.daemon.prefix
+    model = stack.mcu.model
 
     async def hold() -> None:  # repeated: the stack's bridge has a 2 s motion watchdog
         while True:
@@ -398,6 +402,12 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
 
     holder = asyncio.create_task(hold())
     try:
+        await wait_for(lambda: abs(model.motors_actual_velocity[3] - 2.5) < 0.3, what="wheel 4 near 2.5 rad/s")
+        # Nothing tells when the page's window holds 10 s of this wheel but
+        # the time itself; the plots, resumed, then show whether it did.
+        await asyncio.sleep(HISTORY_S + 0.5)
+        await page.get_by_role("button", name="Resume plots").click()
+
         async def steady():  # the whole 10 s window at the target, the response settled
             target, actual = await plot_data(page, "wheel3")
             return len(target) > 50 and all(p[1] == 2.5 for p in target) and all(abs(p[1] - 2.5) < 0.3 for p in actual)
@@ -688,12 +698,19 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Drive left")
     stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
-    freeze = asyncio.create_task(page.evaluate("() => { const t = Date.now(); while (Date.now() - t < 4000) {} }"))
-    await stop
-    await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
-    status = await stack.status()
-    assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
-    await freeze
+    # The page's script stops dead, as a hung tab's does: paused in the
+    # debugger (a busy loop would do the same, and burn a core meanwhile).
+    cdp = await page.context.new_cdp_session(page)
+    await cdp.send("Debugger.enable")
+    await cdp.send("Debugger.pause")
+    try:
+        await stop
+        await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+        status = await stack.status()
+        assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
+    finally:
+        await cdp.send("Debugger.resume")
+        await cdp.detach()
     await page.mouse.up()
     await page.close()
 
