@@ -39,6 +39,14 @@ def pytest_configure(config):
     sys.pycache_prefix = prefix
 
 
+#: Modules whose tests compute in the worker only: no process, no port, no timer.
+_COMPUTATION_ONLY = frozenset({
+    "test_protocol_commands.py", "test_protocol_decoder.py", "test_protocol_schema.py",
+    "test_protocol_vectors.py", "test_decoder_fast_path.py", "test_ros2_messages.py",
+    "test_ros2_wire.py", "test_schemas.py", "test_config.py", "test_tools_units.py",
+    "test_sim_firmware.py", "test_docs_links.py",
+})
+
 #: Scopes of a fixture that one worker builds and its tests then share.
 _SHARED_SCOPES = ("module", "class", "package")
 
@@ -78,6 +86,11 @@ def pytest_collection_modifyitems(config, items):
             seen[group] = index + 1
             group += f"#{index % split}"
         item.add_marker(pytest.mark.xdist_group(group))
+    # The tests that are pure computation in the worker (no process, no
+    # port, no clock) go last: they are the ones that fill a worker's tail in
+    # short, even steps. A test of processes handed out last could leave one
+    # worker running it for seconds after the others have finished.
+    items.sort(key=lambda item: Path(str(item.fspath)).name in _COMPUTATION_ONLY)
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -710,19 +710,28 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
     page = await stack.open(plots=False)
     stops_before = (await stack.status())["watchdog_stops"]
     await hold_and_wait_moving(stack, page, "Drive left")
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=20))
     # The page's script stops dead, as a hung tab's does: paused in the
     # debugger (a busy loop would do the same, and burn a core meanwhile).
+    # The pause takes at the page's next statement, which the event says.
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=30))
     cdp = await page.context.new_cdp_session(page)
+    paused = asyncio.Event()
+    cdp.on("Debugger.paused", lambda _: paused.set())
+    cdp.on("Debugger.resumed", lambda _: paused.clear())
     await cdp.send("Debugger.enable")
     await cdp.send("Debugger.pause")
     try:
+        await asyncio.wait_for(paused.wait(), 20)
+        # A hold that lapsed just before the pause may have sent this stop:
+        # the wheels, below, are what the frozen page must leave at 0.
         await stop
         await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="wheels stopped")
+        assert paused.is_set(), "the page ran again before the robot stopped"
         status = await stack.status()
         assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
     finally:
-        await cdp.send("Debugger.resume")
+        if paused.is_set():
+            await cdp.send("Debugger.resume")
         await cdp.detach()
     await page.mouse.up()
     await page.close()
