@@ -21,7 +21,9 @@ no sequence number of the frame: an agent/odom sample is matched through
 its attachment's sequence number (the bridge counts McuData frames the same
 way for <p>/data and for each ROS topic) to the native sample of the same
 frame from the same daemon, and its stamp is checked against that sample's
-rx_ns. CPU: utime+stime from /proc over the run, % of one core.
+rx_ns. CPU: every live thread's /proc/<pid>/task/*/schedstat run time over
+the run (ns resolution; utime+stime count 10 ms ticks, a coarse grain for
+a few percent of a core over a quick run's seconds), % of one core.
 
 Also, in this process: the per-frame cost of the ROS conversion and CDR
 serialization as the bridge does it (precompiled layouts, encoders.py),
@@ -43,7 +45,7 @@ import time
 
 from _common import (
     Procs,
-    cpu_seconds,
+    cpu_ns,
     json,
     lat_stats,
     log,
@@ -211,7 +213,7 @@ def _trio(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
             idle_before = ((idle.status() or {}).get("ros2") or {}).get("published")
 
             pids = {name: src.proc.pid for name, src in sources.items()}
-            c0 = {k: cpu_seconds(p) for k, p in pids.items()}
+            c0 = {k: cpu_ns(p) for k, p in pids.items()}
             t0 = time.monotonic()
             start = t0 + 0.05
             sent: dict[str, dict[int, int]] = {}
@@ -226,7 +228,7 @@ def _trio(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
             for th in threads:
                 th.join()
             elapsed = time.monotonic() - t0
-            c1 = {k: cpu_seconds(p) for k, p in pids.items()}
+            c1 = {k: cpu_ns(p) for k, p in pids.items()}
             time.sleep(0.5)  # the last samples arrive
             rec = json.loads(sub.request("dump", timeout=60))
             st = ros2.status() or {}
@@ -239,7 +241,7 @@ def _trio(count: int, *, imu: bool, publish_tf: bool, tmp: str) -> dict:
         r = rec[key]
         return [t - sent[name][s] for t, s in zip(r["mono"], r["seq"]) if s in sent[name]]
 
-    cpu = {k: round((c1[k] - c0[k]) / elapsed * 100, 2) for k in pids}
+    cpu = {k: round((c1[k] - c0[k]) / 1e9 / elapsed * 100, 2) for k in pids}
     ros_lat, unmatched, mismatch = _match_ros(sent["ros2"], rec[ros2.key], rec[odom_key])
     out = {
         "frames": count,
