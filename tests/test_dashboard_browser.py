@@ -337,6 +337,12 @@ async def test_pause_holds_the_plots_still_while_values_go_on_and_resume_draws_w
             mcu.set_battery(1, v)
             set_at[v] = time.monotonic()
             await wait_for(lambda v=v: battery_near(v), what=f"battery 1 value near {v} V while paused")
+            # Held for 40 more frames: a plot keeps each 10-sample bucket's
+            # minimum and maximum, and a level shorter than two buckets can
+            # fall between them (seen beside a benchmark, where the value
+            # showed late).
+            ticks = mcu.model.ticks
+            await wait_for(lambda t=ticks: mcu.model.ticks >= t + 40, what="40 frames at this voltage")
         assert [await plot_data(page, p) for p in ("wheel0", "batteries")] == frozen
         await resume.click()
         await expect(page.get_by_role("button", name="Pause plots")).to_be_visible()

@@ -22,7 +22,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from urllib.parse import unquote, urljoin, urlsplit
 
 import pytest
@@ -32,7 +32,7 @@ from browser import Browser, Dashboard
 from harness import endpoint, open_session, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, Router, reap
-from test_dashboard_browser import hold_and_wait_moving, is_stop, pause_plots, wait_connected, wait_for
+from test_dashboard_browser import hold_and_wait_moving, is_stop, wait_connected, wait_for
 
 from mcu_bridge.client import McuClient
 from mcu_bridge.client.discovery import fleet_row
@@ -307,10 +307,22 @@ class Fleet:
     dashboard: Dashboard
     browser: Browser
 
+    _spare: list = field(default_factory=list)  # pages done with (done())
+
     async def open(self):
-        page = await self.browser.page(self.dashboard.url)
+        if self._spare:
+            page = self._spare.pop()
+            await page.goto(self.dashboard.url)
+        else:
+            page = await self.browser.page(self.dashboard.url)
         await expect(page.get_by_test_id("fleet-pattern")).to_have_text(f"mcu-bridge · fleet {self.group}/*")
         return page
+
+    async def done(self, page) -> None:
+        """As the browser tests' Stack.done: the page leaves the fleet view,
+        as a closed tab does, and the next open() loads in its tab."""
+        await page.goto("about:blank")
+        self._spare.append(page)
 
 
 def row_of(page, prefix: str):
@@ -357,11 +369,12 @@ async def fleet(tmp_path_factory):
         browser = await stack.enter_async_context(Browser())
         for r in (r1, r2):
             await wait_telemetry(r)
-        # A robot page left open to the end: the shutdown closes its link too.
+        yield Fleet(router, group, r1, r2, dash, browser)
+        # A robot page open at the end: the shutdown closes its link too.
+        # (Opened only now: a page open through the module, even with its
+        # plots paused, costs a fifth of a core all along.)
         robot_page = await browser.page(dash.url.rstrip("/") + robot_path(r1.prefix))
         await wait_connected(robot_page, dash)
-        await pause_plots(robot_page)  # its redraws would cost half a core for the whole module
-        yield Fleet(router, group, r1, r2, dash, browser)
         assert browser.outside == [], f"the page loaded from outside this machine: {browser.outside}"
         # SIGTERM ends it cleanly with exit 0, links and all, well within the
         # bound (reap kills it after); the log says the links closed.
@@ -400,7 +413,7 @@ async def test_both_robots_listed_with_their_mcus_values(fleet: Fleet):
     fleet.r2.mcu.set_battery(1, 10.25)
     await expect(cell(page, fleet.r2.prefix, "battery1")).to_have_text(re.compile(r"^10\.(1|2|3)\d V$"))
     fleet.r2.mcu.set_battery(1, 12.75)
-    await page.close()
+    await fleet.done(page)
 
 
 @in_the_fleet
@@ -431,7 +444,7 @@ async def test_emergency_stop_on_a_row_reaches_that_robot_only(fleet: Fleet):
         ok, _ = await query(r1.daemon.session, f"{r1.prefix}/cmd/software_emergency_stop", {"enabled": False})
         assert ok
     await expect(cell(page, r1.prefix, "estops")).to_have_text("none")
-    await page.close()
+    await fleet.done(page)
 
 
 @in_the_fleet
@@ -460,7 +473,7 @@ async def test_a_failed_emergency_stop_is_shown_and_a_frozen_bridge_is_silent(fl
     finally:
         r2.daemon.signal(signal.SIGCONT)
     await expect(cell(page, r2.prefix, "state")).to_have_text("connected", timeout=20_000)
-    await page.close()
+    await fleet.done(page)
 
 
 @in_the_fleet
@@ -555,4 +568,4 @@ async def test_robots_leave_and_arrive_within_the_bound(fleet: Fleet):
         print(f"SIGKILLed bridge's row gone {time.monotonic() - t0:.3f} s after its process ended")
     await expect(page.get_by_test_id("fleet-count")).to_have_text("1 robot")
     await expect(row_of(page, fleet.r1.prefix)).to_have_count(1)
-    await page.close()
+    await fleet.done(page)
