@@ -216,6 +216,17 @@ class Daemon:
             assert asyncio.get_running_loop().time() < deadline, status
             await asyncio.sleep(0.05)
 
+    async def wait_serial_number(self, timeout: float = 10.0) -> str:
+        """Until the status has the MCU's serial number: the request the
+        bridge makes after each connect has been answered."""
+        deadline = asyncio.get_running_loop().time() + timeout
+        while True:
+            ok, status = await query(self.session, f"{self.prefix}/status", timeout=2.0)
+            if ok and status.get("serial_number"):
+                return status["serial_number"]
+            assert asyncio.get_running_loop().time() < deadline, status
+            await asyncio.sleep(0.05)
+
     async def stop(self, sig: int = signal.SIGTERM) -> int:
         """Send `sig` and wait for the exit (SHUTDOWN_WITHIN at most): its code."""
         self.signal(sig)

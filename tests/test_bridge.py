@@ -49,8 +49,11 @@ async def bridge(mcu):
     async with RunningBridge(mcu.path) as rb:
         await rb.wait_connected()
         # The bridge asks for the serial number after connecting; let that
-        # settle so tests that count commands at the MCU count only theirs.
+        # settle so tests that count commands at the MCU count only theirs:
+        # its answer, then a marker behind any retry that was still on its
+        # way (on a loaded machine a retry goes out before a late answer).
         await until(lambda: rb.bridge.serial_number is not None)
+        await written_so_far(mcu)
         yield rb
 
 

@@ -37,7 +37,10 @@ async def test_signal_stops_robot_withdraws_tokens_and_exits_0(tmp_path, sig):
         await d.connect()
         await d.wait_state("connected")
         assert mcu.commands[0][1] == STOP  # the first word on the first connect
-        moved = len(mcu.commands)
+        # The bridge's own serial-number request done, any retry of it
+        # arrived (a marker behind it): what follows is this test's alone.
+        await d.wait_serial_number()
+        moved = await written_so_far(mcu) + 1
         ok, _ = await query(d.session, f"{d.prefix}/cmd/inverse_kinematics", {"x": 0.25, "y": 0, "rotation": 0})
         assert ok
         with Subscription(d.session, f"{d.prefix}/*", liveliness=True) as tokens:

@@ -663,7 +663,12 @@ async def hold_and_wait_moving(stack: Stack, page, name: str):
 
     def moving_commands():
         return [c for _, c in mcu.commands[n:] if isinstance(c, InverseKinematics) and not is_stop(c)]
-    await wait_for(lambda: len(moving_commands()) >= 3, timeout=20, what="inverse_kinematics repeated while held")
+    try:
+        await wait_for(lambda: len(moving_commands()) >= 3, timeout=20, what="inverse_kinematics repeated while held")
+    except AssertionError as e:
+        # What the page said (a refused or unanswered drive ends the hold) and what the MCU got.
+        log = await asyncio.wait_for(page.get_by_role("log", name="Messages").inner_text(), 10)
+        raise AssertionError(f"{e}\npage messages:\n{log[-2000:]}\nMCU commands since: {mcu.commands[n:][-10:]}") from None
     return moving_commands()
 
 

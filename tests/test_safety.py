@@ -152,7 +152,10 @@ async def test_read_only_bridge_does_not_write_the_connect_stop():
         async with RunningBridge(mcu.path, read_only=True) as rb:
             await rb.wait_connected()
             await until(lambda: rb.bridge.serial_number is not None)
-            assert [c.name for _, c in mcu.commands] == ["get_serial_number"]
+            end = await written_so_far(mcu)  # behind any retry of the request
+            # Its serial-number request (retried, on a loaded machine), and nothing else.
+            names = [c.name for _, c in mcu.commands[:end]]
+            assert names and set(names) == {"get_serial_number"}, names
 
 
 async def test_every_reconnect_writes_the_stop_before_anything_else(tmp_path):
