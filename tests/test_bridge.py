@@ -140,11 +140,12 @@ async def test_mag_calibration_on_2026_02_firmware():
 
 
 async def test_get_mag_calibration_times_out_on_2025_11(bridge, mcu):
+    before = len(commands_of(mcu, COMMANDS["get_mag_calibration"]))  # the fixture's marker is one
     t0 = time.monotonic()
     ok, err = await bridge.call("get_mag_calibration")
     elapsed = time.monotonic() - t0
     assert not ok and err["error"] == "timeout"
-    assert len(commands_of(mcu, COMMANDS["get_mag_calibration"])) == 3  # every attempt reached the MCU
+    assert len(commands_of(mcu, COMMANDS["get_mag_calibration"])) - before == 3  # every attempt reached the MCU
     assert elapsed < 3.0
 
 
@@ -374,11 +375,14 @@ async def test_bridge_starts_without_a_port_and_connects_when_it_appears(tmp_pat
 #
 # Measured where it matters, at the MCU: from the last motion command the
 # simulator received to the stop it received. With motion_timeout 1 s the
-# bounds (0.9 s, 1.35 s) leave the scheduling noise of a loaded machine and
-# still tell the timeout from 1.5 times it.
+# bounds (0.8 s, 1.35 s) leave the scheduling noise of a loaded machine and
+# still tell the timeout from 1.5 times it, and from a stop at 0.75 times it.
+# The lower one has more room: the simulator can take the last motion
+# command late (its reader waits its turn on a loop it shares), which
+# shortens what it sees (0.898 s once, in CI).
 
 WATCHDOG = 1.0
-EARLIEST, LATEST = 0.9 * WATCHDOG, 1.35 * WATCHDOG
+EARLIEST, LATEST = 0.8 * WATCHDOG, 1.35 * WATCHDOG
 
 
 def is_stop(c) -> bool:
@@ -583,14 +587,19 @@ async def test_a_clean_end_of_run_writes_the_stop_last(mcu):
 async def test_the_stop_is_the_first_command_on_connect(mcu):
     async with RunningBridge(mcu.path) as rb:
         await rb.wait_connected()  # the serial number request after the connect is done too
-        assert [c for _, c in mcu.commands] == [STOP, GetSerialNumber()]
+        got = [c for _, c in mcu.commands[: await written_so_far(mcu)]]
+        # The stop, then the serial-number request (retried, on a loaded machine).
+        assert got[0] == STOP and got[1:] and all(c == GetSerialNumber() for c in got[1:]), got
 
 
 async def test_reset_transform_on_connect(mcu):
     async with RunningBridge(mcu.path, reset_transform_on_connect=True) as rb:
         await rb.wait_connected()
-        # The connect stop first; then, before the serial number request, the reset.
-        assert [c.name for _, c in mcu.commands] == ["inverse_kinematics", "reset_transform", "get_serial_number"]
+        # The connect stop first; then, before the serial number request
+        # (retried, on a loaded machine), the reset.
+        names = [c.name for _, c in mcu.commands[: await written_so_far(mcu)]]
+        assert names[:2] == ["inverse_kinematics", "reset_transform"] and names[2:], names
+        assert set(names[2:]) == {"get_serial_number"}, names
         assert mcu.commands[0][1] == STOP
 
 
