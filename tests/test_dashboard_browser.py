@@ -14,7 +14,7 @@ import re
 import shlex
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -56,29 +56,16 @@ class Stack:
     daemon: Daemon
     dashboard: Dashboard
     browser: Browser
-    _spare: list = field(default_factory=list)  # pages done with (done())
 
     async def open(self, *, plots: bool = True):
         """A page, connected. A test about something else than the live plots
         pauses them (the page's own button): their redraws are most of a
         page's CPU, about half a core here, and the suite runs pages side by side."""
-        if self._spare:
-            page = self._spare.pop()
-            await page.goto(self.dashboard.url)
-        else:
-            page = await self.browser.page(self.dashboard.url)
+        page = await self.browser.page(self.dashboard.url)
         await wait_connected(page, self.dashboard)
         if not plots:
             await pause_plots(page)
         return page
-
-    async def done(self, page) -> None:
-        """The test is finished with a page from open(): it leaves the
-        dashboard, as a closed tab does, and the next open() loads in it. A
-        new tab would start a renderer process: about half a CPU-second
-        more per page here."""
-        await page.goto("about:blank")
-        self._spare.append(page)
 
     async def status(self) -> dict:
         ok, status = await query(self.daemon.session, f"{self.daemon.prefix}/status")
@@ -305,7 +292,7 @@ async def test_header_serial_number_live_battery_and_plots(stack: Stack):
     assert ok
     # Every sample reaches the plot buffer: ~1,000 in 10 s at 100 Hz, none lost.
     await expect(page.get_by_test_id("plot-note")).to_contain_text(re.compile(r"plot buffer: \d{3,4} samples .* 0 lost"))
-    await stack.done(page)
+    await page.close()
 
 
 async def test_pause_holds_the_plots_still_while_values_go_on_and_resume_draws_what_came(stack: Stack):
@@ -355,7 +342,7 @@ async def test_pause_holds_the_plots_still_while_values_go_on_and_resume_draws_w
         await expect(page.get_by_test_id("plot-note")).to_contain_text("plot buffer:")
     finally:
         mcu.set_battery(1, source)
-    await stack.done(page)
+    await page.close()
 
 
 async def test_a_new_page_paints_the_links_state_not_disconnected(stack: Stack):
@@ -448,7 +435,7 @@ async def test_wheel_plots_keep_a_steady_wheels_noise_small_and_its_target_in_vi
     assert lo <= min(values) and max(values) <= hi
     # The noise a ripple: it filled the whole height of the old axis.
     assert (max(values) - min(values)) / (hi - lo) < 0.3, (min(values), max(values), lo, hi)
-    await stack.done(page)
+    await page.close()
 
 
 async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
@@ -488,7 +475,7 @@ async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
             if min(a[3], b[3]) - max(a[1], b[1]) > 0.5 and min(a[4], b[4]) - max(a[2], b[2]) > 0.5
         ]
         assert overlaps == [], (plot, overlaps, boxes)
-    await stack.done(page)
+    await page.close()
 
 
 async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
@@ -502,7 +489,7 @@ async def test_the_heading_is_shown_wrapped_into_minus_pi_to_pi(stack: Stack):
         await expect(page.locator('[data-value="tr"]')).to_have_text(re.compile(r"^-0\.29\d$"))
     finally:
         mcu.model.transform[2] = heading
-    await stack.done(page)
+    await page.close()
 
 
 async def test_a_nan_odometry_from_the_mcu_is_shown_and_the_page_stays_live(stack: Stack):
@@ -523,7 +510,7 @@ async def test_a_nan_odometry_from_the_mcu_is_shown_and_the_page_stays_live(stac
         await expect(page.get_by_test_id("bridge-state")).to_have_text("connected")
     finally:
         mcu.model.transform[:] = pose
-    await stack.done(page)
+    await page.close()
 
 
 async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
@@ -542,7 +529,7 @@ async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
     await off.click()
     assert (await waiter).enabled is False
     await expect(page.locator('[data-value="es_sw"]')).to_have_text("off")
-    await stack.done(page)
+    await page.close()
 
 
 async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Stack):
@@ -593,7 +580,7 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     # odometry NaN (see the NaN test); the next tests on this stack want a pose.
     ok, _ = await query(stack.daemon.session, f"{stack.daemon.prefix}/cmd/reset_transform")
     assert ok
-    await stack.done(page)
+    await page.close()
 
 
 async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
@@ -611,7 +598,7 @@ async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
     )
     assert unnamed == []
     assert await page.get_by_role("button").count() >= 20  # the check above saw the page
-    await stack.done(page)
+    await page.close()
 
 
 async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
@@ -651,7 +638,7 @@ async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
         return len(actual) > 20 and max(p[1] for p in actual) > 1.5
 
     await wait_for(plotted, what="the step's response in its plot")
-    await stack.done(page)
+    await page.close()
 
 
 async def hold_and_wait_moving(stack: Stack, page, name: str):
@@ -696,7 +683,7 @@ async def test_drive_pad_sends_while_held_and_stops_on_release(stack: Stack):
     await stop
     status = await stack.status()
     assert status["watchdog_stops"] == stops_before, "the page stopped the robot, not the bridge's watchdog"
-    await stack.done(page)
+    await page.close()
 
 
 async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
@@ -818,7 +805,7 @@ async def test_magnetometer_calibration_from_turning_the_robot(stack: Stack):
     diag = [cmd.soft_iron_matrix[0], cmd.soft_iron_matrix[4], cmd.soft_iron_matrix[8]]
     assert abs(diag[0] - 1) < 0.1 and abs(diag[1] - 1) < 0.1 and diag[2] == 1.0  # z was not turned through
     assert mcu.model.hard_iron_max == [f32(v) for v in cmd.hard_iron_max]
-    await stack.done(page)
+    await page.close()
 
 
 async def test_screenshot_of_the_page(stack: Stack, tmp_path):

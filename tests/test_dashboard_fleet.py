@@ -22,7 +22,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from urllib.parse import unquote, urljoin, urlsplit
 
 import pytest
@@ -307,22 +307,10 @@ class Fleet:
     dashboard: Dashboard
     browser: Browser
 
-    _spare: list = field(default_factory=list)  # pages done with (done())
-
     async def open(self):
-        if self._spare:
-            page = self._spare.pop()
-            await page.goto(self.dashboard.url)
-        else:
-            page = await self.browser.page(self.dashboard.url)
+        page = await self.browser.page(self.dashboard.url)
         await expect(page.get_by_test_id("fleet-pattern")).to_have_text(f"mcu-bridge · fleet {self.group}/*")
         return page
-
-    async def done(self, page) -> None:
-        """As the browser tests' Stack.done: the page leaves the fleet view,
-        as a closed tab does, and the next open() loads in its tab."""
-        await page.goto("about:blank")
-        self._spare.append(page)
 
 
 def row_of(page, prefix: str):
@@ -413,7 +401,7 @@ async def test_both_robots_listed_with_their_mcus_values(fleet: Fleet):
     fleet.r2.mcu.set_battery(1, 10.25)
     await expect(cell(page, fleet.r2.prefix, "battery1")).to_have_text(re.compile(r"^10\.(1|2|3)\d V$"))
     fleet.r2.mcu.set_battery(1, 12.75)
-    await fleet.done(page)
+    await page.close()
 
 
 @in_the_fleet
@@ -444,7 +432,7 @@ async def test_emergency_stop_on_a_row_reaches_that_robot_only(fleet: Fleet):
         ok, _ = await query(r1.daemon.session, f"{r1.prefix}/cmd/software_emergency_stop", {"enabled": False})
         assert ok
     await expect(cell(page, r1.prefix, "estops")).to_have_text("none")
-    await fleet.done(page)
+    await page.close()
 
 
 @in_the_fleet
@@ -473,7 +461,7 @@ async def test_a_failed_emergency_stop_is_shown_and_a_frozen_bridge_is_silent(fl
     finally:
         r2.daemon.signal(signal.SIGCONT)
     await expect(cell(page, r2.prefix, "state")).to_have_text("connected", timeout=20_000)
-    await fleet.done(page)
+    await page.close()
 
 
 @in_the_fleet
@@ -568,4 +556,4 @@ async def test_robots_leave_and_arrive_within_the_bound(fleet: Fleet):
         print(f"SIGKILLed bridge's row gone {time.monotonic() - t0:.3f} s after its process ended")
     await expect(page.get_by_test_id("fleet-count")).to_have_text("1 robot")
     await expect(row_of(page, fleet.r1.prefix)).to_have_count(1)
-    await fleet.done(page)
+    await page.close()
