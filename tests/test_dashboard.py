@@ -344,8 +344,9 @@ async def test_robot_link_keeps_every_sample_and_follows_the_bridge():
 @pytest.mark.timeout(60)
 async def test_a_busy_loop_is_not_a_stalled_robot():
     """A loaded machine delays the dashboard's loop; the bridge and its
-    data are fine. The data's age counts from when it reached this process
-    (on Zenoh's thread), so the page says "connected", not "stalled"."""
+    data are fine. Zenoh keeps the samples that came meanwhile, and the
+    state takes them before it judges their age, so the page says
+    "connected", not "stalled"."""
     async with Daemon("--simulate") as daemon:  # its own process: it keeps publishing
         await daemon.connect()
         await daemon.wait_state("connected")

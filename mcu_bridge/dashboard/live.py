@@ -5,9 +5,17 @@ buffers. No UI in here; every page of the dashboard reads the same RobotLink.
 Every McuData sample goes into the buffers (100 Hz, 10 s of history); the
 pages only thin them when they draw.
 
-How old the data and the status are is measured from when they reached this
-process (on Zenoh's thread), not from when the loop got round to them: a
-busy machine delays the page, but the robot is not "stalled" for that."""
+The 100 Hz telemetry is not handed to the loop sample by sample: Zenoh
+keeps it in a ring (the oldest dropped first, which the sequence numbers
+count as lost) and the loop takes what has come every POLL_S, and before
+every look at the state. That is one loop wake-up per poll instead of one
+per sample, and no Python on Zenoh's thread per sample: most of an idle
+dashboard's CPU went there.
+
+How old the status is is measured from when it reached this process (on
+Zenoh's thread), and the data counts as arrived once the loop takes it,
+which each state() does first: a busy machine delays the page, but the
+robot is not "stalled" for that."""
 
 from __future__ import annotations
 
@@ -43,6 +51,11 @@ STATUS_STALE_S = 1.8
 #: the bridge's status, its tokens and its data) before what it sees is
 #: shown as it is: "disconnected" for a bridge that has not answered.
 CONNECT_TIMEOUT_S = 5.0
+#: How often the loop takes the telemetry that has come (a page's refresh
+#: takes it too, before it draws).
+POLL_S = 0.05
+#: Telemetry samples Zenoh keeps for the loop: 20 s at 100 Hz.
+DATA_RING = 2000
 
 
 @dataclass(frozen=True)
@@ -83,6 +96,31 @@ class _StampedSubscription(Subscription):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self.arrived = time.monotonic()
         super()._on_sample(sample)
+
+
+class _PolledSubscription:
+    """A key's samples kept by Zenoh in a ring of `capacity` and taken by
+    the loop with take(): nothing runs on Zenoh's thread per sample."""
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int) -> None:
+        self._sub: zenoh.Subscriber | None = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self.arrived: float | None = None  # time.monotonic() of the last take() that found a sample
+
+    def take(self) -> list[zenoh.Sample]:
+        samples = []
+        sub = self._sub
+        if sub is not None:
+            while (sample := sub.try_recv()) is not None:
+                samples.append(sample)
+        if samples:
+            self.arrived = time.monotonic()
+        return samples
+
+    def close(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
 
 
 async def open_retrying(client: McuClient, failed: Callable[[str], None]) -> None:
@@ -128,8 +166,9 @@ class RobotLink:
         self._last_seq: int | None = None
         #: Called with (rx time in s, McuData) for every sample (step test, magnetometer capture).
         self.listeners: list[Callable[[float, McuData], None]] = []
-        self._subs: list[Subscription] = []
-        self._arrivals: dict[str, _StampedSubscription] = {}  # "data", "status", ...
+        self._subs: list[Subscription | _PolledSubscription] = []
+        self._data_sub: _PolledSubscription | None = None
+        self._arrivals: dict[str, _StampedSubscription | _PolledSubscription] = {}  # "data", "status", ...
         self._tasks: list[asyncio.Task] = []
         # NaN on the wire (the firmware divides by a zero dt now and then) is
         # null in the JSON: the frame is still a frame, not a stalled page.
@@ -151,8 +190,11 @@ class RobotLink:
         self.session_error = None
         session = self.client.session
         p = self.prefix
+        self._data_sub = _PolledSubscription(session, f"{p}/data", DATA_RING)
+        self._subs.append(self._data_sub)
+        self._arrivals["data"] = self._data_sub
+        self._tasks.append(asyncio.create_task(self._poll_data(), name=f"dashboard {p}/data"))
         specs = [
-            (f"{p}/data", False, self._on_data),
             (f"{p}/status", False, self._on_status),
             (f"{p}/serial_number", False, self._on_serial),
             (f"{p}/alive", True, self._on_alive),
@@ -179,6 +221,22 @@ class RobotLink:
         async for sample in sub:
             try:
                 handler(sample)
+            except Exception:  # one bad payload must not end the subscription
+                log.exception("dashboard: cannot handle a sample on %s", sample.key_expr)
+
+    async def _poll_data(self) -> None:
+        while True:
+            self.take_data()
+            await asyncio.sleep(POLL_S)
+
+    def take_data(self) -> None:
+        """Handle the telemetry that has come since the last take."""
+        sub = self._data_sub
+        if sub is None:
+            return
+        for sample in sub.take():
+            try:
+                self._on_data(sample)
             except Exception:  # one bad payload must not end the subscription
                 log.exception("dashboard: cannot handle a sample on %s", sample.key_expr)
 
@@ -251,6 +309,7 @@ class RobotLink:
         return not (status is not None and self.alive and (status.state != "connected" or status.stalled))
 
     def state(self, now: float | None = None) -> BridgeState:
+        self.take_data()  # what has come counts: a late poll must not make it look old
         now = time.monotonic() if now is None else now
         verdict = self._verdict(now)
         if not self._settled:
