@@ -288,7 +288,12 @@ async def via_bridge(rb: RunningBridge, mcu, since: int) -> list:
     assert ok, body
     marker = max(i for i, (_, c) in enumerate(mcu.commands) if isinstance(c, GetSerialNumber))
     assert marker >= since
-    return [c for _, c in mcu.commands[since:marker]]
+    cmds = [c for _, c in mcu.commands[since:marker]]
+    # On a loaded machine the bridge retries this very request (its answer
+    # came later than the retry timeout): those retries are not the test's.
+    while cmds and isinstance(cmds[-1], GetSerialNumber):
+        cmds.pop()
+    return cmds
 
 
 async def fill_pty(fd: int) -> None:

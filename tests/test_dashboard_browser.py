@@ -535,9 +535,13 @@ async def test_emergency_stop_buttons_reach_the_mcu(stack: Stack):
 async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Stack):
     mcu = stack.mcu
     m = mcu.model
+    page = await stack.open(plots=False)
+    # The page fetches the gains on load; new ones after that fetch can only
+    # come from the click (else the click's late answer could overwrite the
+    # edits below, as Get PID does by design).
+    await expect(page.get_by_label("P level 2 motor 3", exact=True)).to_have_value(f"{m.p[1][2]:.6g}")
     m.p[1][2], m.i[1][2], m.d[1][2] = f32(3.25), f32(0.125), f32(0.0625)
     m.pid_speed[2] = f32(9.5)
-    page = await stack.open(plots=False)
     await page.get_by_role("button", name="Get PID").click()
     await expect(page.get_by_label("P level 2 motor 3", exact=True)).to_have_value("3.25")
     await expect(page.get_by_label("I level 2 motor 3", exact=True)).to_have_value("0.125")
