@@ -84,6 +84,13 @@ async def wait_connected(page, dashboard: Dashboard, timeout: float = 30.0) -> N
         raise AssertionError(f"{e}\nheader detail: {detail!r}\ndashboard log:\n{dashboard.output()[-3000:]}") from None
 
 
+async def open_tab(page, name: str) -> None:
+    """Open the tool under the plots (none is open when the page loads)."""
+    tab = page.get_by_role("tab", name=name)
+    await tab.click()
+    await expect(tab).to_have_attribute("aria-selected", "true")
+
+
 async def pause_plots(page) -> None:
     """Hold a connected page's live plots still, with its own button."""
     await page.get_by_role("button", name="Pause plots").click()
@@ -462,6 +469,7 @@ async def test_no_tick_label_overlaps_a_title_or_another_label(stack: Stack):
         return all([(await plot_data(page, p))[0] for p in ("wheel0", "batteries")])
 
     await wait_for(drawn, what="data in the plots")
+    await open_tab(page, "PID tuner")  # the step test's chart is there
     for plot in ("wheel0", "wheel1", "wheel2", "wheel3", "batteries", "step"):
         boxes = await page.evaluate(TEXT_BOXES_JS, plot)
         texts = [b[0] for b in boxes]
@@ -536,6 +544,7 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     mcu = stack.mcu
     m = mcu.model
     page = await stack.open(plots=False)
+    await open_tab(page, "PID tuner")
     # The page fetches the gains on load; new ones after that fetch can only
     # come from the click (else the click's late answer could overwrite the
     # edits below, as Get PID does by design).
@@ -587,27 +596,35 @@ async def test_get_pid_shows_the_mcus_gains_and_set_pid_is_byte_exact(stack: Sta
     await page.close()
 
 
+#: Every visible control that has no accessible name (as outerHTML heads).
+UNNAMED_JS = """() => [...document.querySelectorAll('button, input, [role=button], [role=combobox], [role=checkbox], [role=tab]')]
+     .filter(e => e.offsetParent !== null || e.getAttribute('role') === 'checkbox')
+     .filter(e => {
+       const aria = (e.getAttribute('aria-label') || '').trim();
+       const labelled = e.labels && [...e.labels].some(l => l.textContent.trim());
+       const text = e.textContent.trim();
+       return !(aria || labelled || (e.tagName !== 'INPUT' && text));
+     })
+     .map(e => e.outerHTML.slice(0, 120))"""
+
+
 async def test_every_button_and_input_has_an_accessible_name(stack: Stack):
     page = await stack.open(plots=False)
-    unnamed = await page.evaluate(
-        """() => [...document.querySelectorAll('button, input, [role=button], [role=combobox], [role=checkbox], [role=tab]')]
-             .filter(e => e.offsetParent !== null || e.getAttribute('role') === 'checkbox')
-             .filter(e => {
-               const aria = (e.getAttribute('aria-label') || '').trim();
-               const labelled = e.labels && [...e.labels].some(l => l.textContent.trim());
-               const text = e.textContent.trim();
-               return !(aria || labelled || (e.tagName !== 'INPUT' && text));
-             })
-             .map(e => e.outerHTML.slice(0, 120))"""
-    )
-    assert unnamed == []
-    assert await page.get_by_role("button").count() >= 20  # the check above saw the page
+    assert await page.evaluate(UNNAMED_JS) == []
+    # Each tool under the plots, opened in turn: its controls are on the page only then.
+    for tab, least in (("PID tuner", 20), ("Magnetometer calibration", 5)):
+        before = await page.get_by_role("button").count()
+        await open_tab(page, tab)
+        await expect(page.get_by_role("button")).not_to_have_count(before)
+        assert await page.evaluate(UNNAMED_JS) == [], tab
+        assert await page.get_by_role("button").count() >= least  # the check above saw the tool
     await page.close()
 
 
 async def test_step_test_runs_shows_metrics_and_stops_the_motor(stack: Stack):
     mcu = stack.mcu
     page = await stack.open(plots=False)
+    await open_tab(page, "PID tuner")
     await expect(page.get_by_label("P level 1 motor 1", exact=True)).not_to_have_value("")  # fetched on load
     await page.get_by_label("Step test motor").click()
     await page.get_by_role("option", name="motor 2").click()
@@ -817,6 +834,7 @@ async def test_screenshot_of_the_page(stack: Stack, tmp_path):
     writes it into the repo): the robot moving, a finished step test."""
     page = await stack.open()
     await page.set_viewport_size({"width": 1500, "height": 2050})  # the whole page, header on top
+    await open_tab(page, "PID tuner")
     custom = page.get_by_label("Use a custom step velocity")
     await custom.click()  # the box follows the server's model: wait for it, not for the click
     await expect(custom).to_have_attribute("aria-checked", "true")
@@ -893,6 +911,7 @@ async def test_errors_and_disconnect_show_on_the_page(stack: Stack, tmp_path):
 
             await wait_for(last_battery_drawn, what="the samples from before the bridge went, drawn on resume")
             await expect(page.get_by_test_id("plot-note")).to_contain_text("NOT LIVE")
+            await open_tab(page, "PID tuner")
             await page.get_by_role("button", name="Get PID").click()
             await expect(log).to_contain_text("Get PID failed: no_reply", timeout=10_000)
 

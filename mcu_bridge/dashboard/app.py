@@ -97,7 +97,12 @@ class Page:
                 with ui.tabs().classes("w-full") as tabs:
                     t_pid = ui.tab("PID tuner")
                     t_mag = ui.tab("Magnetometer calibration")
-                with ui.tab_panels(tabs, value=t_pid, animated=False).classes("w-full"):
+                # Neither tool is open until its tab is clicked: the browser
+                # builds a panel only when it is first shown, and the tuner's
+                # gain table is 1,000 of the page's 1,600 elements. A page that
+                # only watches and drives loads lighter (each panel stays
+                # built once opened).
+                with ui.tab_panels(tabs, value=None, animated=False).classes("w-full"):
                     with ui.tab_panel(t_pid):
                         self.pid.build()
                         ui.separator().classes("my-3")
