@@ -16,6 +16,7 @@ from harness import RunningBridge, query, until, via_bridge, written_so_far
 from mcu_bridge.common.zenoh_async import Subscription
 from mcu_bridge.protocol import (
     COMMANDS,
+    CommandDecoder,
     GetPid,
     GetSerialNumber,
     InverseKinematics,
@@ -32,6 +33,16 @@ STOP = InverseKinematics(x=0.0, y=0.0, rotation=0.0)
 pytestmark = pytest.mark.timeout(60)
 
 SERIAL = (0x12345678, 0x9ABCDEF0, 0x0BADF00D)
+
+
+STOP_BYTES = STOP._pack()
+
+
+def commands_in(chunk: bytes) -> list[bytes]:
+    """The commands one read from the pty holds, each as its bytes; a chunk
+    that is not whole commands and nothing else holds none."""
+    packed = [c._pack() for c in CommandDecoder().feed(chunk)]
+    return packed if b"".join(packed) == chunk else []
 
 
 def commands_of(mcu, cls, since: float = 0.0):
@@ -166,9 +177,14 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
         ok, err = await bridge.call(vec["name"], vec["args"] or None)
         assert ok, (vec, err)
         wanted = bytes.fromhex(vec["hex"])
-        await until(lambda: any(c == wanted for c in mcu.reads), 2)
-        # One command per write: the chunk the MCU read is exactly this command.
-        assert wanted in list(mcu.reads)
+        await until(lambda: any(wanted in commands_in(c) for c in mcu.reads), 2)
+        # One command per write: the chunk the MCU read is exactly this
+        # command. Or, on a loaded machine, this command beside the watchdog's
+        # stop or a retry of this request, written apart but read by the
+        # simulator in one go: a pty keeps no boundary between writes that
+        # came before one read. (test_reliability checks each write itself.)
+        chunk = next(c for c in mcu.reads if wanted in commands_in(c))
+        assert all(c in (wanted, STOP_BYTES) for c in commands_in(chunk)), (vec["name"], chunk.hex())
         got = [c for t, c in mcu.commands if t >= since]
         assert got and got[0].name == vec["name"] and got[0]._pack() == wanted
 
