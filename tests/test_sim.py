@@ -283,7 +283,13 @@ async def test_inverse_kinematics_through_the_pty(mcu, client):
     assert f.motors_target_velocity == pytest.approx(expected, rel=1e-6)
     assert f.motors_desired_velocity == f.motors_target_velocity  # acceleration: immediate
     f = await client.frame(pred=lambda f: f.transform.x > 0.08, timeout=3)  # ~0.6 s: the lag has settled
-    assert f.motors_actual_velocity == pytest.approx(expected, abs=0.17)  # encoder steps of 0.1587 rad/s
+    # Settled: the mean of 20 frames. One frame is off by up to an encoder
+    # step (0.1587 rad/s), and by more just after ticks the simulator skipped
+    # on a loaded machine (0.188 seen, one run in a batch); the mean is
+    # within 0.03 either way, so a gain off by 2 % still fails.
+    frames = [f] + [await client.frame() for _ in range(19)]
+    mean = [statistics.fmean(g.motors_actual_velocity[m] for g in frames) for m in range(4)]
+    assert mean == pytest.approx(expected, abs=0.06), [g.motors_actual_velocity for g in frames]
     assert f.forward_kinematic.x == pytest.approx(0.15, abs=0.01)
     assert f.forward_kinematic.rotation == pytest.approx(0.3, abs=0.02)
     await send(mcu, client, encode_command("reset_transform"))
