@@ -11,6 +11,7 @@ import json as _json
 
 import procs
 import pytest
+from hang_guard import pytest_timeout_set_timer  # noqa: F401  (the suite's per-test timeout; see hang_guard.py)
 
 #: A copy of ../shared/protocol-vectors.json, so a clone tests on its own;
 #: test_protocol_vectors checks the copy against shared/ when that is present.
