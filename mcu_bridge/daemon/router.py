@@ -95,7 +95,8 @@ class CommandRouter:
         # Moving commands handed to the link and not yet written or dropped:
         # the wheels may be about to move although _moving does not say so yet.
         self._moving_in_flight = 0
-        self._watchdog: asyncio.TimerHandle | None = None
+        self._watchdog: asyncio.TimerHandle | None = None  # due at or before _due
+        self._due = 0.0  # loop time the watchdog fires at, while armed
         self.watchdog_stops = 0
         self.motion_refused = 0  # refused or dropped: shutting down, or stale in the queue
         self.commands_ok: dict[str, int] = {}
@@ -326,10 +327,28 @@ class CommandRouter:
         self._rearm()
 
     def _rearm(self) -> None:
-        self._cancel_watchdog()
-        if any(self._moving) and self.motion_timeout > 0 and not self.closing:
-            loop = asyncio.get_running_loop()
-            self._watchdog = loop.call_later(self.motion_timeout, self._watchdog_fired)
+        """The watchdog is due motion_timeout from now. A command stream
+        (100 Hz teleop) re-arms it on every command: that only moves the
+        due time, and the one timer, when it comes, waits out the rest
+        (`_watchdog_due`), so a command does not cancel a timer and make
+        another on the loop, where every command waits its turn."""
+        if not (any(self._moving) and self.motion_timeout > 0 and not self.closing):
+            self._cancel_watchdog()
+            return
+        loop = asyncio.get_running_loop()
+        due = self._due = loop.time() + self.motion_timeout
+        timer = self._watchdog
+        if timer is None or timer.when() > due:  # (later: motion_timeout was made shorter)
+            if timer is not None:
+                timer.cancel()
+            self._watchdog = loop.call_at(due, self._watchdog_due)
+
+    def _watchdog_due(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self._due > loop.time():  # re-armed since this timer was set: wait out the rest
+            self._watchdog = loop.call_at(self._due, self._watchdog_due)
+            return
+        self._watchdog_fired()
 
     def _cancel_watchdog(self) -> None:
         if self._watchdog is not None:
