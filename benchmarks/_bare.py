@@ -2,7 +2,7 @@
 
     python benchmarks/_bare.py pub --listen PORT --key KEY         (peer, line commands)
     python benchmarks/_bare.py pub --connect PORT --key KEY --free-run HZ   (client, until SIGTERM)
-    python benchmarks/_bare.py queryable --listen PORT --key KEY [--pty PATH]
+    python benchmarks/_bare.py queryable --listen PORT --key KEY [--pty PATH [--loop]]
     python benchmarks/_bare.py ptypub --listen PORT --key KEY --pty PATH
     python benchmarks/_bare.py relay --listen PORT --key KEY --pty PATH
 
@@ -45,6 +45,15 @@ with `struct` (byte for byte the bridge's), writes them to the pty in one
 os.write, then replies. No read-only mode, watchdog, closing state,
 stale-command rule or in-flight bound: what the daemon adds for safety
 is the difference.
+
+With `--loop` as well it is the command relay under the daemon's threading
+rules, the floor of any bridge that keeps them: the callback parses and
+checks as above and hands the 15 bytes to an asyncio event loop
+(`call_soon_threadsafe`), the only writer of the pty; the loop writes them
+and hands the reply to a reply thread (a plain queue), which replies, so a
+congested querier never blocks the loop. Nothing else: no status, router
+or watchdog. What the daemon pays over it is its own code; what this
+pays over the command relay is the two hand-offs the rules ask for.
 """
 
 from __future__ import annotations
@@ -275,6 +284,9 @@ def cmd_queryable(args) -> int:
     def valid(v) -> bool:
         return type(v) in (int, float) and math.isfinite(v) and abs(v) <= f32_max
 
+    if args.loop:
+        return _loop_relay(args, session, fd, decode, ik, valid, json_enc)
+
     def on_query(query) -> None:
         t = mono()
         try:
@@ -311,6 +323,77 @@ def cmd_queryable(args) -> int:
     return 0
 
 
+def _loop_relay(args, session, fd: int, decode, ik, valid, json_enc) -> int:
+    """`queryable --pty PATH --loop`: Zenoh thread -> loop (the write) ->
+    reply thread (the reply), each hand-off the cheapest there is."""
+    import asyncio
+    import os
+    import queue
+    import threading
+
+    import msgspec
+
+    if fd is None:
+        raise SystemExit("--loop needs --pty")
+    mono = time.monotonic_ns
+    replies: queue.SimpleQueue = queue.SimpleQueue()
+    write = os.write
+
+    def reply_thread() -> None:
+        while (item := replies.get()) is not None:
+            query, t = item
+            try:
+                query.reply(query.key_expr, b'{"ok":true,"t":%d}' % t, encoding=json_enc)
+            finally:
+                query.drop()
+
+    def on_loop(query, data: bytes, t: int) -> None:
+        write(fd, data)
+        replies.put((query, t))
+
+    def on_query(query) -> None:
+        t = mono()
+        try:
+            a = decode(query.payload.to_bytes())
+            xyr = (a["x"], a["y"], a["rotation"])
+            ok = len(a) == 3 and all(valid(v) for v in xyr)
+        except (msgspec.DecodeError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
+            query.drop()
+            return
+        loop.call_soon_threadsafe(on_loop, query, b"\xaa\x55I" + ik.pack(*xyr), t)
+
+    def read_lines(stop: asyncio.Event) -> None:
+        for line in sys.stdin:  # "quit", or the end of stdin, stops the relay, as the others
+            if line.strip() == "quit":
+                break
+        loop.call_soon_threadsafe(stop.set)
+
+    async def serve() -> None:
+        stop = asyncio.Event()
+        loop.add_signal_handler(signal.SIGTERM, stop.set)
+        threading.Thread(target=read_lines, args=(stop,), daemon=True).start()
+        print("ready", flush=True)
+        await stop.wait()
+
+    loop = asyncio.new_event_loop()
+    replier = threading.Thread(target=reply_thread, name="reply", daemon=True)
+    replier.start()
+    q = session.declare_queryable(args.key, on_query)
+    try:
+        loop.run_until_complete(serve())
+    finally:
+        q.undeclare()
+        replies.put(None)
+        replier.join(5)
+        session.close()
+        loop.close()
+        os.close(fd)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("what", choices=["pub", "queryable", "ptypub", "relay"])
@@ -320,6 +403,7 @@ def main() -> int:
     ap.add_argument("--key", required=True)
     ap.add_argument("--free-run", type=float, default=0.0, metavar="HZ")
     ap.add_argument("--pty", help="ptypub, relay: the pty slave to read; queryable: the pty slave to write commands to")
+    ap.add_argument("--loop", action="store_true", help="queryable --pty: write from an event loop, reply from a thread")
     args = ap.parse_args()
     return {"pub": cmd_pub, "queryable": cmd_queryable, "ptypub": cmd_ptypub, "relay": cmd_relay}[args.what](args)
 

@@ -14,9 +14,12 @@ CLOCK_MONOTONIC at the query callback (carried back in the reply), `reply`
 (`_bare.py queryable --pty`: in its query callback it parses, checks,
 packs and writes the 15 bytes to a pty, then replies), measured as the
 bridge is: `deliver` = the bytes read back from its pty master. The
-bridge/bare ratio is the issue's target; bridge/relay says what the
-daemon's own design costs over the shortest honest command path, and
-relay/bare what any Python bridge pays for the serial hop. The queries go
+loop relay (`_bare.py queryable --pty --loop`) is the command relay under
+the daemon's threading rules: written from an event loop, replied from a
+reply thread. bridge/relay is issue #23's target; loop_relay/relay says
+what those rules cost any bridge, bridge/loop_relay what the daemon's own
+code costs over a bridge that keeps them, and relay/bare what any Python
+bridge pays for the serial hop. The queries go
 one at a time, interleaved: query i goes to the bridge, then to the
 baselines (then, with run.py
 --before REF, to the daemon of REF), before query i + 1 goes to any, so
@@ -238,11 +241,13 @@ def _bare_queryable(sessions, procs: Procs, name: str, *extra: str) -> tuple:
     return session, key
 
 
-def relay_target(ptys, sessions, procs: Procs) -> _Target:
+def relay_target(ptys, sessions, procs: Procs, *, loop: bool = False) -> _Target:
     """The command relay (`_bare.py queryable --pty`): the like-for-like
-    baseline, measured exactly as the bridge is (bytes read back from a pty)."""
+    baseline, measured exactly as the bridge is (bytes read back from a pty).
+    `loop`: the command relay under the daemon's threading rules (`--loop`)."""
     pty = ptys.enter_context(Pty())
-    session, key = _bare_queryable(sessions, procs, "command-relay", "--pty", pty.path)
+    extra = ("--pty", pty.path, "--loop") if loop else ("--pty", pty.path)
+    session, key = _bare_queryable(sessions, procs, "loop-relay" if loop else "command-relay", *extra)
     pty.drain()  # the reachability probes
     return _Target(session, key, _pty_deliver(pty))
 
@@ -293,12 +298,13 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
     before = _common.BEFORE_REF
     with contextlib.ExitStack() as ptys, Procs() as procs, contextlib.ExitStack() as sessions:
         targets = {"bridge": bridge_target(ptys, sessions, procs), "bare": bare_target(sessions, procs),
-                   "relay": relay_target(ptys, sessions, procs)}
+                   "relay": relay_target(ptys, sessions, procs),
+                   "loop_relay": relay_target(ptys, sessions, procs, loop=True)}
         if before:
             targets["bridge_before"] = bridge_target(ptys, sessions, procs, before=before)
         _run_gets(list(targets.values()), n, warm)
         res = {k: t.result(n) for k, t in targets.items()}
-    b, z, rl = res["bridge"], res["bare"], res["relay"]
+    b, z, rl, ll = res["bridge"], res["bare"], res["relay"], res["loop_relay"]
     p = stamped(min(n, 300), warm)
     out = {}
     if before:
@@ -314,6 +320,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         "bridge": b,
         "bare": z,
         "relay": rl,
+        "loop_relay": ll,
         # The issue's target (#23): the bridge against the command relay of
         # the same run, delivery and reply, p50 and p99.
         "vs_relay_deliver_p50_ratio": ratio(b["deliver"]["p50_us"], rl["deliver"]["p50_us"]),
@@ -321,6 +328,11 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
         "vs_relay_reply_p50_ratio": ratio(b["reply"]["p50_us"], rl["reply"]["p50_us"]),
         "vs_relay_reply_p99_ratio": ratio(b["reply"]["p99_us"], rl["reply"]["p99_us"]),
         "relay_vs_bare_deliver_p50_ratio": ratio(rl["deliver"]["p50_us"], z["deliver"]["p50_us"]),
+        # What the threading rules cost (the loop relay over the command
+        # relay), and what the daemon costs over a bridge that keeps them.
+        **{f"{name}_{what}_{p}_ratio": ratio(x[what][f"{p}_us"], y[what][f"{p}_us"])
+           for name, x, y in (("loop_relay_vs_relay", ll, rl), ("vs_loop_relay", b, ll))
+           for what in ("deliver", "reply") for p in ("p50", "p99")},
         "deliver_p50_ratio": ratio(b["deliver"]["p50_us"], z["deliver"]["p50_us"]),
         "deliver_p99_ratio": ratio(b["deliver"]["p99_us"], z["deliver"]["p99_us"]),
         "reply_p50_ratio": ratio(b["reply"]["p50_us"], z["reply"]["p50_us"]),
@@ -331,7 +343,7 @@ def measure(quick: bool = False, frames: int | None = None) -> dict:
 def render(r: dict) -> str:
     rows = []
     for kind, what in (("bridge", "get -> bytes at pty master"), ("relay", "get -> bytes at pty master"),
-                       ("bare", "get -> queryable callback")):
+                       ("loop_relay", "get -> bytes at pty master"), ("bare", "get -> queryable callback")):
         x = r.get(kind)
         if x is None:
             continue
@@ -342,6 +354,10 @@ def render(r: dict) -> str:
     if "relay" in r:
         rows.append(["bridge/relay: delivery", None, None, r["vs_relay_deliver_p50_ratio"], r.get("vs_relay_deliver_p99_ratio"), None])
         rows.append(["bridge/relay: reply", None, None, r["vs_relay_reply_p50_ratio"], r.get("vs_relay_reply_p99_ratio"), None])
+    if "loop_relay" in r:
+        for name, label in (("loop_relay_vs_relay", "loop_relay/relay"), ("vs_loop_relay", "bridge/loop_relay")):
+            for what, w in (("deliver", "delivery"), ("reply", "reply")):
+                rows.append([f"{label}: {w}", None, None, r[f"{name}_{what}_p50_ratio"], r[f"{name}_{what}_p99_ratio"], None])
     t = table("3. query -> serial latency, inverse_kinematics (us)", ["path", "queries", "errors", "p50", "p99", "max"], rows)
     before = {x["span"]: x for x in r["stamped_before"]["profile"]} if "stamped_before" in r else {}
     rows = [[x["span"], x["n"], x["p50_us"], x["p90_us"], before.get(x["span"], {}).get("p50_us")] for x in r["stamped"]["profile"]]

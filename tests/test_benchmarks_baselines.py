@@ -4,20 +4,28 @@ writer drops whole frames (never half of one) when the pty is full."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import random
+import select
+import struct
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
 import msgspec
+import pytest
+import zenoh
+from harness import client_config, free_port, unique_prefix
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 
 import _bare  # noqa: E402
 import _pty  # noqa: E402
 
-from mcu_bridge.protocol import FrameDecoder  # noqa: E402
+from mcu_bridge.protocol import FrameDecoder, InverseKinematics  # noqa: E402
 
 
 def test_relay_payload_is_the_bridge_payload():
@@ -107,3 +115,54 @@ def test_blocking_writer_never_drops():
             th.join(10)
         assert len(sent) == 500 and pty.frames_dropped == 0
         assert [f.response_time for f in FrameDecoder().feed(bytes(got))] == list(range(500))
+
+
+
+def _read_master(pty: _pty.Pty, want: int, wait: float) -> bytes:
+    """What the relay wrote to the pty: until `want` bytes came, or `wait`
+    seconds passed."""
+    got = b""
+    deadline = time.monotonic() + wait
+    while len(got) < want and (left := deadline - time.monotonic()) > 0:
+        select.select([pty.master], [], [], left)
+        with contextlib.suppress(BlockingIOError):
+            got += os.read(pty.master, 4096)
+    return got
+
+
+@pytest.mark.parametrize("loop", [False, True], ids=["command-relay", "loop-relay"])
+def test_command_relays_write_the_bridges_bytes_and_reply(loop):
+    """The command relay and the loop relay (`--loop`: the same under the
+    daemon's threading rules) are fair baselines only if they do the
+    bridge's work: each valid get is one write of the bridge's 15 bytes,
+    then an ok reply; an invalid one is refused and writes nothing; both
+    end with exit code 0 on SIGTERM."""
+    port, key = free_port(), f"{unique_prefix('relay')}/cmd/inverse_kinematics"
+    with _pty.Pty() as pty:
+        args = [sys.executable, _bare.__file__, "queryable", "--listen", str(port), "--key", key, "--pty", pty.path]
+        proc = subprocess.Popen(args + (["--loop"] if loop else []), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready", proc.stderr.read() if proc.poll() is not None else ""
+            session = zenoh.open(client_config(port))
+            try:
+                rng = random.Random()
+                for i in range(60):
+                    cmd = InverseKinematics(*(struct.unpack("<f", struct.pack("<f", rng.uniform(-2, 2)))[0] for _ in range(3)))
+                    replies = list(session.get(key, payload=msgspec.json.encode(cmd), timeout=5))
+                    assert len(replies) == 1 and replies[0].ok is not None, replies
+                    assert msgspec.json.decode(replies[0].ok.payload.to_bytes())["ok"] is True
+                    want = cmd.encode()
+                    # The bridge's bytes; anything more would show in the next read, or in the last.
+                    assert _read_master(pty, len(want), 5.0) == want, i
+                for bad in (b'{"x": 1.0}', b"not json", b'{"x": 1e39, "y": 0, "rotation": 0}',
+                            b'{"x": "1", "y": 0, "rotation": 0}'):
+                    replies = list(session.get(key, payload=bad, timeout=5))
+                    assert len(replies) == 1 and replies[0].err is not None, (bad, replies)
+                assert _read_master(pty, 1, 0.2) == b""  # nothing written for a refused request
+            finally:
+                session.close()
+        finally:
+            proc.terminate()
+            rc = proc.wait(10)
+        assert rc == 0, proc.stderr.read()

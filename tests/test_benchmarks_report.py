@@ -347,3 +347,28 @@ def test_ros2_conversion_rows_name_what_the_run_timed():
     c["ours_us"], c["templates_us"] = 3.4, 21.9
     out = block_ros2(res)
     assert "precompiled layouts (the bridge) | 3.40" in out and "templates + reused buffers | 21.9" in out
+
+
+def test_query_block_shows_the_loop_relay_and_what_the_rules_cost():
+    """The loop relay (the command relay under the daemon's threading rules)
+    splits the bridge's cost over the command relay in two: what the rules
+    cost any bridge, and what the daemon's own code costs. Both ratios come
+    from the results' own keys; an older results file without the loop
+    relay renders without those rows."""
+    res = copy.deepcopy(RESULTS)
+    q = res["query"]
+    if "loop_relay" not in q:  # (a results file from before the loop relay)
+        q["loop_relay"] = copy.deepcopy(q["relay"])
+    q["loop_relay"]["deliver"]["p50_us"] = 777.7
+    q["loop_relay_vs_relay_deliver_p50_ratio"], q["loop_relay_vs_relay_reply_p50_ratio"] = 1.11, 1.22
+    q["vs_loop_relay_deliver_p50_ratio"], q["vs_loop_relay_reply_p50_ratio"] = 1.33, 1.44
+    for name in ("loop_relay_vs_relay", "vs_loop_relay"):
+        for what in ("deliver", "reply"):
+            q[f"{name}_{what}_p99_ratio"] = 0.99
+    out = block_query(res)
+    assert "loop relay: get → bytes at the pty master" in out and "777.7" in out
+    rules = next(line for line in out.splitlines() if "what the threading rules cost" in line)
+    own = next(line for line in out.splitlines() if "what the daemon's own code costs" in line)
+    assert "1.11 / 1.22" in rules and "1.33 / 1.44" in own
+    del q["loop_relay"]
+    assert "loop relay" not in block_query(res)
