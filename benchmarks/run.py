@@ -135,14 +135,17 @@ def codec_render(r: dict) -> str:
     return table(f"1. codec, {r['frames']:,} McuData frames (best of runs)", ["what", "frames/s", "x slower than floor"], rows)
 
 
+#: In the order they run. The CPU ratios (resources, ros2) come before the
+#: rate sweep and the fleet, which load the machine (64 bridges: a 1-minute
+#: load average of 14) and leave it busy for a while after they end.
 MEASURES = {
     "codec": (codec_measure, codec_render),
     "latency": (latency.measure, latency.render),
     "query": (query.measure, query.render),
     "resources": (resources.measure, resources.render),
+    "ros2": (ros2.measure, ros2.render),
     "throughput": (throughput.measure, throughput.render),
     "fleet": (fleet.measure, fleet.render),
-    "ros2": (ros2.measure, ros2.render),
 }
 
 
@@ -237,9 +240,11 @@ def main(argv=None) -> int:
                               "before_commit": _git("rev-parse", args.before) if args.before else None}}
     failed = False
     steal: dict[str, float | None] = {}
+    load_at: dict[str, float] = {}
     for name in names:
         fn, render = MEASURES[name]
         log(f"{name} ...")
+        load_at[name] = round(os.getloadavg()[0], 2)
         t0 = time.monotonic()
         st0 = steal_seconds()
         try:
@@ -260,6 +265,7 @@ def main(argv=None) -> int:
         print(targets_render(t))
     results["meta"]["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     results["meta"]["machine"]["steal_s"] = steal
+    results["meta"]["machine"]["load_avg_1m_at_start_of"] = load_at
     results["meta"]["seconds"] = round(time.monotonic() - started, 1)
     print(f"\n(total {results['meta']['seconds']} s)")
     print(json.dumps(results, separators=(",", ":")), flush=True)

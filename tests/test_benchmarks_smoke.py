@@ -60,6 +60,7 @@ def test_json_file_holds_the_run_and_renders(tmp_path):
     meta = saved["meta"]
     assert meta["date"] and meta["quick"] is True and meta["measures"] == ["codec"]
     assert meta["machine"]["cpus"] >= 1 and meta["machine"]["load_avg_end"]
+    assert list(meta["machine"]["load_avg_1m_at_start_of"]) == ["codec"]  # the load each measure started under
     assert meta["versions"]["eclipse-zenoh"] and meta["versions"]["msgspec"]
     sizes = saved["codec"]["payload_bytes"]
     assert 0 < sizes["min"] <= sizes["mean"] <= sizes["max"]
@@ -96,3 +97,15 @@ def test_fleet_bridges_run_on_simulators_of_their_own():
     # A published rate in the daemons' status means they read the farm's ptys.
     assert r["published_fps"] and r["published_fps"] > 150, r
     assert r["received_fps"] <= 1.05 * r["expected_fps"], r
+
+
+def test_the_cpu_ratios_are_measured_before_the_measures_that_load_the_machine():
+    """The rate sweep and the fleet (64 bridges) leave the machine busy
+    after they end; a CPU ratio measured then is the load's, not the code's."""
+    sys.path.insert(0, str(RUN.parent))
+    import run as bench_run
+
+    order = list(bench_run.MEASURES)
+    for cpu_ratio in ("resources", "ros2"):
+        assert order.index(cpu_ratio) < min(order.index("throughput"), order.index("fleet")), order
+

@@ -17,6 +17,9 @@ def block_run(res: dict) -> str:
         f"- run: `benchmarks/run.py` ({kind}), {m['date']}, {fmt(m.get('seconds'))} s, commit {commit}",
         f"- machine: {mach.get('cpus')} × {mach.get('cpu_model')}, {fmt(mach.get('mem_total_mb'))} MB, Linux {mach.get('kernel')}",
         f"- load: 1-minute load average {load} (the run's own sweeps and fleet load the machine; other work may have shared it)",
+        *(["- 1-minute load average as each measure started: "
+           + ", ".join(f"{k} {fmt(v)}" for k, v in mach["load_avg_1m_at_start_of"].items())]
+          if mach.get("load_avg_1m_at_start_of") else []),
         *(["- CPU time the hypervisor gave to other machines while this one wanted it (steal), per measure: "
            + ", ".join(f"{k} {fmt(v)} s" for k, v in mach["steal_s"].items())] if mach.get("steal_s") else []),
         "- versions: " + ", ".join(f"{k} {v}" for k, v in ver.items() if k not in ("git_commit", "git_dirty") and v),
