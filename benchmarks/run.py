@@ -114,7 +114,10 @@ def machine_facts() -> dict:
             "pyserial-asyncio": _version("pyserial-asyncio"),
             "mcu-bridge": mcu_bridge.__version__,
             "git_commit": _git("rev-parse", "HEAD"),
-            "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+            # Changes to the code measured; the results files are this run's output, not its input.
+            "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                                   ":(top,exclude)benchmarks/results.json",
+                                   ":(top,exclude)benchmarks/dashboard-results.json")),
         },
     }
 
