@@ -5,6 +5,7 @@ last line is the JSON summary with the expected keys. No timing is asserted
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -109,3 +110,27 @@ def test_the_cpu_ratios_are_measured_before_the_measures_that_load_the_machine()
     for cpu_ratio in ("resources", "ros2"):
         assert order.index(cpu_ratio) < min(order.index("throughput"), order.index("fleet")), order
 
+
+
+def test_a_results_file_left_from_an_earlier_run_is_not_a_change_to_the_code(tmp_path):
+    """`git_dirty` in a results file says the measured code was not the
+    commit's. The results files are what a run writes, so one left modified
+    by an earlier run must not make the next run say so; any other change
+    must."""
+    root = RUN.parent.parent
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "--quiet", str(root), str(clone)], check=True, timeout=60)
+
+    def dirty() -> bool:
+        code = "import run, json; print(json.dumps(run.machine_facts()['versions']['git_dirty']))"
+        out = subprocess.run([sys.executable, "-c", code], cwd=clone / "benchmarks", capture_output=True, text=True,
+                             timeout=60, env={**os.environ, "PYTHONPATH": str(clone / "benchmarks")})
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    assert dirty() is False
+    (clone / "benchmarks" / "results.json").write_text("{}\n")
+    assert dirty() is False
+    with open(clone / "mcu_bridge" / "daemon" / "router.py", "a") as f:
+        f.write("# a change\n")
+    assert dirty() is True
