@@ -48,7 +48,10 @@ def block_readme(res: dict) -> str:
                      f"({fmt(q['deliver_p50_ratio'])}x / {fmt(q['reply_p50_ratio'])}x)",
                      f"bare get → queryable: {fmt(q['bare']['deliver']['p50_us'])} / {fmt(q['bare']['reply']['p50_us'])} µs"
                      + (f"; command relay: {fmt(q['relay']['deliver']['p50_us'])} / {fmt(q['relay']['reply']['p50_us'])} µs"
-                        if q.get("relay") else "")])
+                        if q.get("relay") else "")
+                     + (f"; loop relay (the command relay under the daemon's threading rules): "
+                        f"{fmt(q['loop_relay']['deliver']['p50_us'])} / {fmt(q['loop_relay']['reply']['p50_us'])} µs"
+                        if q.get("loop_relay") else "")])
     fl = measured(res, "fleet")
     if fl:
         ran = [n for n in fl if n.isdigit() and "error" not in fl[n]["bridge"]]
