@@ -199,8 +199,10 @@ def targets(res: dict) -> dict:
     if th and "error" not in th:
         ours = th["sweeps"]["bridge_dropping"]["max_zero_loss_fps_first"]
         relay = th["sweeps"]["relay_dropping"]["max_zero_loss_fps_first"]
-        t["loss_free_dropping_writer_ge_relay"] = _target(
-            ratio(ours, relay), ours >= relay, f"{ours:,} vs the relay's {relay:,} frames/s (first attempt)")
+        detail = f"{ours:,} vs the relay's {relay:,} frames/s (first attempt)"
+        if not relay:  # the baseline lost frames at every rate: nothing to compare with
+            detail += "; the relay lost frames at its lowest rate, so this run does not compare them"
+        t["loss_free_dropping_writer_ge_relay"] = _target(ratio(ours, relay), ours >= relay, detail)
     q = res.get("query")
     if q and "error" not in q:
         for what in ("deliver", "reply"):
@@ -217,7 +219,10 @@ def targets(res: dict) -> dict:
 
 
 def targets_render(t: dict) -> str:
-    rows = [[k, v["value"], "met" if v["met"] else "MISSED", v.get("detail", "")] for k, v in t.items()]
+    from report_sections.run import target_result
+
+    rows = [[k, v["value"], target_result(v).upper() if target_result(v) == "missed" else target_result(v),
+             v.get("detail", "")] for k, v in t.items()]
     return table("targets (issue #23: each against its baseline in this run)", ["target", "value", "result", "measured"], rows)
 
 

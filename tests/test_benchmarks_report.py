@@ -296,8 +296,8 @@ def test_targets_are_exactly_the_issues_each_against_its_same_run_baseline():
     assert set(t) == ISSUE_23_TARGETS
     th = res["throughput"]["sweeps"]
     ours, relay = th["bridge_dropping"]["max_zero_loss_fps_first"], th["relay_dropping"]["max_zero_loss_fps_first"]
-    assert t["loss_free_dropping_writer_ge_relay"]["value"] == round(ours / relay, 2)
-    assert t["loss_free_dropping_writer_ge_relay"]["met"] == (ours >= relay)
+    assert t["loss_free_dropping_writer_ge_relay"]["value"] == (round(ours / relay, 2) if relay else None)
+    assert t["loss_free_dropping_writer_ge_relay"]["met"] == (bool(relay) and ours >= relay)
     assert f"{ours:,}" in t["loss_free_dropping_writer_ge_relay"]["detail"]
     q = res["query"]
     for what in ("deliver", "reply"):
@@ -372,3 +372,22 @@ def test_query_block_shows_the_loop_relay_and_what_the_rules_cost():
     assert "1.11 / 1.22" in rules and "1.33 / 1.44" in own
     del q["loop_relay"]
     assert "loop relay" not in block_query(res)
+
+
+def test_a_baseline_with_nothing_to_compare_is_not_measured_not_met_nor_missed():
+    """The relay lost frames at its lowest rate on its first attempt (seen
+    in a full run): its loss-free rate is 0, the ratio has no value, and
+    the target says "not measured" with why, rather than a result."""
+    res = _issue_23_results()
+    sw = res["throughput"]["sweeps"]
+    sw["bridge_dropping"]["max_zero_loss_fps_first"], sw["relay_dropping"]["max_zero_loss_fps_first"] = 5000, 0
+    t = bench_run.targets(res)["loss_free_dropping_writer_ge_relay"]
+    assert t["value"] is None and not t["met"]
+    assert "5,000 vs the relay's 0" in t["detail"] and "does not compare" in t["detail"]
+    row = next(line for line in block_targets({"targets": {"loss_free_dropping_writer_ge_relay": t}}).splitlines()
+               if "loss_free" in line)
+    assert "not measured" in row and "missed" not in row.replace("does not compare", "")
+    assert "not measured" in bench_run.targets_render({"loss_free_dropping_writer_ge_relay": t})
+    sw["relay_dropping"]["max_zero_loss_fps_first"] = 10000
+    t = bench_run.targets(res)["loss_free_dropping_writer_ge_relay"]
+    assert t["value"] == 0.5 and not t["met"] and "**missed**" in block_targets({"targets": {"x": t}})

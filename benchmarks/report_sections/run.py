@@ -7,6 +7,12 @@ from __future__ import annotations
 from .formatting import MISSING, fmt, md_table
 
 
+def target_result(t: dict) -> str:
+    """met, missed, or not measured (no ratio: its baseline had nothing to
+    compare with, as a relay that lost frames at every rate)."""
+    return "met" if t["met"] else ("not measured" if t["value"] is None else "missed")
+
+
 def block_run(res: dict) -> str:
     m = res["meta"]
     mach, ver = m.get("machine", {}), m.get("versions", {})
@@ -30,7 +36,8 @@ def block_targets(res: dict) -> str:
     t = res.get("targets")
     if not t:
         return MISSING
-    rows = [[f"`{k}`", fmt(v["value"]), "met" if v["met"] else "**missed**"] for k, v in t.items()]
+    result = {"met": "met", "missed": "**missed**", "not measured": "not measured"}
+    rows = [[f"`{k}`", fmt(v["value"]), result[target_result(v)]] for k, v in t.items()]
     if any("detail" in v for v in t.values()):  # what each ratio was made of (results files since the #23 targets)
         rows = [row + [v.get("detail", "")] for row, v in zip(rows, t.values())]
         return md_table(["target", "this run", "result", "measured in this run"], rows, "lrll")
