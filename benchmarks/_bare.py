@@ -284,24 +284,31 @@ def cmd_queryable(args) -> int:
     def valid(v) -> bool:
         return type(v) in (int, float) and math.isfinite(v) and abs(v) <= f32_max
 
+    def command_bytes(query) -> bytes | None:
+        """The shortest honest command path, but the write: parse, check,
+        pack. None for a request that is not valid (answered so here)."""
+        try:
+            a = decode(query.payload.to_bytes())
+            xyr = (a["x"], a["y"], a["rotation"])
+            ok = len(a) == 3 and all(valid(v) for v in xyr)
+        except (msgspec.DecodeError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
+            return None
+        return b"\xaa\x55I" + ik.pack(*xyr)
+
     if args.loop:
-        return _loop_relay(args, session, fd, decode, ik, valid, json_enc)
+        return _loop_relay(args, session, fd, command_bytes, json_enc)
 
     def on_query(query) -> None:
         t = mono()
         try:
             if fd is not None:
-                # The shortest honest command path: parse, check, pack, one write.
-                try:
-                    a = decode(query.payload.to_bytes())
-                    xyr = (a["x"], a["y"], a["rotation"])
-                    ok = len(a) == 3 and all(valid(v) for v in xyr)
-                except (msgspec.DecodeError, KeyError, TypeError):
-                    ok = False
-                if not ok:
-                    query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
+                data = command_bytes(query)
+                if data is None:
                     return
-                os.write(fd, b"\xaa\x55I" + ik.pack(*xyr))
+                os.write(fd, data)  # one write
             query.reply(query.key_expr, b'{"ok":true,"t":%d}' % t, encoding=json_enc)
         finally:
             query.drop()
@@ -323,15 +330,13 @@ def cmd_queryable(args) -> int:
     return 0
 
 
-def _loop_relay(args, session, fd: int, decode, ik, valid, json_enc) -> int:
+def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
     """`queryable --pty PATH --loop`: Zenoh thread -> loop (the write) ->
     reply thread (the reply), each hand-off the cheapest there is."""
     import asyncio
     import os
     import queue
     import threading
-
-    import msgspec
 
     if fd is None:
         raise SystemExit("--loop needs --pty")
@@ -353,17 +358,11 @@ def _loop_relay(args, session, fd: int, decode, ik, valid, json_enc) -> int:
 
     def on_query(query) -> None:
         t = mono()
-        try:
-            a = decode(query.payload.to_bytes())
-            xyr = (a["x"], a["y"], a["rotation"])
-            ok = len(a) == 3 and all(valid(v) for v in xyr)
-        except (msgspec.DecodeError, KeyError, TypeError):
-            ok = False
-        if not ok:
-            query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
+        data = command_bytes(query)
+        if data is None:
             query.drop()
             return
-        loop.call_soon_threadsafe(on_loop, query, b"\xaa\x55I" + ik.pack(*xyr), t)
+        loop.call_soon_threadsafe(on_loop, query, data, t)
 
     def read_lines(stop: asyncio.Event) -> None:
         for line in sys.stdin:  # "quit", or the end of stdin, stops the relay, as the others
