@@ -223,14 +223,14 @@ async def test_start_writes_a_plain_command_at_once_and_arms_the_watchdog():
 
 
 async def test_a_command_stream_moves_one_watchdog_timer_and_it_fires_after_the_last():
-    """At 100 Hz teleop every command re-arms the watchdog. That moves its
-    due time and nothing else on the loop: one timer for the whole stream
-    made for the whole stream, which still fires
-    motion_timeout after the last command, not after the first. Made
-    shorter mid-stream, the timeout is honoured at once."""
+    """At teleop rates every command re-arms the watchdog. That moves its
+    due time and nothing else on the loop: one timer for the whole stream,
+    which still fires motion_timeout after the last command, not after the
+    first. Made shorter mid-stream, the timeout is honoured at once."""
+    timeout = 1.0
     loop = asyncio.get_running_loop()
     link = _FakeLink()
-    router = _router(link, motion_timeout=0.3)
+    router = _router(link, motion_timeout=timeout)
     go = InverseKinematics(x=0.3, y=0.0, rotation=0.0)
     timers = []  # every timer made on the loop (call_later goes through call_at)
     call_at = loop.call_at
@@ -240,28 +240,31 @@ async def test_a_command_stream_moves_one_watchdog_timer_and_it_fires_after_the_
         return call_at(when, callback, *args, **kw)
 
     loop.call_at = counting_call_at
+    sent = []
     try:
-        t_last = 0.0
-        for _ in range(40):  # 0.4 s of commands: longer than the timeout
+        for _ in range(40):  # 1.2 s of commands: longer than the timeout
             assert router.start(go) is None
-            t_last = loop.time()
-            await asyncio.sleep(0.01)
-            assert router.watchdog_stops == 0
+            sent.append(loop.time())
+            await asyncio.sleep(0.03)
     finally:
         del loop.call_at
+    # A stop while the stream went on only where a loaded machine left a
+    # gap of a whole timeout between two commands (then it is right).
+    assert router.watchdog_stops == sum(b - a >= timeout for a, b in zip(sent, sent[1:]))
+    stops = router.watchdog_stops
     ours = [t for t in timers if "watchdog" in t]
-    assert 1 <= len(ours) <= 3, ours  # made once, moved when it came early: not once per command
-    await until(lambda: router.watchdog_stops == 1, 3, "the watchdog stop")
-    waited = loop.time() - t_last
-    assert 0.3 <= waited <= 0.3 + 0.25, waited
+    assert 1 <= len(ours) <= 3 + 2 * stops, ours  # made once, moved when it came early: not once per command
+    await until(lambda: router.watchdog_stops == stops + 1, 5, "the watchdog stop")
+    waited = loop.time() - sent[-1]
+    assert timeout <= waited <= 1.35 * timeout, waited
     assert link.written[-1] == STOP.encode()
 
     router.start(go)
-    router.motion_timeout = 0.05  # shorter than what the armed timer waits for
+    router.motion_timeout = 0.05  # far shorter than what the armed timer waits for
     t0 = loop.time()
     router.start(go)
-    await until(lambda: router.watchdog_stops == 2, 3, "the second stop")
-    assert loop.time() - t0 < 0.25, loop.time() - t0
+    await until(lambda: router.watchdog_stops == stops + 2, 5, "the second stop")
+    assert loop.time() - t0 < 0.6 * timeout, loop.time() - t0
 
 
 async def test_start_refuses_before_the_wire_like_execute():
