@@ -291,7 +291,7 @@ def cmd_queryable(args) -> int:
             a = decode(query.payload.to_bytes())
             xyr = (a["x"], a["y"], a["rotation"])
             ok = len(a) == 3 and all(valid(v) for v in xyr)
-        except (msgspec.DecodeError, KeyError, TypeError):
+        except (msgspec.DecodeError, KeyError, TypeError, AttributeError):  # (AttributeError: no payload)
             ok = False
         if not ok:
             query.reply_err(b'{"error":"invalid_request","message":"x, y, rotation"}', encoding=json_enc)
@@ -337,6 +337,7 @@ def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
     import os
     import queue
     import threading
+    import traceback
 
     if fd is None:
         raise SystemExit("--loop needs --pty")
@@ -349,6 +350,8 @@ def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
             query, t = item
             try:
                 query.reply(query.key_expr, b'{"ok":true,"t":%d}' % t, encoding=json_enc)
+            except Exception:  # as the daemon's reply threads: one failed reply must not end the others
+                traceback.print_exc()
             finally:
                 query.drop()
 
@@ -362,7 +365,10 @@ def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
         if data is None:
             query.drop()
             return
-        loop.call_soon_threadsafe(on_loop, query, data, t)
+        try:
+            loop.call_soon_threadsafe(on_loop, query, data, t)
+        except RuntimeError:  # the loop is closed: shutting down
+            query.drop()
 
     def read_lines(stop: asyncio.Event) -> None:
         for line in sys.stdin:  # "quit", or the end of stdin, stops the relay, as the others

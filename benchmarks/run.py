@@ -53,6 +53,14 @@ def _version(dist: str) -> str | None:
         return None
 
 
+def _dirty() -> bool | None:
+    """Whether the measured code differs from the commit (None: git could
+    not say). The results files are a run's output, not its input."""
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+               ":(top,exclude)benchmarks/results.json", ":(top,exclude)benchmarks/dashboard-results.json")
+    return None if out is None else bool(out)
+
+
 def _git(*args: str) -> str | None:
     import subprocess
 
@@ -115,9 +123,7 @@ def machine_facts() -> dict:
             "mcu-bridge": mcu_bridge.__version__,
             "git_commit": _git("rev-parse", "HEAD"),
             # Changes to the code measured; the results files are this run's output, not its input.
-            "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
-                                   ":(top,exclude)benchmarks/results.json",
-                                   ":(top,exclude)benchmarks/dashboard-results.json")),
+            "git_dirty": _dirty(),
         },
     }
 
@@ -156,10 +162,15 @@ MEASURES = {
 COMMAND_VS_RELAY = 1.15
 
 
-def _target(value, met, detail: str | None = None) -> dict:
+def _target(value, met, detail: str | None = None, *, not_measured: str | None = None) -> dict:
+    """`not_measured`: why this run cannot compare (its baseline had
+    nothing to compare with); a target without a value and without it is
+    missed (the bridge's own figure is what is missing)."""
     t = {"value": value, "met": bool(met) and value is not None}
     if detail:
         t["detail"] = detail
+    if not_measured:
+        t["not_measured"] = not_measured
     return t
 
 
@@ -199,10 +210,9 @@ def targets(res: dict) -> dict:
     if th and "error" not in th:
         ours = th["sweeps"]["bridge_dropping"]["max_zero_loss_fps_first"]
         relay = th["sweeps"]["relay_dropping"]["max_zero_loss_fps_first"]
-        detail = f"{ours:,} vs the relay's {relay:,} frames/s (first attempt)"
-        if not relay:  # the baseline lost frames at every rate: nothing to compare with
-            detail += "; the relay lost frames at its lowest rate, so this run does not compare them"
-        t["loss_free_dropping_writer_ge_relay"] = _target(ratio(ours, relay), ours >= relay, detail)
+        t["loss_free_dropping_writer_ge_relay"] = _target(
+            ratio(ours, relay), ours >= relay, f"{ours:,} vs the relay's {relay:,} frames/s (first attempt)",
+            not_measured=None if relay else "the relay lost frames at its lowest rate: nothing to compare with")
     q = res.get("query")
     if q and "error" not in q:
         for what in ("deliver", "reply"):
@@ -222,7 +232,7 @@ def targets_render(t: dict) -> str:
     from report_sections.run import target_result
 
     rows = [[k, v["value"], target_result(v).upper() if target_result(v) == "missed" else target_result(v),
-             v.get("detail", "")] for k, v in t.items()]
+             "; ".join(x for x in (v.get("detail"), v.get("not_measured")) if x)] for k, v in t.items()]
     return table("targets (issue #23: each against its baseline in this run)", ["target", "value", "result", "measured"], rows)
 
 

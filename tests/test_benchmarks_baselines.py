@@ -132,11 +132,12 @@ def _read_master(pty: _pty.Pty, want: int, wait: float) -> bytes:
 
 @pytest.mark.parametrize("loop", [False, True], ids=["command-relay", "loop-relay"])
 def test_command_relays_write_the_bridges_bytes_and_reply(loop):
-    """The command relay and the loop relay (`--loop`: the same under the
-    daemon's threading rules) are fair baselines only if they do the
-    bridge's work: each valid get is one write of the bridge's 15 bytes,
-    then an ok reply; an invalid one is refused and writes nothing; both
-    end with exit code 0 on SIGTERM."""
+    """The command relay and the loop relay (`--loop`) are fair baselines
+    only if they do the bridge's work: each valid get is one write of the
+    bridge's 15 bytes, then an ok reply; an invalid one (or none at all) is
+    refused and writes nothing; both end with exit code 0 on SIGTERM. (Which
+    thread writes and which replies is the loop relay's code, read in
+    _bare.py: nothing outside the process can see it.)"""
     port, key = free_port(), f"{unique_prefix('relay')}/cmd/inverse_kinematics"
     with _pty.Pty() as pty:
         args = [sys.executable, _bare.__file__, "queryable", "--listen", str(port), "--key", key, "--pty", pty.path]
@@ -159,6 +160,8 @@ def test_command_relays_write_the_bridges_bytes_and_reply(loop):
                             b'{"x": "1", "y": 0, "rotation": 0}'):
                     replies = list(session.get(key, payload=bad, timeout=5))
                     assert len(replies) == 1 and replies[0].err is not None, (bad, replies)
+                replies = list(session.get(key, timeout=5))  # no payload at all
+                assert len(replies) == 1 and replies[0].err is not None, replies
                 assert _read_master(pty, 1, 0.2) == b""  # nothing written for a refused request
             finally:
                 session.close()

@@ -383,11 +383,35 @@ def test_a_baseline_with_nothing_to_compare_is_not_measured_not_met_nor_missed()
     sw["bridge_dropping"]["max_zero_loss_fps_first"], sw["relay_dropping"]["max_zero_loss_fps_first"] = 5000, 0
     t = bench_run.targets(res)["loss_free_dropping_writer_ge_relay"]
     assert t["value"] is None and not t["met"]
-    assert "5,000 vs the relay's 0" in t["detail"] and "does not compare" in t["detail"]
+    assert "5,000 vs the relay's 0" in t["detail"] and t["not_measured"]
     row = next(line for line in block_targets({"targets": {"loss_free_dropping_writer_ge_relay": t}}).splitlines()
                if "loss_free" in line)
-    assert "not measured" in row and "missed" not in row.replace("does not compare", "")
+    assert "not measured" in row and "missed" not in row and "nothing to compare with" in row
     assert "not measured" in bench_run.targets_render({"loss_free_dropping_writer_ge_relay": t})
     sw["relay_dropping"]["max_zero_loss_fps_first"] = 10000
     t = bench_run.targets(res)["loss_free_dropping_writer_ge_relay"]
     assert t["value"] == 0.5 and not t["met"] and "**missed**" in block_targets({"targets": {"x": t}})
+
+
+def test_a_bridge_that_measured_nothing_misses_its_targets():
+    """"Not measured" is only for a baseline with nothing to compare with:
+    a bridge that answered no query (no p50 of its own) misses the command
+    targets, and says so."""
+    res = _issue_23_results()
+    res["query"]["bridge"]["deliver"]["p50_us"] = None
+    res["query"]["vs_relay_deliver_p50_ratio"] = None
+    t = bench_run.targets(res)["command_deliver_p50_le_1.15x_relay"]
+    assert t["value"] is None and not t["met"] and "not_measured" not in t
+    assert "**missed**" in block_targets({"targets": {"command_deliver_p50_le_1.15x_relay": t}})
+    assert "MISSED" in bench_run.targets_render({"command_deliver_p50_le_1.15x_relay": t})
+
+
+def test_the_summary_does_not_compare_with_a_relay_that_lost_frames_at_its_lowest_rate():
+    res = copy.deepcopy(RESULTS)
+    sw = res["throughput"]["sweeps"]
+    sw["bridge_dropping"]["max_zero_loss_fps_first"], sw["relay_dropping"]["max_zero_loss_fps_first"] = 5000, 0
+    row = next(line for line in block_readme(res).splitlines() if "dropping" in line)
+    assert "relay: 0/s (it lost frames at its lowest rate: this run does not compare them)" in row
+    sw["relay_dropping"]["max_zero_loss_fps_first"] = 5000
+    row = next(line for line in block_readme(res).splitlines() if "dropping" in line)
+    assert "relay: 5,000/s" in row and "does not compare" not in row

@@ -8,9 +8,10 @@ from .formatting import MISSING, fmt, md_table
 
 
 def target_result(t: dict) -> str:
-    """met, missed, or not measured (no ratio: its baseline had nothing to
-    compare with, as a relay that lost frames at every rate)."""
-    return "met" if t["met"] else ("not measured" if t["value"] is None else "missed")
+    """met, missed, or not measured: its baseline had nothing to compare
+    with (`not_measured` says why). A target whose own figure is missing is
+    missed."""
+    return "met" if t["met"] else ("not measured" if t.get("not_measured") else "missed")
 
 
 def block_run(res: dict) -> str:
@@ -39,6 +40,7 @@ def block_targets(res: dict) -> str:
     result = {"met": "met", "missed": "**missed**", "not measured": "not measured"}
     rows = [[f"`{k}`", fmt(v["value"]), result[target_result(v)]] for k, v in t.items()]
     if any("detail" in v for v in t.values()):  # what each ratio was made of (results files since the #23 targets)
-        rows = [row + [v.get("detail", "")] for row, v in zip(rows, t.values())]
+        rows = [row + ["; ".join(x for x in (v.get("detail"), v.get("not_measured")) if x)]
+                for row, v in zip(rows, t.values())]
         return md_table(["target", "this run", "result", "measured in this run"], rows, "lrll")
     return md_table(["target", "this run", "result"], rows, "lrl")

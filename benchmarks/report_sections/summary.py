@@ -40,7 +40,9 @@ def block_readme(res: dict) -> str:
         if "bridge_dropping" in sw:
             rows.append(["loss-free rate, dropping (firmware-like) writer (first attempt)",
                          f"{sw['bridge_dropping']['max_zero_loss_fps_first']:,} frames/s",
-                         f"relay: {sw['relay_dropping']['max_zero_loss_fps_first']:,}/s"])
+                         f"relay: {sw['relay_dropping']['max_zero_loss_fps_first']:,}/s"
+                         + ("" if sw["relay_dropping"]["max_zero_loss_fps_first"] else
+                            " (it lost frames at its lowest rate: this run does not compare them)")])
     q = measured(res, "query")
     if q:
         rows.append(["command p50: get → bytes at the MCU / → reply",

@@ -338,7 +338,7 @@ class CommandRouter:
         loop = asyncio.get_running_loop()
         due = self._due = loop.time() + self.motion_timeout
         timer = self._watchdog
-        if timer is None or timer.when() > due:  # (later: motion_timeout was made shorter)
+        if timer is None or timer.when() > due:  # (the timer is later: motion_timeout was made shorter)
             if timer is not None:
                 timer.cancel()
             self._watchdog = loop.call_at(due, self._watchdog_due)
