@@ -91,9 +91,11 @@ def test_fleet_bridges_run_on_simulators_of_their_own():
     # The simulators' own counters over the window: they sent about what was
     # received. Not exactly: the window counts frames by their bridge's read
     # stamp, so a frame written just before it opened and read just after
-    # is received in it but was not sent in it. Allow 100 ms of read lag at
-    # that edge (a loaded machine showed 1 to 4 frames).
-    edge = round(0.1 * 100 * r["robots"])
+    # is received in it but was not sent in it. Allow 250 ms of read lag at
+    # that edge: a loaded machine showed 1 to 4 frames, and a full suite run
+    # 22 (110 ms a robot). A window that also counted the half second after
+    # it, while the last frames arrive, gets 100 frames a robot more: beyond this.
+    edge = round(0.25 * 100 * r["robots"])
     assert r["simulators"]["frames_sent"] + edge >= r["received"] > 0, r
     # A published rate in the daemons' status means they read the farm's ptys.
     assert r["published_fps"] and r["published_fps"] > 150, r
