@@ -334,6 +334,7 @@ def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
     """`queryable --pty PATH --loop`: Zenoh thread -> loop (the write) ->
     reply thread (the reply), each hand-off the cheapest there is."""
     import asyncio
+    import contextlib
     import os
     import queue
     import threading
@@ -374,7 +375,8 @@ def _loop_relay(args, session, fd: int, command_bytes, json_enc) -> int:
         for line in sys.stdin:  # "quit", or the end of stdin, stops the relay, as the others
             if line.strip() == "quit":
                 break
-        loop.call_soon_threadsafe(stop.set)
+        with contextlib.suppress(RuntimeError):  # the loop closed first (SIGTERM)
+            loop.call_soon_threadsafe(stop.set)
 
     async def serve() -> None:
         stop = asyncio.Event()
