@@ -16,6 +16,8 @@ import os
 import random
 import signal
 import sys
+import termios
+import threading
 import time
 
 import msgspec
@@ -39,7 +41,7 @@ from mcu_bridge.client import McuClient, McuError
 from mcu_bridge.common.requests import RequestError
 from mcu_bridge.common.zenoh_async import get_replies
 from mcu_bridge.daemon.router import CommandRouter
-from mcu_bridge.daemon.serial_link import SerialLink
+from mcu_bridge.daemon.serial_link import NotConnected, SerialLink, WriteTimeout
 from mcu_bridge.protocol import (
     CommandDecoder,
     GetPid,
@@ -411,6 +413,115 @@ async def _watch_survives_nan(rb) -> None:
 
 
 # --- 7. the serial writer must not wedge ------------------------------------------------
+
+
+class _SlowDrain:
+    """termios.tcdrain as a port that does not take its bytes: it waits
+    (bounded) until the test lets it go, and notes the thread it ran on."""
+
+    def __init__(self) -> None:
+        self.go = threading.Event()
+        self.threads: list[str] = []
+
+    def __call__(self, fd: int) -> None:
+        self.threads.append(threading.current_thread().name)
+        self.go.wait(10)
+
+
+async def _longest_stall(until_done: asyncio.Future) -> float:
+    """The longest the loop went without running this task (10 ms ticks)."""
+    worst, last = 0.0, time.monotonic()
+    while not until_done.done():
+        await asyncio.sleep(0.01)
+        now = time.monotonic()
+        worst, last = max(worst, now - last), now
+    return worst
+
+
+async def test_a_reset_of_a_port_that_takes_no_bytes_never_stalls_the_loop(monkeypatch):
+    """A write that does not drain resets the link. Closing that port must
+    not wait on the loop for the bytes the device is not taking (a tcdrain
+    there froze the loop, the watchdog with it): the loop keeps running,
+    the stale bytes are discarded, and the link comes back."""
+    drain = _SlowDrain()
+    monkeypatch.setattr(termios, "tcdrain", drain)
+    master, slave, path = raw_pty()
+    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.3, min_backoff=0.01)
+    task = asyncio.create_task(link.run())
+    try:
+        await until(lambda: link.connected, 5, "open")
+        connects = link.connects
+        await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+        back = asyncio.get_running_loop().create_future()
+        stall = asyncio.create_task(_longest_stall(back))
+        with pytest.raises((WriteTimeout, NotConnected)):  # (NotConnected: the reset began first)
+            await asyncio.wait_for(link.send(b"stale" * 10), 5)
+        await until(lambda: link.connects > connects and link.connected, 10, "reconnect after the write timeout")
+        back.set_result(None)
+        assert await stall < 0.5, f"the loop stalled for {await stall:.2f} s"
+        assert drain.threads == []  # a reset never waits for the device
+        with contextlib.suppress(BlockingIOError):
+            while os.read(master, 65536):
+                pass
+        await asyncio.wait_for(link.send(b"fresh"), 5)
+        got = b""
+        while b"fresh" not in got:
+            with contextlib.suppress(BlockingIOError):
+                got += os.read(master, 65536)
+            await asyncio.sleep(0.005)
+        assert b"stale" not in got  # discarded with the port, not sent on reconnect
+    finally:
+        drain.go.set()
+        await link.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        os.close(master)
+        os.close(slave)
+
+
+async def test_the_links_close_lets_the_last_bytes_out_off_the_loop_and_bounded(monkeypatch):
+    """The shutdown's close waits, off the loop, for what was written (the
+    stop) to reach the device; a device that never takes it holds the
+    close for write_timeout, not for ever, and never the loop."""
+    drain = _SlowDrain()
+    monkeypatch.setattr(termios, "tcdrain", drain)
+    master, slave, path = raw_pty()
+    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.4, min_backoff=0.01)
+    task = asyncio.create_task(link.run())
+    try:
+        await until(lambda: link.connected, 5, "open")
+        await link.send(b"stop")
+        closing = asyncio.create_task(link.close())
+        await until(lambda: drain.threads, 5, "the close drains the port")
+        assert not closing.done()  # it waits for the drain
+        drain.go.set()  # the device took the bytes
+        await asyncio.wait_for(closing, 2)
+        assert drain.threads == ["serial-close"]
+
+        # A device that never takes them: the close gives up after write_timeout.
+        drain.go.clear()
+        link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.4, min_backoff=0.01)
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        task = asyncio.create_task(link.run())
+        await until(lambda: link.connected, 5, "open")
+        t0 = time.monotonic()
+        closing = asyncio.create_task(link.close())
+        stall = asyncio.create_task(_longest_stall(closing))
+        await asyncio.wait_for(closing, 3)
+        assert 0.35 < time.monotonic() - t0 < 2.0
+        assert await stall < 0.3
+        assert len(drain.threads) == 2 and drain.threads[1] == "serial-close"
+    finally:
+        drain.go.set()
+        await link.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        os.close(master)
+        os.close(slave)
 
 
 async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer():

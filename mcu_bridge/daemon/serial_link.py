@@ -51,6 +51,9 @@ READER_POLL_MS = 1000
 #: How long the link waits for the reader thread to end before it gives up
 #: on the port (the thread ends within a read; this bounds a bug).
 READER_JOIN_TIMEOUT = 5.0
+#: How long a reset waits for the old port's close (on its thread) before
+#: it opens the port again (a close can wait on the device for 30 s).
+PORT_CLOSE_WAIT = 1.0
 #: Bytes read at most per read: fewer wake-ups at high rates.
 READ_SIZE = 65536
 #: While bytes come, a blocking read returns after this long without any
@@ -135,7 +138,16 @@ class _SerialTransport(serial_asyncio.SerialTransport):
     """pyserial-asyncio's transport for writing, closing and flow control;
     its reading is a thread's (`_Reader`), straight from the fd. (Its own
     read callback went through `Serial.read()`, which adds a select(), a
-    Timeout object and a copy to every read.)"""
+    Timeout object and a copy to every read.) Its closing is a thread's
+    too (`_call_connection_lost`)."""
+
+    def __init__(self, loop, protocol, serial_instance) -> None:
+        super().__init__(loop, protocol, serial_instance)
+        #: Done, on the loop, once the port's fd is closed (`_close_port`).
+        self.closed: asyncio.Future = loop.create_future()
+        #: Set by the link's close(): what was written (the shutdown's
+        #: stop) reaches the device before the fd closes. A reset discards it.
+        self.drain_on_close = False
 
     def write(self, data) -> None:
         # Write at once when nothing is queued, as asyncio's own transports
@@ -155,6 +167,28 @@ class _SerialTransport(serial_asyncio.SerialTransport):
                 return
             data = data[n:]
         super().write(data)  # queue the rest; the transport finishes it and pauses us meanwhile
+
+    def _call_connection_lost(self, exc) -> None:
+        """pyserial-asyncio's, but nothing here touches the tty: its flush()
+        is a tcdrain(), which waits until the device has taken every byte
+        queued, and on the loop a port that stopped taking bytes (the very
+        reason a write timeout resets the link) would freeze the loop, and
+        the watchdog with it. The port is drained (the link's close) or
+        its output discarded (a reset: those bytes are stale, and every
+        connect writes a stop first), and closed, on a thread of its own."""
+        ser, loop, closed, drain = self._serial, self._loop, self.closed, self.drain_on_close
+        try:
+            self._protocol.connection_lost(exc)
+        finally:
+            self._write_buffer.clear()
+            self._serial = self._protocol = self._loop = None
+            try:
+                threading.Thread(
+                    target=_close_port, args=(ser, drain, loop, closed), name="serial-close", daemon=True
+                ).start()
+            except RuntimeError:  # out of threads: close it here, without waiting for the device
+                _close_port(ser, False, None, None)
+                _settle(closed)
 
     # The read path is not the loop's: instead of a reader on the selector,
     # a thread of its own (_Reader), started and stopped where asyncio would
@@ -323,6 +357,32 @@ class _Reader:
             self._on_end(exc, fault)
         if not self.done.done():
             self.done.set_result(None)
+
+
+def _close_port(ser: serial.Serial, drain: bool, loop: asyncio.AbstractEventLoop | None, closed) -> None:
+    """Off the loop: let what was written reach the device (`drain`), or
+    discard it, then close the port; then settle `closed` on the loop.
+    Both steps can wait on the device: a tcdrain() for as long as it takes
+    no bytes, and a tty's last close for its closing_wait (30 s by
+    default) while output is pending. (The port's exclusive lock is gone
+    as soon as the close starts, so the link may open it again meanwhile.)"""
+    try:
+        try:
+            if ser.fd is not None:
+                if drain:
+                    termios.tcdrain(ser.fd)
+                else:
+                    termios.tcflush(ser.fd, termios.TCOFLUSH)
+        except (termios.error, OSError):
+            pass  # the device was unplugged: nothing is left to send
+        try:
+            ser.close()
+        except OSError as e:
+            log.debug("closing the port: %s", e)
+    finally:
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: nobody waits
+                loop.call_soon_threadsafe(_settle, closed)
 
 
 def _reopen(fd: int) -> tuple[int, bool]:
@@ -706,9 +766,10 @@ class SerialLink:
             self._fail_queued()
             if not transport.is_closing():
                 transport.abort()
-            # connection_lost closes the serial fd; let it run before retrying.
+            # connection_lost closes the serial fd (on a thread); let it run before retrying.
             with contextlib.suppress(asyncio.TimeoutError, asyncio.CancelledError):
                 await asyncio.wait_for(asyncio.shield(protocol.lost), 1.0)
+                await asyncio.wait_for(asyncio.shield(transport.closed), PORT_CLOSE_WAIT)
             self._transport = self._protocol = None
             try:
                 # The reader thread feeds the decoder and holds the port
@@ -764,7 +825,18 @@ class SerialLink:
                 return
 
     async def close(self) -> None:
-        """Stop reconnecting and close the port (pending writes fail)."""
+        """Stop reconnecting and close the port (pending writes fail). What
+        was written goes out first (the shutdown's stop): off the loop, and
+        waited for up to write_timeout."""
         self._closing = True
-        if self._transport is not None and not self._transport.is_closing():
-            self._transport.abort()
+        transport = self._transport
+        if transport is None:
+            return
+        if not transport.is_closing():
+            transport.drain_on_close = True
+            transport.abort()
+        try:
+            await asyncio.wait_for(asyncio.shield(transport.closed), self.write_timeout)
+        except asyncio.TimeoutError:
+            log.warning("the port has not taken the last bytes written within %g s; going on without waiting",
+                        self.write_timeout)
