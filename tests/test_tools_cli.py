@@ -17,6 +17,7 @@ from procs import Daemon, reap, run, run_cli, spawn
 
 from mcu_bridge.protocol import InverseKinematics
 from mcu_bridge.sim import VirtualMcu
+from mcu_bridge.sim.flash import FlashSettings, save_flash
 
 pytestmark = pytest.mark.timeout(90)
 CLI = (sys.executable, "-m", "mcu_bridge")
@@ -59,6 +60,32 @@ async def test_call_json_object_and_rate_count_end_with_a_stop():
         iks = [c for _, c in mcu.commands[n:] if isinstance(c, InverseKinematics)]
         assert [c.x for c in iks] == [0.25] * 5 + [0.0]  # the stop came from the CLI: the watchdog is off
         await until(lambda: wheels_still(mcu))
+
+
+def _strict_json(text: str):
+    """json.loads that refuses NaN and infinity, as jq and every other parser do."""
+    def refuse(token: str):
+        raise ValueError(f"not JSON: {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+async def test_call_prints_a_get_whose_floats_are_nan_as_json(tmp_path):
+    """2026-02 firmware reading a flash that 2025-11 wrote answers
+    get_mag_calibration with NaN (PROTOCOL.md): `call` prints JSON, with
+    null for each NaN, as the bridge publishes it, so `| jq` works."""
+    flash = tmp_path / "flash.json"
+    save_flash(flash, FlashSettings(pid_speed=[1.0, 2.0, 3.0], p=[[1.0] * 4] * 3, i=[[0.0] * 4] * 3,
+                                    d=[[0.0] * 4] * 3, motors_maximum_speed=[5.0] * 4, mag_calibration=None))
+    async with VirtualMcu(revision="2026-02", flash=flash, boot_delay=0, seed=60) as mcu, RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()
+        code, out, err = await run_cli("call", "get_mag_calibration", *conn(rb))
+        assert code == 0, err
+        got = _strict_json(out)
+        assert got["hard_iron_max"] == [None] * 3 and got["soft_iron_matrix"] == [None] * 9, got
+        code, out, err = await run_cli("call", "get_mag_calibration", "--rate", "10", "--count", "2", *conn(rb))
+        assert code == 0, err
+        assert [_strict_json(line)["hard_iron_min"] for line in out.splitlines()] == [[None] * 3] * 2
 
 
 async def test_call_rate_duration_of_a_get_sends_no_stop():

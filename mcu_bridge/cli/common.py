@@ -62,10 +62,12 @@ def client_of(args, settings=None):
 
 
 def print_json(body) -> None:
-    """Pretty on a terminal, one compact line when piped."""
+    """Pretty on a terminal, one compact line when piped. A Struct is
+    written as the bridge writes it: a NaN the MCU sent is null, as JSON
+    has no NaN (json.dumps would write a bare NaN that no JSON parser takes)."""
     import msgspec
 
-    doc = json.loads(body) if isinstance(body, (bytes, str)) else msgspec.to_builtins(body)
+    doc = json.loads(body if isinstance(body, (bytes, str)) else msgspec.json.encode(body))
     if sys.stdout.isatty():
         print(json.dumps(doc, indent=2))
     else:
