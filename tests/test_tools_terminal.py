@@ -6,6 +6,7 @@ the bridge's watchdog, the terminal is restored)."""
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import re
 import signal
@@ -64,6 +65,13 @@ async def test_status_live_view_and_small_terminals():
             screen = await t.wait_for(lambda s: "data_rate_hz" in s)
             assert "pose" not in screen
             await until(t.dead, timeout=15)  # --count 2: two status documents, then it ends
+        # A count on a terminal: that many JSON lines, as piped (the README's first step).
+        shell = ["sh", "-c", '"$@"; echo "exit=$?"; sleep 60', "sh"]
+        with Tmux([*shell, *CLI, "watch", "data", "--count", "3", *c], width=4000) as t:
+            screen = await t.wait_for(lambda s: "exit=" in s, timeout=20)
+            lines = [line for line in screen.splitlines() if line.startswith("{")]
+            assert "exit=0" in screen and len(lines) == 3, screen
+            assert all(json.loads(line)["key"].endswith("/data") for line in lines), lines[0][:200]
         with Tmux([*CLI, "watch", "data", *c], width=30, height=8) as t:
             screen = await t.wait_for(lambda s: "pose" in s)
             lines = screen.rstrip("\n").split("\n")

@@ -319,7 +319,8 @@ def add_parser(sub) -> None:
     p.add_argument("key", nargs="?", default="**", help="key below the prefix (default: everything; listed below)")
     p.add_argument("--count", type=positive_int, default=0, help="exit after this many samples (default: never)")
     live = p.add_mutually_exclusive_group()
-    live.add_argument("--live", dest="live", action="store_const", const=True, default=None, help="live view (data or status)")
+    live.add_argument("--live", dest="live", action="store_const", const=True, default=None,
+                      help="live view (data or status; the default on a terminal without --count)")
     live.add_argument("--json", dest="live", action="store_const", const=False, help="JSON lines even on a terminal")
     add_client_arguments(p, timeout=False)
     p.add_argument(
@@ -346,7 +347,10 @@ def cmd_watch(args: argparse.Namespace) -> int:
         async with client_of(args) as client:
             stop = asyncio.Event()
             install_stop(stop)
-            live = args.live if args.live is not None else (sys.stdout.isatty() and args.key in ("data", "status"))
+            # A terminal gets the live view, unless a count was asked for:
+            # N samples are N JSON lines (`--live` still gives the view).
+            live = args.live if args.live is not None else (
+                sys.stdout.isatty() and args.key in ("data", "status") and not args.count)
             return await watch(client, args.key, count=args.count, live=live, stop=stop, timeout=timeout)
 
     return run_client(main)
