@@ -57,8 +57,9 @@ class BridgeStatus(msgspec.Struct, kw_only=True):
     last_error: str | None
     #: This bridge's Zenoh session id.
     zid: str | None = None
-    #: Zenoh ids of other bridges publishing a status on this prefix in the
-    #: last 5 s: two robots answering one prefix. Empty when all is well.
+    #: Zenoh ids of the other bridges serving this prefix now (their
+    #: `<prefix>/bridges/<zid>` tokens are live): two robots answering one
+    #: prefix. Empty when all is well.
     conflict: list[str] = []
     #: False while a client-mode bridge (or a peer with connect endpoints)
     #: has no Zenoh link; it serves as soon as one comes back.
