@@ -218,7 +218,7 @@ async def test_a_querier_that_never_reads_replies_blocks_neither_the_watchdog_no
 
 
 class _StuckReplies:
-    """A ReplySender whose threads are all stuck behind congested queriers."""
+    """A SendThreads whose threads are all stuck behind congested queriers."""
 
     def __init__(self, pending: int) -> None:
         self.pending = pending

@@ -3,7 +3,7 @@ Zenoh.
 
 - `serial_link`, `ports`: the port, its reconnects and its error wording
 - `router`: validated commands -> the one path to the wire, the watchdog
-- `reply_sender`: query replies sent off the event loop
+- `send_threads`: replies and blocking puts sent off the event loop
 - `publisher`: decoded frames -> Zenoh samples, reply frames -> the router
 - `command_server`: Zenoh queries -> commands -> replies, bounded in flight
 - `prefix_guard`: one bridge per prefix (the alive check, the start race)

@@ -61,6 +61,7 @@ from .notify import Notifier, keep_alive
 from .prefix_guard import PrefixGuard
 from .publisher import FramePublisher
 from .router import STOP, CommandRouter
+from .send_threads import in_own_thread
 from .serial_link import SerialLink
 from .status_reporter import STALL_AFTER, StatusReporter
 
@@ -381,7 +382,8 @@ class Bridge:
         self.reporter.undeclare()
         if self._session is not None:
             with contextlib.suppress(Exception, asyncio.TimeoutError):
-                await asyncio.wait_for(asyncio.to_thread(self._session.close), 3.0)
+                # (A thread of its own: one that never returns must not hold the exit.)
+                await asyncio.wait_for(in_own_thread(self._session.close, name="zenoh-close"), 3.0)
             self._session = None
         if self._sim is not None:
             with contextlib.suppress(Exception):

@@ -8,7 +8,7 @@ wildcards, which must never fire a command. `<prefix>/status` answers with
 the status document.
 
 Queries arrive on Zenoh threads and are only handed to the loop. Replies
-leave from threads of their own (ReplySender), and so does every query's
+leave from threads of their own (SendThreads), and so does every query's
 end (`_finish`, which sends the querier its final message): both wait while
 the querier's link is congested, so neither ever happens on the loop, and
 a congested querier never stalls it. What is in flight is bounded: beyond
@@ -31,7 +31,7 @@ import zenoh
 from ..common.requests import OkReply, RequestError, parse_request
 from ..common.status import BridgeStatus
 from ..protocol import COMMANDS, Command
-from .reply_sender import ReplySender
+from .send_threads import SendThreads
 from .zenoh_glue import JSON, on_loop
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
@@ -88,7 +88,7 @@ class CommandServer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._encoder = msgspec.json.Encoder()
         # Replies leave from threads: a reply blocks while the querier's link is congested.
-        self._replies = ReplySender()
+        self._replies = SendThreads()
 
     def serve(self, session: zenoh.Session, router) -> None:
         """Declare the command and status queryables: from now on queries

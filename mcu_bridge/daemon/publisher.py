@@ -21,7 +21,6 @@ Everything it counts has this one writer; the loop only reads.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
 import logging
 
@@ -29,6 +28,7 @@ import msgspec
 import zenoh
 
 from ..protocol import FRAME_KEY, McuData, McuSerialNumber
+from .send_threads import SendThreads
 from .zenoh_glue import ATTACHMENT, JSON, attachment
 
 # The bridge's parts log as the bridge: its log lines read as they always have.
@@ -59,11 +59,8 @@ class FramePublisher:
         # looking at them while the loop declares or undeclares.
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._blocking: frozenset[str] = frozenset()
-        # "block" puts waiting = submitted - done, each counted by one thread.
-        self._pool_submitted = 0
-        self._pool_done = 0
         # Puts that may block (congestion control "block") run here, never on the reader.
-        self._put_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="zenoh-put")
+        self._puts = SendThreads(threads=1, name="zenoh-put")
         #: The event loop, where reply frames go: set by the bridge before the link runs.
         self.loop: asyncio.AbstractEventLoop | None = None
 
@@ -127,17 +124,13 @@ class FramePublisher:
             return
         att = attachment(seq, rx_ns)
         if key in self._blocking:
-            if self._pool_submitted - self._pool_done >= MAX_PENDING_PUTS:
-                # A subscriber that blocks "block" puts for good must not
-                # make the bridge's memory grow: beyond the bound, drop.
+            # Beyond the bound (a subscriber that blocks "block" puts for
+            # good must not make the bridge's memory grow), or after the
+            # shutdown's drain (a reader that outlived its wait), drop.
+            if self._puts.closed or self._puts.pending >= MAX_PENDING_PUTS:
                 self.publishes_dropped += 1
                 return
-            try:
-                self._put_pool.submit(self._put_pooled, pub, self._encode(frame), att)
-            except RuntimeError:  # the pool is shut: a reader that outlived the shutdown's wait
-                self.publishes_dropped += 1
-                return
-            self._pool_submitted += 1
+            self._puts.submit(self._put, pub, self._encode(frame), att)
         else:
             self._put(pub, self._encode(frame), att)
         self.frames_published += 1
@@ -150,12 +143,6 @@ class FramePublisher:
                 self.serial_number = frame.serial_number
                 self._status.dirty.set()
 
-    def _put_pooled(self, pub, payload: bytes, attachment: bytes) -> None:
-        try:
-            self._put(pub, payload, attachment)
-        finally:
-            self._pool_done += 1  # (this pool's one thread is its only writer)
-
     def _put(self, pub, payload: bytes, attachment: bytes) -> None:
         try:
             pub.put(payload, attachment=attachment)
@@ -163,10 +150,12 @@ class FramePublisher:
             log.debug("put failed: %s", e)
 
     async def drain(self, timeout: float) -> None:
-        """End the put thread (off the loop, bounded: a put stuck on a
-        blocking subscriber must not hold the shutdown)."""
-        with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(asyncio.to_thread(self._put_pool.shutdown, wait=True, cancel_futures=True), timeout)
+        """Send the "block" puts queued, then end their thread: waited for
+        off the loop and bounded (a put stuck on a blocking subscriber must
+        not hold the shutdown, nor, its thread being a daemon's, the exit)."""
+        self._puts.close()
+        if not await asyncio.to_thread(self._puts.join, timeout):
+            log.warning("a put is still stuck on a blocking subscriber; going on without it")
 
     def undeclare(self) -> None:
         self._data_put = None  # first: the reader stops publishing

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -34,6 +35,7 @@ import serial_asyncio
 
 from ..protocol import FrameDecoder
 from . import ports
+from .send_threads import in_own_thread
 
 log = logging.getLogger(__name__)
 
@@ -683,8 +685,10 @@ class SerialLink:
                 raise OSError(ports.no_mcu_message())
         else:
             device = self.port
-        # The open itself can block on a misbehaving USB device: keep it off the loop.
-        ser = await asyncio.to_thread(serial.Serial, device, timeout=0, write_timeout=0, exclusive=True)
+        # The open itself can block on a misbehaving USB device: keep it off
+        # the loop, on a thread that cannot hold the daemon's exit.
+        ser = await in_own_thread(
+            functools.partial(serial.Serial, device, timeout=0, write_timeout=0, exclusive=True), name="serial-open")
         try:
             ser.reset_input_buffer()  # stale bytes from before we opened are not news
         except (serial.SerialException, OSError):

@@ -1,20 +1,26 @@
-"""ReplySender: Zenoh query replies sent from threads of their own.
+"""SendThreads: Zenoh sends that may block, on threads of their own.
 
-A reply blocks while its querier's link is congested (Zenoh takes a reply's
-congestion control from its query, and a get blocks by default), so the
-event loop never sends one: a slow querier must not stall the serial side
-or the watchdog. Two threads, so one stuck querier does not hold everyone
-else's replies.
+A query's reply blocks while its querier's link is congested (Zenoh takes a
+reply's congestion control from its query, and a get blocks by default),
+and so does a put of a key whose congestion control is "block": the event
+loop and the serial reader never make either, so a slow querier or
+subscriber cannot stall the serial side or the watchdog. Two threads for
+replies, so one stuck querier does not hold everyone else's replies.
 
-Lighter than a ThreadPoolExecutor on the command path: no Future per reply,
-and no call back into the loop when a reply has left. The count of replies
-not yet sent is read from the loop as `pending`: the loop counts what it
-submitted, each thread counts what it sent in its own slot, so no counter
-is written by two threads.
+Lighter than a ThreadPoolExecutor on the command path (no Future per send,
+no call back into the loop when one has left), and never in the way of the
+process's exit: the threads are daemon threads, where the interpreter joins
+an executor's workers at exit, so one send stuck for good held the daemon
+after its shutdown. `in_own_thread` is the same for one call awaited on
+the loop. The count of sends not yet done is read as `pending`: the
+submitting thread counts what it submitted, each thread counts what it
+sent in its own slot, so no counter is written by two threads.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
 import queue
 import threading
@@ -24,7 +30,7 @@ from collections.abc import Callable
 log = logging.getLogger(__name__)
 
 
-class ReplySender:
+class SendThreads:
     def __init__(self, threads: int = 2, name: str = "zenoh-reply") -> None:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._submitted = 0  # written by the submitting (loop) thread only
@@ -35,6 +41,11 @@ class ReplySender:
             threading.Thread(target=self._run, args=(i,), name=f"{name}-{i}", daemon=True) for i in range(threads)
         ]
         self._started = False
+
+    @property
+    def closed(self) -> bool:
+        """close() was called: sends run in the caller from now on."""
+        return self._closed
 
     @property
     def pending(self) -> int:
@@ -87,3 +98,31 @@ class ReplySender:
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
         return not any(t.is_alive() for t in self._threads)
+
+
+def in_own_thread(fn: Callable, *args, name: str) -> asyncio.Future:
+    """`fn(*args)` on a daemon thread of its own, as a future of the loop.
+    Unlike asyncio.to_thread, a call that never returns holds nothing:
+    asyncio.run waits for its executor's threads at the end (without a
+    bound before Python 3.12), and this thread is none of them. (A result
+    that comes after its waiter gave up is dropped.)"""
+    loop = asyncio.get_running_loop()
+    fut = loop.create_future()
+
+    def settle(ok: bool, value) -> None:
+        if not fut.done():  # (cancelled: whoever waited has gone)
+            if ok:
+                fut.set_result(value)
+            else:
+                fut.set_exception(value)
+
+    def run() -> None:
+        try:
+            ok, value = True, fn(*args)
+        except BaseException as e:  # raised in the waiter, as to_thread would
+            ok, value = False, e
+        with contextlib.suppress(RuntimeError):  # the loop is closed: nobody waits
+            loop.call_soon_threadsafe(settle, ok, value)
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    return fut
