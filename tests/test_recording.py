@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import statistics
 import sys
 import time
@@ -18,7 +19,7 @@ import zenoh
 from harness import endpoint, free_port, open_session, query, unique_prefix, until
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
-from procs import Daemon, reap, run, run_cli, spawn
+from procs import Daemon, Router, reap, run, run_cli, spawn
 
 from mcu_bridge.common.schemas import schemas
 from mcu_bridge.common.status import BridgeStatus
@@ -212,3 +213,114 @@ async def test_replay_refuses_what_is_not_a_recording(tmp_path):
     assert code == 2 and "not a readable MCAP file" in err and "Traceback" not in err
     code, _, err = await run_cli("replay", str(tmp_path / "missing.mcap"))
     assert code == 2 and "no such file" in err
+
+
+# --- where replay finds Zenoh and its prefix: the sources of `run` ---------------------------
+
+
+def _recording(path, prefix: str, samples: int = 300, step_ms: int = 10):
+    """A recording of `<prefix>/data` alone (`samples`, `step_ms` apart),
+    written with record's own writer: the replay, not the recorder, is tested."""
+    from mcu_bridge.cli.recording import Item, McapSink
+
+    t0 = time.time_ns()
+    with open(path, "wb") as f:
+        sink = McapSink(f)
+        for i in range(1, samples + 1):
+            t = t0 + i * step_ms * 1_000_000
+            sink.write(Item(f"{prefix}/data", "sample", b'{"i": %d}' % i, t, t, i))
+        sink.finish({"prefix": prefix})
+    return path
+
+
+async def _replayed(session, *argv: str, env=None) -> dict[str, list[int]]:
+    """Run `replay ARGV` to its end while `session` (already up) hears every
+    key: {key: [seq, ...]} as received."""
+    got: dict[str, list[int]] = {}
+
+    def on_sample(sample) -> None:
+        got.setdefault(str(sample.key_expr), []).append(json.loads(sample.attachment.to_bytes())["seq"])
+
+    sub = session.declare_subscriber("**", on_sample)
+    try:
+        code, _, err = await run_cli("replay", *argv, env=env)
+    finally:
+        sub.undeclare()
+    assert code == 0, err
+    assert re.search(r"published 300 samples", err), err
+    return got
+
+
+async def test_replay_takes_zenoh_and_the_prefix_from_config_env_and_flags(tmp_path):
+    recorded = unique_prefix("rec")
+    path = _recording(tmp_path / "small.mcap", recorded)
+    async with Router() as router:
+        session = await open_session(router.zport)
+        try:
+            # Only the config file says where Zenoh is (client of this router), and
+            # nothing names a prefix: the recorded one stays (not `mcu`).
+            toml = tmp_path / "replay.toml"
+            toml.write_text(f'[zenoh]\nmode = "client"\nconnect = ["{endpoint(router.zport)}"]\n')
+            got = await _replayed(session, str(path), "--speed", "3", "--config", str(toml))
+            assert set(got) == {f"{recorded}/data"}, set(got)
+            assert got[f"{recorded}/data"][-1] == 300 and len(got[f"{recorded}/data"]) > 250
+
+            # The file by MCU_BRIDGE_CONFIG, with a prefix of its own; MCU_BRIDGE_PREFIX wins over it.
+            from_env = unique_prefix("env")
+            toml.write_text(f'prefix = "{unique_prefix("file")}"\n' + toml.read_text())
+            env = {"MCU_BRIDGE_CONFIG": str(toml), "MCU_BRIDGE_PREFIX": from_env}
+            got = await _replayed(session, str(path), "--speed", "3", env=env)
+            assert set(got) == {f"{from_env}/data"} and len(got[f"{from_env}/data"]) > 250, set(got)
+
+            # And the flag over both; MCU_BRIDGE_CONNECT over the file's endpoint (a dead port).
+            flag = unique_prefix("flag")
+            toml.write_text(f'prefix = "{unique_prefix("file")}"\n[zenoh]\nmode = "client"\nconnect = ["{endpoint(free_port())}"]\n')
+            env["MCU_BRIDGE_CONNECT"] = endpoint(router.zport)
+            got = await _replayed(session, str(path), "--speed", "3", "--prefix", flag, env=env)
+            assert set(got) == {f"{flag}/data"} and len(got[f"{flag}/data"]) > 250, set(got)
+        finally:
+            await asyncio.to_thread(session.close)
+
+
+async def test_replay_listens_where_its_config_file_says(tmp_path):
+    recorded = unique_prefix("rec")
+    path = _recording(tmp_path / "small.mcap", recorded)
+    port = free_port()
+    mine = unique_prefix("file")
+    toml = tmp_path / "robot.toml"
+    toml.write_text(f'prefix = "{mine}"\n[zenoh]\nlisten = ["{endpoint(port)}"]\n')
+    rp = await spawn(*CLI, "replay", str(path), "--config", str(toml))
+    try:
+        got: list[int] = []
+        session = None
+        while session is None:  # it listens once its session is open
+            try:
+                session = await open_session(port)
+            except Exception:
+                assert rp.returncode is None, rp.log.text()
+                await asyncio.sleep(0.05)
+        sub = session.declare_subscriber(f"{mine}/data", lambda s: got.append(json.loads(s.attachment.to_bytes())["seq"]))
+        assert await reap(rp, 30) == 0, rp.log.text()
+        sub.undeclare()
+        await asyncio.to_thread(session.close)
+    finally:
+        await reap(rp, 1)
+    assert got and got[-1] == 300 and got == sorted(got), got[-5:]
+
+
+async def test_replay_config_errors_are_one_line(tmp_path):
+    path = _recording(tmp_path / "small.mcap", unique_prefix("rec"), samples=1)
+    # A --listen of its own where the case allows one: a build that skipped the
+    # check would not take the default port of this machine's bridge.
+    free = ["--listen", endpoint(free_port())]
+    missing = tmp_path / "missing.toml"
+    code, _, err = await run_cli("replay", str(path), "--config", str(missing), *free)
+    assert code == 2 and err == f"mcu-bridge: cannot read config file {missing}: No such file or directory\n", err
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[zenoh\n")
+    code, _, err = await run_cli("replay", str(path), *free, env={"MCU_BRIDGE_CONFIG": str(bad)})
+    assert code == 2 and err.startswith(f"mcu-bridge: {bad}: not valid TOML") and err.count("\n") == 1, err
+    code, _, err = await run_cli("replay", str(path), env={"MCU_BRIDGE_LISTEN": "tcp/127.0.0.1:notaport"})
+    assert code == 2 and "'notaport'" in err and err.count("\n") == 1, err
+    code, _, err = await run_cli("replay", str(path), *free, env={"MCU_BRIDGE_PREFIX": "fleet/*"})
+    assert code == 2 and "'fleet/*'" in err and err.count("\n") == 1, err

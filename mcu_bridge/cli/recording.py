@@ -277,14 +277,15 @@ def _scan(path: Path) -> tuple[int | None, dict[str, bytes]]:
 async def replay(args) -> int:
     """Republish a recording with its timing; answer `<p>/status` with the latest
     recorded status (marked as a replay) and every command with an error
-    (there is no robot)."""
+    (there is no robot). Zenoh as `run` would have it from the same sources
+    (client/settings.py: `serve`)."""
     import signal
 
     import zenoh
 
+    from ..common.config import bridge_zenoh_config
     from ..common.requests import RequestError
-    from ..common.session import DEFAULT_ENDPOINT, zenoh_config
-    from ..common.zenoh_errors import EndpointError, check_endpoint
+    from .common import settings_of
 
     path = Path(args.file)
     if not path.is_file():
@@ -298,16 +299,9 @@ async def replay(args) -> int:
     if first is None:
         print(f"mcu-bridge replay: {path} has no messages", file=sys.stderr)
         return 1
-    listen = args.listen if args.listen is not None else ([DEFAULT_ENDPOINT] if args.mode == "peer" else [])
-    connect = args.connect or []
-    try:
-        for ep in listen + connect:
-            check_endpoint(ep)
-    except EndpointError as e:
-        print(f"mcu-bridge replay: {e}", file=sys.stderr)
-        return 2
-    conf = zenoh_config(mode=args.mode, connect=connect, listen=listen, config_file=args.zenoh_config, explicit=None)
-    session = await asyncio.to_thread(zenoh.open, conf)
+    settings = settings_of(args, serve=True)
+    new_prefix = settings.prefix  # None: the recorded ones
+    session = await asyncio.to_thread(zenoh.open, bridge_zenoh_config(settings.bridge))
 
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
@@ -361,7 +355,7 @@ async def replay(args) -> int:
             declared.append(session.declare_queryable(f"{prefix}/cmd/**", refuse))
 
     for topic, body in first_status.items():
-        key = retarget(topic, split_key(topic)[0], args.prefix)
+        key = retarget(topic, split_key(topic)[0], new_prefix)
         prefix = split_key(key)[0]
         latest_status[prefix] = _replayed_status(body, prefix, path)
         serve(prefix)
@@ -375,7 +369,7 @@ async def replay(args) -> int:
                 break
             channel, message = got
             meta = channel.metadata or {}
-            key = retarget(channel.topic, meta.get("prefix"), args.prefix)
+            key = retarget(channel.topic, meta.get("prefix"), new_prefix)
             prefix, suffix = split_key(key)
             serve(prefix)
             if pacer is None:
@@ -439,7 +433,6 @@ def _replayed_status(body: bytes, prefix: str, path: Path) -> bytes:
 
 def add_parsers(sub) -> None:
     from ..client.settings import positive_number, positive_seconds
-    from ..common.session import DEFAULT_ENDPOINT
     from .common import add_client_arguments
 
     p = sub.add_parser("record", help="record every key of a robot (or a fleet) into an MCAP file")
@@ -451,12 +444,14 @@ def add_parsers(sub) -> None:
 
     p = sub.add_parser("replay", help="republish an MCAP recording with its original timing")
     p.add_argument("file", metavar="FILE.mcap")
-    p.add_argument("--prefix", metavar="KEY", help="publish under this prefix instead of the recorded one(s)")
     p.add_argument("--speed", type=positive_number, default=1.0, metavar="X", help="time factor (default: 1; 2 is twice as fast)")
-    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="Zenoh mode (default: peer, like the bridge)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"listen endpoint, repeatable (default: {DEFAULT_ENDPOINT} in peer mode)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to (a router), repeatable")
-    p.add_argument("--zenoh-config", metavar="FILE", help="full Zenoh JSON5 config")
+    add_client_arguments(
+        p,
+        serve=True,
+        timeout=False,
+        prefix_help="publish under this prefix instead of the recorded one(s) (default: $MCU_BRIDGE_PREFIX, the config file's, "
+        "or the recorded ones)",
+    )
     p.set_defaults(func=cmd_replay)
 
 

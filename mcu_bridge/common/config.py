@@ -333,7 +333,7 @@ def _check_ranges(cfg: BridgeConfig) -> None:
     need(cfg.silence_timeout >= 0, "silence_timeout must be >= 0")
     need(cfg.status_interval > 0, "status_interval must be > 0")
     need(bool(cfg.port), "port must not be empty")
-    need(_valid_prefix(cfg.prefix), f"prefix {cfg.prefix!r} is not a valid Zenoh key (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
+    need(valid_prefix(cfg.prefix), f"prefix {cfg.prefix!r} is not a valid Zenoh key (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
     if cfg.zenoh.config_file and not Path(cfg.zenoh.config_file).is_file():
         raise ConfigError(f"zenoh config file not found: {cfg.zenoh.config_file}")
     if problem := unreadable_tls_file(cfg.zenoh.config_file, cfg.zenoh.listen, cfg.zenoh.connect):
@@ -356,7 +356,7 @@ def _check_ros2(r: Ros2Options, need) -> None:
         need(not missing, f"ros2.enabled needs the ros2 extra ({', '.join(missing)} missing): pip install 'mcu-bridge[ros2]' (from a checkout: pip install '.[ros2]')")
 
 
-def _valid_prefix(prefix: str) -> bool:
+def valid_prefix(prefix: str) -> bool:
     if not prefix or prefix.startswith("/") or prefix.endswith("/"):
         return False
     if any(c in prefix for c in "*$?#"):
