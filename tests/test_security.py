@@ -39,18 +39,20 @@ MCU_BRIDGE = [sys.executable, "-m", "mcu_bridge"]
 # --- processes ---------------------------------------------------------------------
 
 
-def cli(*args: str, timeout: float = 60.0, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([*MCU_BRIDGE, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+def cli(*args: str, timeout: float = 60.0, cwd: Path = ROOT, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*MCU_BRIDGE, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env={**os.environ, **(env or {})}
+    )
 
 
 class Proc:
     """A long-running child; output goes to files (a full pipe would stall it)."""
 
-    def __init__(self, name: str, args: list[str], logdir: Path, cwd: Path = ROOT) -> None:
+    def __init__(self, name: str, args: list[str], logdir: Path, cwd: Path = ROOT, env: dict | None = None) -> None:
         self.out = logdir / f"{name}.out"
         self.err = logdir / f"{name}.err"
         with open(self.out, "wb") as o, open(self.err, "wb") as e:
-            self.proc = subprocess.Popen([*MCU_BRIDGE, *args], stdout=o, stderr=e, cwd=cwd)
+            self.proc = subprocess.Popen([*MCU_BRIDGE, *args], stdout=o, stderr=e, cwd=cwd, env={**os.environ, **(env or {})})
 
     def text(self) -> str:
         return self.out.read_text() + self.err.read_text()
@@ -518,6 +520,53 @@ def test_plain_router_serves_a_fleet_and_stops_cleanly_on_ctrl_c(tmp_path):
         code = router.stop(signal.SIGINT)
     assert code == 0
     assert "Traceback" not in router.text()
+
+
+def test_router_takes_its_endpoints_from_config_file_and_environment(tmp_path):
+    """`router --config FILE` listens on the file's `[zenoh] listen`; a second
+    router whose MCU_BRIDGE_LISTEN overrides the same file (else it would take
+    the first one's port) connects to the first by MCU_BRIDGE_CONNECT: a
+    client of each meets the other through the two."""
+    ep1, ep2 = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    toml = tmp_path / "router.toml"
+    toml.write_text(f'prefix = "ignored"\n[zenoh]\nmode = "client"\nlisten = ["{ep1}"]\n')
+    first = Proc("router-file", ["router", "--config", str(toml)], tmp_path)
+    second = None
+    try:
+        first.wait_for_output(f"listening on {ep1} ")
+        env = {"MCU_BRIDGE_CONFIG": str(toml), "MCU_BRIDGE_LISTEN": ep2, "MCU_BRIDGE_CONNECT": ep1, "MCU_BRIDGE_PREFIX": "a/*"}
+        second = Proc("router-env", ["router"], tmp_path, env=env)
+        second.wait_for_output(f"listening on {ep2} ")
+        prefix = unique_prefix("routed")
+        a = open_as(write_config(tmp_path / "a.json5", ep1, None))
+        b = open_as(write_config(tmp_path / "b.json5", ep2, None))
+        try:
+            Queryable(a, f"{prefix}/status")
+            until(lambda: ok_bodies(replies(b, f"{prefix}/status")) == [{"impostor": True}], what="a reply across the two routers")
+        finally:
+            a.close()
+            b.close()
+    finally:
+        codes = [p.stop(signal.SIGINT) for p in (second, first) if p is not None]
+    assert codes == [0, 0], (first.text(), second and second.text())
+
+
+def test_router_config_errors_are_one_line(tmp_path):
+    # A --listen of its own where the case allows one: a build that skipped the
+    # check would not take the default port of this machine's bridge.
+    free = ["--listen", f"tcp/127.0.0.1:{free_port()}"]
+    missing = tmp_path / "missing.toml"
+    r = cli("router", "--config", str(missing), *free, timeout=30)
+    assert r.returncode == 2 and r.stderr == f"mcu-bridge: cannot read config file {missing}: No such file or directory\n", r.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[zenoh]\nlisten = tcp/127.0.0.1:7447\n")
+    r = cli("router", *free, env={"MCU_BRIDGE_CONFIG": str(bad)}, timeout=30)
+    assert r.returncode == 2 and r.stderr.startswith(f"mcu-bridge: {bad}: not valid TOML") and r.stderr.count("\n") == 1, r.stderr
+    bad.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:notaport"]\n')
+    r = cli("router", "--config", str(bad), timeout=30)
+    assert r.returncode == 2 and "'tcp/127.0.0.1:notaport'" in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    r = cli("router", *free, env={"MCU_BRIDGE_ZENOH_CONFIG": str(tmp_path / "missing.json5")}, timeout=30)
+    assert r.returncode == 2 and "missing.json5" in r.stderr and r.stderr.count("\n") == 1, r.stderr
 
 
 def test_monitor_sees_the_fleet_through_wildcards(fleet):

@@ -2,7 +2,9 @@
 so a fleet needs no separate zenohd; with `--secure DIR`, TLS with client
 certificates required and an access-control policy built from the fleet
 registry that `mcu-bridge certs` keeps (not to be confused with router.py,
-the CommandRouter inside the bridge).
+the CommandRouter inside the bridge). Its endpoints and Zenoh config file
+come from the flags, MCU_BRIDGE_* and `--config FILE` as `run` reads them
+(client/settings.py: `bridge_sources`); a router has no prefix.
 
 The policy (Zenoh `access_control`, default deny) gives each identity in the
 registry, by its certificate's common name, exactly what its role needs.
@@ -218,9 +220,18 @@ def run(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
 
+    from ..client.settings import bridge_sources
+
+    # Its endpoints and Zenoh config file from the flags, MCU_BRIDGE_* and
+    # --config FILE as `run` reads them (a bad source: ConfigError, exit 2 in
+    # main()); a router has no prefix and is always in router mode.
+    cfg, _ = bridge_sources(args, zenoh=("listen", "connect", "config_file"))
+    own_listen = list(cfg.zenoh.listen) if "zenoh.listen" in cfg.explicit else []
+    connect = list(cfg.zenoh.connect) if "zenoh.connect" in cfg.explicit else []
+    zenoh_file = cfg.zenoh.config_file
     secure = args.secure
-    listen = args.listen or [DEFAULT_SECURE_LISTEN if secure else DEFAULT_PLAIN_LISTEN]
-    for e in [*listen, *(args.connect or [])]:
+    listen = own_listen or [DEFAULT_SECURE_LISTEN if secure else DEFAULT_PLAIN_LISTEN]
+    for e in [*listen, *connect]:
         if problem := endpoint_problem(e):
             _say(problem)
             return 2
@@ -249,19 +260,19 @@ def run(args) -> int:
     import zenoh
 
     try:
-        conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+        conf = zenoh.Config.from_file(zenoh_file) if zenoh_file else zenoh.Config()
     except Exception as e:
-        _say(f"{args.zenoh_config}: {plain_error(e)}")
+        _say(f"{zenoh_file}: {plain_error(e)}")
         return 2
     try:
         conf.insert_json5("mode", '"router"')
-        if args.listen or not args.zenoh_config:
+        if own_listen or not zenoh_file:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
         else:
             found = json.loads(conf.get_json("listen/endpoints"))
             listen = found.get("router", []) if isinstance(found, dict) else list(found)
-        if args.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("scouting/multicast/enabled", "false")
         for key, value in settings.items():
             conf.insert_json5(key, json.dumps(value))
@@ -276,7 +287,7 @@ def run(args) -> int:
         _say(f"cannot start on {' '.join(listen)}: {plain_error(e)}")
         return 1
     try:
-        what = (f"config {args.zenoh_config}" if args.zenoh_config else "no access control") if not secure else (
+        what = (f"config {zenoh_file}" if zenoh_file else "no access control") if not secure else (
             f"mTLS, access control for {len([i for i in identities if i.role != 'router'])} identities from {secure}"
         )
         print(f"{PROG}: listening on {' '.join(listen)} ({what}); Ctrl-C stops", flush=True)
@@ -289,14 +300,25 @@ def run(args) -> int:
 
 def add_arguments(p) -> None:
     p.add_argument(
-        "--listen", action="append", metavar="ENDPOINT",
-        help=f"endpoint to listen on (repeatable; default {DEFAULT_PLAIN_LISTEN}, with --secure {DEFAULT_SECURE_LISTEN})",
+        "--config", metavar="FILE",
+        help="a TOML config file (mcu-bridge run's format): its [zenoh] listen, connect and config_file (default: $MCU_BRIDGE_CONFIG)",
     )
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="another router to connect to (repeatable)")
+    p.add_argument(
+        "--listen", action="append", metavar="ENDPOINT",
+        help=f"endpoint to listen on (repeatable; default: $MCU_BRIDGE_LISTEN, the config file's, or {DEFAULT_PLAIN_LISTEN}, "
+        f"with --secure {DEFAULT_SECURE_LISTEN})",
+    )
+    p.add_argument(
+        "--connect", action="append", metavar="ENDPOINT",
+        help="another router to connect to (repeatable; default: $MCU_BRIDGE_CONNECT, the config file's, or none)",
+    )
     p.add_argument(
         "--secure", metavar="DIR",
         help="require client certificates from the CA in DIR (mcu-bridge certs) and apply the access-control policy of its registry",
     )
     p.add_argument("--print-policy", action="store_true", help="print the access-control policy (JSON) of --secure DIR and exit")
     p.add_argument("--print-config", action="store_true", help="print the whole router config of --secure DIR (JSON5, for zenohd) and exit")
-    p.add_argument("--zenoh-config", metavar="FILE", help="start from this Zenoh JSON5 config (mode is always router; --listen replaces its endpoints)")
+    p.add_argument(
+        "--zenoh-config", metavar="FILE",
+        help="start from this Zenoh JSON5 config (mode is always router; a --listen, $MCU_BRIDGE_LISTEN or config file listen replaces its endpoints; default: $MCU_BRIDGE_ZENOH_CONFIG, the config file's)",
+    )
