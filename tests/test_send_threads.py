@@ -109,8 +109,11 @@ def test_a_put_stuck_for_good_holds_neither_the_drain_nor_the_exit():
         from mcu_bridge.daemon.publisher import FramePublisher
         from mcu_bridge.sim.random_frames import random_data
 
+        under_way = threading.Event()
+
         class Publisher:
             def put(self, payload, attachment=None):
+                under_way.set()
                 threading.Event().wait()  # blocked for good
             def undeclare(self):
                 pass
@@ -123,10 +126,50 @@ def test_a_put_stuck_for_good_holds_neither_the_drain_nor_the_exit():
         pub.declare(Session(), "t", data_congestion="block", reply_congestion="block")
         for seq in range(3):
             pub.on_frames([random_data(random.Random(seq), seq)], 0)
+        assert under_way.wait(5)
         t0 = time.monotonic()
         asyncio.run(pub.drain(0.3))
         print("drained", time.monotonic() - t0 < 2.0)
+        print("dropped", pub.publishes_dropped, "published", pub.frames_published)  # 2 queued behind the stuck one
         pub.on_frames([random_data(random.Random(9), 9)], 0)  # after the drain: dropped, not stuck here
         print("dropped", pub.publishes_dropped)
     """)
-    assert p.returncode == 0 and p.stdout.split() == ["drained", "True", "dropped", "1"], (p.stdout, p.stderr)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["drained", "True", "dropped", "2", "published", "1", "dropped", "3"], p.stdout
+
+
+def test_the_drain_drops_a_slow_subscribers_backlog_instead_of_sending_it():
+    s = SendThreads(threads=1, name="zenoh-put")
+    sent, gate, under_way = [], threading.Event(), threading.Event()
+    s.submit(lambda: (under_way.set(), gate.wait(5)))  # the put under way
+    assert under_way.wait(5)
+    for i in range(1000):
+        s.submit(sent.append, i)  # a backlog for a subscriber taking 10 ms a put would take 10 s
+    assert s.pending == 1001
+    assert s.close(discard=True) == 1000
+    assert not s.try_submit(sent.append, "late") and s.pending == 1
+    gate.set()
+    assert s.join(5) and sent == [] and s.pending == 0
+
+
+def test_nothing_is_queued_behind_the_end_when_the_close_races_a_submitting_thread():
+    # The publisher submits from the serial reader and closes from the loop.
+    for round_ in range(200):
+        s = SendThreads(threads=1, name="race")
+        ran, accepted = [], []
+        go = threading.Event()
+
+        def submitter():
+            go.wait(5)
+            while s.try_submit(ran.append, len(accepted)):
+                accepted.append(True)
+
+        t = threading.Thread(target=submitter)
+        t.start()
+        go.set()
+        if round_ % 2:
+            time.sleep(0)
+        s.close()
+        t.join(5)
+        assert s.join(5), f"round {round_}: a thread never ended"
+        assert len(ran) == len(accepted) and s.pending == 0, f"round {round_}: {len(accepted) - len(ran)} lost"

@@ -127,10 +127,10 @@ class FramePublisher:
             # Beyond the bound (a subscriber that blocks "block" puts for
             # good must not make the bridge's memory grow), or after the
             # shutdown's drain (a reader that outlived its wait), drop.
-            if self._puts.closed or self._puts.pending >= MAX_PENDING_PUTS:
+            if self._puts.pending >= MAX_PENDING_PUTS or not self._puts.try_submit(
+                    self._put, pub, self._encode(frame), att):
                 self.publishes_dropped += 1
                 return
-            self._puts.submit(self._put, pub, self._encode(frame), att)
         else:
             self._put(pub, self._encode(frame), att)
         self.frames_published += 1
@@ -150,10 +150,17 @@ class FramePublisher:
             log.debug("put failed: %s", e)
 
     async def drain(self, timeout: float) -> None:
-        """Send the "block" puts queued, then end their thread: waited for
-        off the loop and bounded (a put stuck on a blocking subscriber must
-        not hold the shutdown, nor, its thread being a daemon's, the exit)."""
-        self._puts.close()
+        """End the "block" puts' thread: the queued ones are dropped (a slow
+        subscriber's backlog must not stretch the shutdown), the one under
+        way is waited for, off the loop and bounded (a put stuck on a
+        blocking subscriber must not hold the shutdown, nor, its thread
+        being a daemon's, the exit)."""
+        dropped = self._puts.close(discard=True)
+        if dropped:
+            # (The reader, these counters' writer, has ended: the link closed first.)
+            self.publishes_dropped += dropped
+            self.frames_published -= dropped  # counted when queued
+            log.info("shutting down: %d puts queued for a slow subscriber dropped", dropped)
         if not await asyncio.to_thread(self._puts.join, timeout):
             log.warning("a put is still stuck on a blocking subscriber; going on without it")
 

@@ -33,10 +33,16 @@ log = logging.getLogger(__name__)
 class SendThreads:
     def __init__(self, threads: int = 2, name: str = "zenoh-reply") -> None:
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._submitted = 0  # written by the submitting (loop) thread only
+        # submit() and close() may run on two threads (the publisher submits
+        # from the serial reader, the loop closes): the lock makes "not
+        # closed yet, so queue it" one step, so nothing is queued behind
+        # the threads' end, and the first submit cannot race the close.
+        self._lock = threading.Lock()
+        self._submitted = 0  # written under the lock
+        self._discarded = 0  # written under the lock (close)
         self._sent = [0] * threads  # slot i written by thread i only
         self._closed = False
-        # Started with the first reply: a bridge that never serves has none.
+        # Started with the first send: a bridge that never serves has none.
         self._threads = [
             threading.Thread(target=self._run, args=(i,), name=f"{name}-{i}", daemon=True) for i in range(threads)
         ]
@@ -44,26 +50,35 @@ class SendThreads:
 
     @property
     def closed(self) -> bool:
-        """close() was called: sends run in the caller from now on."""
+        """close() was called."""
         return self._closed
 
     @property
     def pending(self) -> int:
-        """Replies submitted and not sent yet (stuck behind congested queriers, or queued)."""
-        return self._submitted - sum(self._sent)
+        """Sends submitted and not done yet (stuck behind congested peers, or queued)."""
+        return self._submitted - self._discarded - sum(self._sent)
 
     def submit(self, send: Callable, *args) -> None:
-        """Run `send(*args)` on a reply thread; after close(), right here
-        (the bridge is closing and answers what is left as it goes)."""
-        if self._closed:
+        """Run `send(*args)` on a thread of these; after close(), right
+        here (the bridge is closing and answers what is left as it goes)."""
+        if not self._queue_it(send, args):
             send(*args)
-            return
-        if not self._started:
-            self._started = True
-            for t in self._threads:
-                t.start()
-        self._submitted += 1
-        self._queue.put((send, args))
+
+    def try_submit(self, send: Callable, *args) -> bool:
+        """`submit`, but after close() nothing runs: False."""
+        return self._queue_it(send, args)
+
+    def _queue_it(self, send: Callable, args: tuple) -> bool:
+        with self._lock:
+            if self._closed:
+                return False
+            if not self._started:
+                self._started = True
+                for t in self._threads:
+                    t.start()
+            self._submitted += 1
+            self._queue.put((send, args))
+        return True
 
     def _run(self, slot: int) -> None:
         get, sent = self._queue.get, self._sent
@@ -74,24 +89,36 @@ class SendThreads:
             send, args = item
             try:
                 send(*args)
-            except Exception:  # a reply that fails must not end the thread
-                log.exception("reply failed")
+            except Exception:  # a send that fails must not end the thread
+                log.exception("send failed")
             finally:
                 sent[slot] += 1
 
-    def close(self) -> None:
-        """From now on reply in the caller; the threads end once the replies
-        queued before this have gone. Call it from the submitting thread, so
-        no reply can be queued behind the threads' end."""
-        if not self._closed:
+    def close(self, *, discard: bool = False) -> int:
+        """From now on `submit` sends in the caller and `try_submit`
+        refuses. The threads end once what was queued before has gone; with
+        `discard`, once the sends under way are done: the queued ones are
+        dropped, and how many is returned."""
+        with self._lock:
+            if self._closed:
+                return 0
             self._closed = True
+            dropped = 0
+            while discard:
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                dropped += 1
+            self._discarded += dropped
             if self._started:
                 for _ in self._threads:
                     self._queue.put(None)
+        return dropped
 
     def join(self, timeout: float) -> bool:
         """Wait (blocking: off the loop) for the threads to end; False if one
-        is still stuck on a reply after `timeout` seconds."""
+        is still stuck on a send after `timeout` seconds."""
         if not self._started:
             return True
         deadline = time.monotonic() + timeout
