@@ -250,7 +250,8 @@ class Bridge:
         said = False
         while True:
             try:
-                self._session = await asyncio.to_thread(zenoh.open, conf)
+                # (A thread of its own: an open still trying when SIGTERM comes must not hold the exit.)
+                self._session = await in_own_thread(zenoh.open, conf, name="zenoh-open")
                 break
             except Exception as e:
                 if not _zenoh_unreachable(e):

@@ -147,9 +147,6 @@ class _SerialTransport(serial_asyncio.SerialTransport):
         super().__init__(loop, protocol, serial_instance)
         #: Done, on the loop, once the port's fd is closed (`_close_port`).
         self.closed: asyncio.Future = loop.create_future()
-        #: Set by the link's close(): what was written (the shutdown's
-        #: stop) reaches the device before the fd closes. A reset discards it.
-        self.drain_on_close = False
 
     def write(self, data) -> None:
         # Write at once when nothing is queued, as asyncio's own transports
@@ -175,10 +172,16 @@ class _SerialTransport(serial_asyncio.SerialTransport):
         is a tcdrain(), which waits until the device has taken every byte
         queued, and on the loop a port that stopped taking bytes (the very
         reason a write timeout resets the link) would freeze the loop, and
-        the watchdog with it. The port is drained (the link's close) or
-        its output discarded (a reset: those bytes are stale, and every
-        connect writes a stop first), and closed, on a thread of its own."""
-        ser, loop, closed, drain = self._serial, self._loop, self.closed, self.drain_on_close
+        the watchdog with it. The port is closed on a thread of its own,
+        its output discarded first on a reset (those bytes are stale, and
+        every connect writes a stop first), or drained once the bridge
+        shuts down (the link's close, or a reset after the shutdown began:
+        the final stop must get out, and no connect follows to repeat it)."""
+        if self._serial is None:  # a second abort before the first one's end ran
+            return
+        link = self._protocol.link
+        ser, loop, closed = self._serial, self._loop, self.closed
+        drain = link._motion_closed or link._closing
         try:
             self._protocol.connection_lost(exc)
         finally:
@@ -716,6 +719,9 @@ class SerialLink:
                     await asyncio.sleep(backoff)
                     backoff = min(backoff * 2, self.max_backoff)
                     continue
+                if self._closing:  # close() came while the port opened: nothing was written
+                    transport.abort()
+                    break
                 got_frames = await self._serve(device, transport, protocol)
                 if got_frames:
                     backoff = self.min_backoff
@@ -837,8 +843,7 @@ class SerialLink:
         if transport is None:
             return
         if not transport.is_closing():
-            transport.drain_on_close = True
-            transport.abort()
+            transport.abort()  # (drained: the link is closing)
         try:
             await asyncio.wait_for(asyncio.shield(transport.closed), self.write_timeout)
         except asyncio.TimeoutError:
