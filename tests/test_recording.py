@@ -218,9 +218,10 @@ async def test_replay_refuses_what_is_not_a_recording(tmp_path):
 # --- where replay finds Zenoh and its prefix: the sources of `run` ---------------------------
 
 
-def _recording(path, prefix: str, samples: int = 300, step_ms: int = 10):
-    """A recording of `<prefix>/data` alone (`samples`, `step_ms` apart),
-    written with record's own writer: the replay, not the recorder, is tested."""
+def _recording(path, prefix: str, samples: int = 300, step_ms: int = 10, *also: str):
+    """A recording of `<prefix>/data` alone (`samples`, `step_ms` apart; and
+    of `<p>/data` for each prefix in `also`, a fleet's), written with
+    record's own writer: the replay, not the recorder, is tested."""
     from mcu_bridge.cli.recording import Item, McapSink
 
     t0 = time.time_ns()
@@ -228,7 +229,8 @@ def _recording(path, prefix: str, samples: int = 300, step_ms: int = 10):
         sink = McapSink(f)
         for i in range(1, samples + 1):
             t = t0 + i * step_ms * 1_000_000
-            sink.write(Item(f"{prefix}/data", "sample", b'{"i": %d}' % i, t, t, i))
+            for p in (prefix, *also):
+                sink.write(Item(f"{p}/data", "sample", b'{"i": %d}' % i, t, t, i))
         sink.finish({"prefix": prefix})
     return path
 
@@ -247,7 +249,8 @@ async def _replayed(session, *argv: str, env=None) -> dict[str, list[int]]:
     finally:
         sub.undeclare()
     assert code == 0, err
-    assert re.search(r"published 300 samples", err), err
+    assert re.search(r"published \d+ samples", err), err
+    _replayed.err = err
     return got
 
 
@@ -278,6 +281,22 @@ async def test_replay_takes_zenoh_and_the_prefix_from_config_env_and_flags(tmp_p
             env["MCU_BRIDGE_CONNECT"] = endpoint(router.zport)
             got = await _replayed(session, str(path), "--speed", "3", "--prefix", flag, env=env)
             assert set(got) == {f"{flag}/data"} and len(got[f"{flag}/data"]) > 250, set(got)
+
+            # A fleet's recording: the environment's prefix (the robot's setting)
+            # does not merge its robots, and replay says so; --prefix does.
+            r1, r2 = unique_prefix("robot1"), unique_prefix("robot2")
+            fleet = _recording(tmp_path / "fleet.mcap", r1, 100, 10, r2)
+            env = {"MCU_BRIDGE_PREFIX": from_env, "MCU_BRIDGE_CONNECT": endpoint(router.zport), "MCU_BRIDGE_MODE": "client"}
+            got = await _replayed(session, str(fleet), "--speed", "3", env=env)
+            assert set(got) == {f"{r1}/data", f"{r2}/data"}, set(got)
+            assert "keeping the recorded prefixes" in _replayed.err and "would merge the 2 robots" in _replayed.err
+            got = await _replayed(session, str(fleet), "--speed", "3", "--prefix", flag, env=env)
+            assert set(got) == {f"{flag}/data"} and len(got[f"{flag}/data"]) > 150, set(got)  # both robots' samples
+            # A pattern from an environment set up for watching a fleet: kept out, said.
+            env["MCU_BRIDGE_PREFIX"] = "fleet/*"
+            got = await _replayed(session, str(path), "--speed", "3", env=env)
+            assert set(got) == {f"{recorded}/data"}, set(got)
+            assert "'fleet/*' is a pattern to read" in _replayed.err
         finally:
             await asyncio.to_thread(session.close)
 
@@ -289,7 +308,7 @@ async def test_replay_listens_where_its_config_file_says(tmp_path):
     mine = unique_prefix("file")
     toml = tmp_path / "robot.toml"
     toml.write_text(f'prefix = "{mine}"\n[zenoh]\nlisten = ["{endpoint(port)}"]\n')
-    rp = await spawn(*CLI, "replay", str(path), "--config", str(toml))
+    rp = await spawn(*CLI, "replay", str(path), "--speed", "0.5", "--config", str(toml))  # (6 s to subscribe in)
     try:
         got: list[int] = []
         session = None
@@ -322,5 +341,5 @@ async def test_replay_config_errors_are_one_line(tmp_path):
     assert code == 2 and err.startswith(f"mcu-bridge: {bad}: not valid TOML") and err.count("\n") == 1, err
     code, _, err = await run_cli("replay", str(path), env={"MCU_BRIDGE_LISTEN": "tcp/127.0.0.1:notaport"})
     assert code == 2 and "'notaport'" in err and err.count("\n") == 1, err
-    code, _, err = await run_cli("replay", str(path), *free, env={"MCU_BRIDGE_PREFIX": "fleet/*"})
+    code, _, err = await run_cli("replay", str(path), *free, "--prefix", "fleet/*")
     assert code == 2 and "'fleet/*'" in err and err.count("\n") == 1, err

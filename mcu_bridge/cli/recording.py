@@ -258,20 +258,46 @@ def retarget(key: str, prefix_meta: str | None, new_prefix: str | None) -> str:
     return f"{new_prefix}/{suffix}"
 
 
-def _scan(path: Path) -> tuple[int | None, dict[str, bytes]]:
-    """The first log time, and the first status of each status topic (served
-    to status queries until the replay reaches one)."""
+def _scan(path: Path) -> tuple[int | None, dict[str, bytes], set[str]]:
+    """The first log time, the first status of each status topic (served
+    to status queries until the replay reaches one), and the prefixes recorded."""
     from mcap.reader import make_reader
 
     first: int | None = None
     statuses: dict[str, bytes] = {}
+    prefixes: set[str] = set()
     with open(path, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
             if first is None:
                 first = message.log_time
-            if (channel.metadata or {}).get("key") == "status" and channel.topic not in statuses:
+            meta = channel.metadata or {}
+            prefixes.add(meta.get("prefix") or split_key(channel.topic)[0])
+            if meta.get("key") == "status" and channel.topic not in statuses:
                 statuses[channel.topic] = message.data
-    return first, statuses
+    return first, statuses, prefixes
+
+
+def _replay_prefix(settings, recorded: set[str]) -> str | None:
+    """The prefix to move every key to, None to keep the recorded ones.
+    `--prefix` always moves them. A prefix from the environment or a
+    config file is the bridge's setting, not a request to merge robots:
+    it is kept out when the recording holds several, or when it is a
+    pattern (an environment set up for watching `fleet/*`), and replay
+    says so."""
+    from ..common.config import valid_prefix
+
+    prefix, source = settings.prefix, settings.prefix_from
+    if prefix is None or source == "flag":
+        return prefix
+    if not valid_prefix(prefix):
+        why = f"{prefix!r} is a pattern to read, not a prefix to publish under"
+    elif len(recorded) > 1:
+        why = f"{prefix!r} would merge the {len(recorded)} robots recorded ({', '.join(sorted(recorded))})"
+    else:
+        return prefix
+    print(f"mcu-bridge replay: keeping the recorded prefixes: the {source}'s {why}; --prefix P moves them all",
+          file=sys.stderr)
+    return None
 
 
 async def replay(args) -> int:
@@ -292,7 +318,7 @@ async def replay(args) -> int:
         print(f"mcu-bridge replay: no such file: {path}", file=sys.stderr)
         return 2
     try:
-        first, first_status = await asyncio.to_thread(_scan, path)
+        first, first_status, recorded = await asyncio.to_thread(_scan, path)
     except Exception as e:  # not an MCAP file, or a truncated one
         print(f"mcu-bridge replay: {path} is not a readable MCAP file: {e}", file=sys.stderr)
         return 2
@@ -300,7 +326,7 @@ async def replay(args) -> int:
         print(f"mcu-bridge replay: {path} has no messages", file=sys.stderr)
         return 1
     settings = settings_of(args, serve=True)
-    new_prefix = settings.prefix  # None: the recorded ones
+    new_prefix = _replay_prefix(settings, recorded)  # None: the recorded ones
     session = await asyncio.to_thread(zenoh.open, bridge_zenoh_config(settings.bridge))
 
     loop = asyncio.get_running_loop()

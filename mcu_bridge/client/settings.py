@@ -38,6 +38,8 @@ class ClientSettings:
     #: When serving (replay): the sources layered as `run` reads them; its
     #: [zenoh] table is the command's own (common.config.bridge_zenoh_config).
     bridge: BridgeConfig | None = None
+    #: When serving: where the prefix came from ("flag", "environment", "config file"), None if nowhere.
+    prefix_from: str | None = None
 
 
 def positive_seconds(text: str) -> float:
@@ -146,14 +148,17 @@ def client_settings(
     prefix = getattr(args, "prefix", None) or env_prefix
     timeout = getattr(args, "timeout", None) or 5.0
     if serve:
-        # Only a prefix given somewhere replaces the recorded ones, not the default `mcu`.
+        # Only a prefix given somewhere replaces the recorded ones, not the
+        # default `mcu`; where it came from is the command's to weigh (an
+        # environment made for watching a fleet may hold a pattern).
+        source = "flag" if getattr(args, "prefix", None) else "environment" if env_prefix else None
         if prefix is None and "prefix" in explicit:
-            prefix = cfg.prefix
-        if prefix is not None and not valid_prefix(prefix):
+            prefix, source = cfg.prefix, "config file"
+        if source == "flag" and not valid_prefix(prefix):
             raise ConfigError(f"prefix {prefix!r} is not a Zenoh key to publish under (no '*', '$', '?', '#', empty chunks or leading/trailing '/')")
         z = cfg.zenoh
         _check_endpoints([*z.listen, *z.connect])
-        return ClientSettings(prefix, list(z.connect), z.mode, z.config_file, timeout, bridge=cfg)
+        return ClientSettings(prefix, list(z.connect), z.mode, z.config_file, timeout, bridge=cfg, prefix_from=source)
     if prefix is None:
         prefix = cfg.prefix if "prefix" in explicit or default_prefix is None else default_prefix
     if not prefix or prefix.startswith("/") or prefix.endswith("/") or "//" in prefix:
