@@ -529,12 +529,15 @@ def test_router_takes_its_endpoints_from_config_file_and_environment(tmp_path):
     client of each meets the other through the two."""
     ep1, ep2 = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     toml = tmp_path / "router.toml"
-    toml.write_text(f'prefix = "ignored"\n[zenoh]\nmode = "client"\nlisten = ["{ep1}"]\n')
+    # A robot's file: what is not a router's (a prefix no bridge may have, a
+    # range no bridge takes, its mode) is none of the router's business.
+    toml.write_text(f'prefix = "fleet/*"\nmotion_timeout = -5.0\n[zenoh]\nmode = "client"\nlisten = ["{ep1}"]\n')
     first = Proc("router-file", ["router", "--config", str(toml)], tmp_path)
     second = None
     try:
         first.wait_for_output(f"listening on {ep1} ")
-        env = {"MCU_BRIDGE_CONFIG": str(toml), "MCU_BRIDGE_LISTEN": ep2, "MCU_BRIDGE_CONNECT": ep1, "MCU_BRIDGE_PREFIX": "a/*"}
+        env = {"MCU_BRIDGE_CONFIG": str(toml), "MCU_BRIDGE_LISTEN": ep2, "MCU_BRIDGE_CONNECT": ep1, "MCU_BRIDGE_PREFIX": "a/*",
+               "MCU_BRIDGE_MODE": "bogus", "MCU_BRIDGE_MOTION_TIMEOUT": "abc"}
         second = Proc("router-env", ["router"], tmp_path, env=env)
         second.wait_for_output(f"listening on {ep2} ")
         prefix = unique_prefix("routed")

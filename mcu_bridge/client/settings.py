@@ -118,17 +118,24 @@ _ZENOH_FLAGS = {"mode": "mode", "listen": "listen", "connect": "connect", "confi
 
 
 def bridge_sources(
-    args: argparse.Namespace, env: dict[str, str] | None = None, *, zenoh: tuple[str, ...] = ("connect", "config_file")
+    args: argparse.Namespace,
+    env: dict[str, str] | None = None,
+    *,
+    zenoh: tuple[str, ...] = ("connect", "config_file"),
+    only_zenoh: bool = False,
 ) -> tuple[BridgeConfig, str | None]:
     """`run`'s layers (the --config file < MCU_BRIDGE_* < flags), with the
     flags in `args` of the [zenoh] options named in `zenoh`; and
     $MCU_BRIDGE_PREFIX, for the caller to resolve: a client may name a fleet
-    with a wildcard, which a bridge's own prefix may not contain. Raises
-    ConfigError (a usage error, exit 2)."""
+    with a wildcard, which a bridge's own prefix may not contain.
+    `only_zenoh`: those options alone are read (a router: a robot's file or
+    environment may say what it likes of the rest). Raises ConfigError (a
+    usage error, exit 2)."""
     env = dict(os.environ if env is None else env)
     env_prefix = env.pop(ENV_PREFIX + "PREFIX", None) or None
     flags = {f"zenoh__{name}": getattr(args, _ZENOH_FLAGS[name], None) for name in zenoh}
-    return load_config(argparse.Namespace(config=getattr(args, "config", None), **flags), env), env_prefix
+    only = frozenset(f"zenoh.{name}" for name in zenoh) if only_zenoh else None
+    return load_config(argparse.Namespace(config=getattr(args, "config", None), **flags), env, only=only), env_prefix
 
 
 def _check_endpoints(endpoints) -> None:

@@ -221,9 +221,21 @@ def _flatten_toml(data: dict, source: str) -> dict[str, Any]:
 def load_config(
     args: argparse.Namespace | None = None,
     env: dict[str, str] | None = None,
+    *,
+    only: frozenset[str] | None = None,
 ) -> BridgeConfig:
-    """Build the configuration from the layers. Raises ConfigError."""
+    """Build the configuration from the layers. Raises ConfigError.
+    `only`: the options a command uses (a router: its endpoints); the
+    others keep their defaults, whatever the layers say of them (a robot's
+    file or environment), though a name no option has is still an error."""
     env = dict(os.environ if env is None else env)
+    values = _layered_values(args, env, only)
+    if only is not None:
+        values = {k: v for k, v in values.items() if k in only}
+    return build_config(values)
+
+
+def _layered_values(args: argparse.Namespace | None, env: dict[str, str], only: frozenset[str] | None) -> dict[str, Any]:
     values: dict[str, Any] = {}
 
     path = getattr(args, "config", None) or env.get(ENV_PREFIX + "CONFIG")
@@ -239,7 +251,7 @@ def load_config(
     _check_env_names(env)
     for opt in OPTIONS:
         raw = env.get(opt.env)
-        if raw is not None and raw != "":
+        if raw is not None and raw != "" and (only is None or opt.name in only):
             values[opt.name] = _from_env(opt, raw)
 
     if args is not None:
@@ -255,8 +267,7 @@ def load_config(
             values["ros2.domain_id"] = int(raw)
         except ValueError:
             raise ConfigError(f"ROS_DOMAIN_ID={raw!r}: expected an integer") from None
-
-    return build_config(values)
+    return values
 
 
 #: MCU_BRIDGE_* variables that are not options of `run`.

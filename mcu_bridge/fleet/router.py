@@ -225,7 +225,7 @@ def run(args) -> int:
     # Its endpoints and Zenoh config file from the flags, MCU_BRIDGE_* and
     # --config FILE as `run` reads them (a bad source: ConfigError, exit 2 in
     # main()); a router has no prefix and is always in router mode.
-    cfg, _ = bridge_sources(args, zenoh=("listen", "connect", "config_file"))
+    cfg, _ = bridge_sources(args, zenoh=("listen", "connect", "config_file"), only_zenoh=True)
     own_listen = list(cfg.zenoh.listen) if "zenoh.listen" in cfg.explicit else []
     connect = list(cfg.zenoh.connect) if "zenoh.connect" in cfg.explicit else []
     zenoh_file = cfg.zenoh.config_file
