@@ -9,6 +9,7 @@ the bridge's task, and a shutdown that does not finish within
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import fcntl
 import inspect
 import itertools
@@ -28,6 +29,7 @@ from mcu_bridge.common.config import build_config
 from mcu_bridge.common.session import zenoh_config
 from mcu_bridge.common.zenoh_async import Subscription, get_replies
 from mcu_bridge.daemon.bridge import Bridge
+from mcu_bridge.daemon.serial_link import SerialLink
 from mcu_bridge.protocol import GetMagCalibration, GetSerialNumber
 
 #: Seconds a bridge has to shut down once told to. Its own steps are bounded
@@ -320,3 +322,27 @@ def raw_pty() -> tuple[int, int, str]:
     tty.setraw(slave)
     os.set_blocking(master, False)
     return master, slave, os.ttyname(slave)
+
+
+@contextlib.asynccontextmanager
+async def running_link(on_up=None, **kw):
+    """A SerialLink on a raw pty, open: (link, master, slave); `on_up(link)`
+    runs in its on_state(True). Closed, its task ended and the pty closed after."""
+    master, slave, path = raw_pty()
+
+    def on_state(up: bool) -> None:
+        if up and on_up is not None:
+            on_up(link)
+
+    kw.setdefault("min_backoff", 0.01)
+    link = SerialLink(path, on_frames=lambda f, t: None, on_state=on_state, **kw)
+    task = asyncio.create_task(link.run())
+    try:
+        await until(lambda: link.connected, 5, "open")
+        yield link, master, slave
+    finally:
+        await link.close()
+        with contextlib.suppress(Exception, asyncio.CancelledError):
+            await asyncio.wait_for(task, 5)  # (run() ends once closed; else it is cancelled)
+        os.close(master)
+        os.close(slave)

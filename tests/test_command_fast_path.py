@@ -10,12 +10,11 @@ the watchdog, and a write that raises ending the link.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import os
 import time
 
 import pytest
-from harness import RunningBridge, fill_pty, raw_pty, until
+from harness import RunningBridge, fill_pty, raw_pty, running_link, until
 
 from mcu_bridge.common.requests import RequestError
 from mcu_bridge.daemon.router import STOP, CommandRouter
@@ -44,26 +43,9 @@ def _read_all(master: int) -> bytes:
         out += chunk
 
 
-@contextlib.asynccontextmanager
-async def _link(on_up=None, **kw):
-    """A SerialLink on a raw pty, open; `on_up(link)` runs in its on_state(True)."""
-    master, slave, path = raw_pty()
-
-    def on_state(up: bool) -> None:
-        if up and on_up is not None:
-            on_up(link)
-
-    link = SerialLink(path, on_frames=lambda f, t: None, on_state=on_state, connect_command=STOP.encode(), **kw)
-    task = asyncio.create_task(link.run())
-    try:
-        await until(lambda: link.connected, 5, "open")
-        yield link, master, slave
-    finally:
-        await link.close()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, 5)
-        os.close(master)
-        os.close(slave)
+def _link(on_up=None, **kw):
+    """A SerialLink on a raw pty, open, that writes the stop on connect."""
+    return running_link(on_up, connect_command=STOP.encode(), **kw)
 
 
 async def _written(master: int, n: int, timeout: float = 5.0) -> list:

@@ -30,6 +30,7 @@ from harness import (
     open_session,
     query,
     raw_pty,
+    running_link,
     unique_prefix,
     until,
     via_bridge,
@@ -447,39 +448,30 @@ async def test_a_reset_of_a_port_that_takes_no_bytes_never_stalls_the_loop(monke
     monkeypatch.setattr(termios, "tcdrain", drain)
     flushed, tcflush = [], termios.tcflush
     monkeypatch.setattr(termios, "tcflush", lambda fd, which: (flushed.append(which), tcflush(fd, which)))
-    master, slave, path = raw_pty()
-    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.3, min_backoff=0.01)
-    task = asyncio.create_task(link.run())
     try:
-        await until(lambda: link.connected, 5, "open")
-        connects = link.connects
-        await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
-        back = asyncio.get_running_loop().create_future()
-        stall = asyncio.create_task(_longest_stall(back))
-        with pytest.raises((WriteTimeout, NotConnected)):  # (NotConnected: the reset began first)
-            await asyncio.wait_for(link.send(b"stale" * 10), 5)
-        await until(lambda: link.connects > connects and link.connected, 10, "reconnect after the write timeout")
-        back.set_result(None)
-        # (Frozen, it stalled for the fake drain's whole 10 s.)
-        assert await stall < 3.0, f"the loop stalled for {await stall:.2f} s"
-        assert drain.threads == [] and termios.TCOFLUSH in flushed  # a reset discards, never waits for the device
-        with contextlib.suppress(BlockingIOError):
-            while os.read(master, 65536):
-                pass
-        await asyncio.wait_for(link.send(b"fresh"), 5)
-        got = b""
-        while b"fresh" not in got:
+        async with running_link(write_timeout=0.3) as (link, master, slave):
+            connects = link.connects
+            await fill_pty(slave)  # a port that takes no more bytes (a wedged USB endpoint)
+            back = asyncio.get_running_loop().create_future()
+            stall = asyncio.create_task(_longest_stall(back))
+            with pytest.raises((WriteTimeout, NotConnected)):  # (NotConnected: the reset began first)
+                await asyncio.wait_for(link.send(b"stale" * 10), 5)
+            await until(lambda: link.connects > connects and link.connected, 10, "reconnect after the write timeout")
+            back.set_result(None)
+            # (Frozen, it stalled for the fake drain's whole 10 s.)
+            assert await stall < 3.0, f"the loop stalled for {await stall:.2f} s"
+            assert drain.threads == [] and termios.TCOFLUSH in flushed  # a reset discards, never waits for the device
             with contextlib.suppress(BlockingIOError):
-                got += os.read(master, 65536)
-            await asyncio.sleep(0.005)
+                while os.read(master, 65536):
+                    pass
+            await asyncio.wait_for(link.send(b"fresh"), 5)
+            got = b""
+            while b"fresh" not in got:
+                with contextlib.suppress(BlockingIOError):
+                    got += os.read(master, 65536)
+                await asyncio.sleep(0.005)
     finally:
         drain.go.set()
-        await link.close()
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        os.close(master)
-        os.close(slave)
 
 
 async def test_the_links_close_lets_the_last_bytes_out_off_the_loop_and_bounded(monkeypatch):
@@ -488,42 +480,28 @@ async def test_the_links_close_lets_the_last_bytes_out_off_the_loop_and_bounded(
     close for write_timeout, not for ever, and never the loop."""
     drain = _SlowDrain()
     monkeypatch.setattr(termios, "tcdrain", drain)
-    master, slave, path = raw_pty()
-    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.4, min_backoff=0.01)
-    task = asyncio.create_task(link.run())
     try:
-        await until(lambda: link.connected, 5, "open")
-        await link.send(b"stop")
-        closing = asyncio.create_task(link.close())
-        await until(lambda: drain.threads, 5, "the close drains the port")
-        assert not closing.done()  # it waits for the drain
-        drain.go.set()  # the device took the bytes
-        await asyncio.wait_for(closing, 2)
-        assert drain.threads == ["serial-close"]
+        async with running_link(write_timeout=0.4) as (link, _, _):
+            await link.send(b"stop")
+            closing = asyncio.create_task(link.close())
+            await until(lambda: drain.threads, 5, "the close drains the port")
+            assert not closing.done()  # it waits for the drain
+            drain.go.set()  # the device took the bytes
+            await asyncio.wait_for(closing, 2)
+            assert drain.threads == ["serial-close"]
 
         # A device that never takes them: the close gives up after write_timeout.
         drain.go.clear()
-        link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=0.4, min_backoff=0.01)
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        task = asyncio.create_task(link.run())
-        await until(lambda: link.connected, 5, "open")
-        t0 = time.monotonic()
-        closing = asyncio.create_task(link.close())
-        stall = asyncio.create_task(_longest_stall(closing))
-        await asyncio.wait_for(closing, 3)
-        assert 0.35 < time.monotonic() - t0 < 5.0
-        assert await stall < 3.0
-        assert len(drain.threads) == 2 and drain.threads[1] == "serial-close"
+        async with running_link(write_timeout=0.4) as (link, _, _):
+            t0 = time.monotonic()
+            closing = asyncio.create_task(link.close())
+            stall = asyncio.create_task(_longest_stall(closing))
+            await asyncio.wait_for(closing, 3)
+            assert 0.35 < time.monotonic() - t0 < 5.0
+            assert await stall < 3.0
+            assert len(drain.threads) == 2 and drain.threads[1] == "serial-close"
     finally:
         drain.go.set()
-        await link.close()
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        os.close(master)
-        os.close(slave)
 
 
 async def test_a_reset_while_shutting_down_lets_the_written_bytes_out(monkeypatch):
@@ -534,23 +512,12 @@ async def test_a_reset_while_shutting_down_lets_the_written_bytes_out(monkeypatc
     drain = _SlowDrain()
     drain.go.set()
     monkeypatch.setattr(termios, "tcdrain", drain)
-    master, slave, path = raw_pty()
-    link = SerialLink(path, on_frames=lambda f, t: None, min_backoff=0.01)
-    task = asyncio.create_task(link.run())
-    try:
-        await until(lambda: link.connected, 5, "open")
+    async with running_link() as (link, _, _):
         await link.send(b"stop")
         link.close_motion()  # the shutdown's begin_close
         link._transport.abort()  # a reset, before the close
         await until(lambda: drain.threads, 5, "the reset drains the port")
         assert drain.threads == ["serial-close"]
-    finally:
-        await link.close()
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await task
-        os.close(master)
-        os.close(slave)
 
 
 async def test_a_cancelled_caller_during_a_slow_drain_does_not_wedge_the_writer():
