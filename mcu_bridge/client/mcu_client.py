@@ -82,6 +82,7 @@ class McuClient:
         self.validate = validate
         self.stop_on_exit = stop_on_exit
         self._moved = False
+        self._moves_sent = 0  # moving commands sent: a stop clears _moved only if none was sent meanwhile
         self._session = session
         self._own_session = session is None
         self._parent: McuClient | None = None  # see sharing()
@@ -158,8 +159,12 @@ class McuClient:
         moving = _moves(name, args)
         if moving:
             self._moved = True  # before sending: a timed-out command may still have moved it
+            self._moves_sent += 1
+        moves_before = self._moves_sent
         body = await self._query(f"{self.prefix}/cmd/{name}", payload)
-        if moving is False and name == "inverse_kinematics":
+        if moving is False and name == "inverse_kinematics" and self._moves_sent == moves_before:
+            # (Only if nothing moving was sent while this stop was on its
+            # way: that command may have reached the bridge after it.)
             self._moved = False
         reply_type = _REPLY_TYPES.get(name)
         if reply_type is None:
