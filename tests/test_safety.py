@@ -22,6 +22,7 @@ import time
 
 import msgspec
 import pytest
+import zenoh
 from harness import (
     RunningBridge,
     endpoint,
@@ -49,6 +50,7 @@ from mcu_bridge.protocol import (
     InverseKinematics,
     Motor,
     SetPid,
+    SoftwareEmergencyStop,
     encode_frame,
 )
 from mcu_bridge.sim import VirtualMcu
@@ -903,3 +905,114 @@ async def test_a_peer_whose_connect_endpoint_is_down_says_so_and_recovers(caplog
             await asyncio.to_thread(router.close)
         await until(lambda: not rb.bridge.status().zenoh_connected, 15, "link lost")
         assert "lost every Zenoh router/peer link" in caplog.text
+
+
+class _Sample:
+    """What Ros2Adapter reads of a zenoh.Sample (a Sample cannot be made by hand)."""
+
+    class _Bytes:
+        def __init__(self, b: bytes) -> None:
+            self._b = b
+
+        def to_bytes(self) -> bytes:
+            return self._b
+
+    def __init__(self, key: str, payload: bytes, attachment: bytes) -> None:
+        self.key_expr, self.payload, self.attachment = key, self._Bytes(payload), self._Bytes(attachment)
+
+
+@contextlib.asynccontextmanager
+async def _ros_adapter_on_a_full_port():
+    """A Ros2Adapter on a real Zenoh session, over a real CommandRouter and
+    SerialLink on a raw pty that takes no more bytes (a port backing up):
+    (adapter, router, link, master, sample), `sample(topic, type, msg)` a
+    sample as Zenoh would hand the adapter's handler for that topic."""
+    import ros2_peer as rp
+
+    from mcu_bridge.common.config import Ros2Options
+    from mcu_bridge.common.session import zenoh_config
+    from mcu_bridge.ros2.adapter import Ros2Adapter
+    from mcu_bridge.ros2.attachment import encode_attachment
+
+    master, slave, path = raw_pty()
+    session = await asyncio.to_thread(zenoh.open, zenoh_config(
+        mode="peer", connect=[], listen=[endpoint(free_port())], multicast_scouting=False))
+    link = SerialLink(path, on_frames=lambda f, t: None, write_timeout=5.0)
+    router = CommandRouter(link.send, submit=link.submit, close_motion=link.close_motion, motion_timeout=0.5,
+                           is_connected=lambda: link.connected)
+    task = asyncio.create_task(link.run())
+    adapter = Ros2Adapter(session, Ros2Options(enabled=True), router, loop=asyncio.get_running_loop())
+
+    def sample(topic: str, type_name: str, msg) -> _Sample:
+        key = next(str(s.key_expr) for s in adapter._subscribers if f"/{topic}/" in str(s.key_expr))
+        return _Sample(key.replace("*", "x"), rp.cdr(type_name, msg), encode_attachment(1, time.time_ns(), bytes(range(1, 17))))
+
+    try:
+        await until(lambda: link.connected, 5)
+        os.set_blocking(slave, False)
+        await fill_pty(slave)
+        yield adapter, router, link, master, sample
+    finally:
+        await adapter.close()
+        await link.close()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        await asyncio.to_thread(session.close)
+        os.close(master)
+        os.close(slave)
+
+
+async def _read_commands(master: int, until_done, timeout: float = 5.0) -> list:
+    """The commands the pty's far end gets, until `until_done()` and the
+    port is read dry."""
+    received, dec = [], CommandDecoder()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            received += dec.feed(os.read(master, 65536))
+        except BlockingIOError:
+            if until_done():
+                return received
+            await asyncio.sleep(0.01)
+    raise AssertionError(f"not done within {timeout} s: {received}")
+
+
+async def test_a_ros_twist_that_waited_behind_a_slow_write_is_dropped_not_written():
+    """cmd_vel keeps the newest Twist while one is written. If that write
+    is slow (a port backing up), the Twist waiting behind it is older than
+    motion_timeout when its turn comes: dropped, as the native path drops
+    a stale command, instead of moving the robot after its source went
+    quiet."""
+    import ros2_peer as rp
+
+    async with _ros_adapter_on_a_full_port() as (adapter, router, link, master, sample):
+        def twist(x: float):
+            return sample("cmd_vel", "geometry_msgs/msg/Twist", rp.twist(x, 0.0, 0.0))
+
+        adapter._on_cmd_vel(twist(0.3))
+        await until(lambda: not link._protocol.drained.is_set(), 5, "the first Twist waits for the port")
+        adapter._on_cmd_vel(twist(0.4))  # the last one; then the controller goes quiet
+        await asyncio.sleep(0.7)  # (the port backs up past motion_timeout: the condition under test)
+        received = await _read_commands(master, lambda: adapter._motion_task is None)
+        xs = [round(c.x, 3) for c in received if isinstance(c, InverseKinematics)]  # (float32 on the wire)
+        assert xs == [0.3] and router.motion_refused == 1, (xs, router.motion_refused)
+
+
+async def test_a_flood_of_ros_estops_is_one_write_in_flight_and_the_last_word_wins():
+    """std_msgs/Bool on the e-stop topic, 200 of them while the port backs
+    up: one in flight and the newest waiting, not a task and a queued write
+    each; the MCU ends with the last one asked for (an engage)."""
+    import ros2_peer as rp
+
+    async with _ros_adapter_on_a_full_port() as (adapter, router, link, master, sample):
+        Bool = rp.typestore().types["std_msgs/msg/Bool"]
+        adapter._on_estop(sample("software_emergency_stop", "std_msgs/msg/Bool", Bool(data=False)))
+        await until(lambda: not link._protocol.drained.is_set(), 5, "the first one waits for the port")
+        for i in range(1, 200):
+            adapter._on_estop(sample("software_emergency_stop", "std_msgs/msg/Bool", Bool(data=i % 2 == 1)))
+            await asyncio.sleep(0)
+            assert len(adapter._tasks) <= 1 and len(link._queue) <= 1
+        received = await _read_commands(master, lambda: adapter._estop_task is None)
+        stops = [c.enabled for c in received if isinstance(c, SoftwareEmergencyStop)]
+        assert stops == [False, True], stops  # the first, then the newest

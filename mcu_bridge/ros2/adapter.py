@@ -79,8 +79,12 @@ class Ros2Adapter:
         self.commands_failed = 0
         self.publish_errors = 0
         self._warned: set[str] = set()
-        self._pending_motion = None
+        # The newest command of each kind, with when it came, while one is
+        # in flight: (cmd, monotonic) or None.
+        self._pending_motion: tuple | None = None
         self._motion_task: asyncio.Task | None = None
+        self._pending_estop: tuple | None = None
+        self._estop_task: asyncio.Task | None = None
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
 
@@ -231,17 +235,31 @@ class Ros2Adapter:
             self._refuse("cmd_vel", f"cmd_vel: {e}")
             return
         # Newest wins: a velocity queued behind a slow write is stale.
-        self._pending_motion = cmd
+        self._pending_motion = (cmd, time.monotonic())
         if self._motion_task is None:
             self._motion_task = self._spawn(self._drain_motion(), "ros2-cmd_vel")
 
     async def _drain_motion(self) -> None:
         try:
             while self._pending_motion is not None and not self._closed:
-                cmd, self._pending_motion = self._pending_motion, None
+                (cmd, came), self._pending_motion = self._pending_motion, None
+                if self._stale(cmd, came):
+                    continue
                 await self._execute(cmd)
         finally:
             self._motion_task = None
+
+    def _stale(self, cmd, came: float) -> bool:
+        """A moving Twist that waited longer than motion_timeout behind a
+        slow write is dropped, as a query's command is (the router's clock
+        starts when it gets a command): sent now, it would move the robot
+        after its source may have gone quiet, and re-arm the watchdog."""
+        timeout = self._router.motion_timeout
+        if not (timeout > 0 and (cmd.x or cmd.y or cmd.rotation) and time.monotonic() - came > timeout):
+            return False
+        self._router.motion_refused += 1  # the status's count of moving commands dropped unwritten
+        self._warn_once("stale:cmd_vel", f"ROS 2 cmd_vel dropped: it waited longer than motion_timeout ({timeout:g} s)")
+        return True
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         if self._closed:
@@ -254,7 +272,20 @@ class Ros2Adapter:
         except (m.MessageError, CommandError) as e:
             self._refuse("estop", f"software_emergency_stop: {e}")
             return
-        self._spawn(self._execute(cmd), "ros2-estop")
+        # Newest wins here too, one in flight: a flood of Bools must not
+        # become a task and a queued write each (queries are bounded by
+        # `busy`); what was asked last is what the MCU ends up with.
+        self._pending_estop = (cmd, time.monotonic())
+        if self._estop_task is None:
+            self._estop_task = self._spawn(self._drain_estop(), "ros2-estop")
+
+    async def _drain_estop(self) -> None:
+        try:
+            while self._pending_estop is not None and not self._closed:
+                (cmd, _), self._pending_estop = self._pending_estop, None
+                await self._execute(cmd)
+        finally:
+            self._estop_task = None
 
     async def _execute(self, cmd) -> None:
         try:
