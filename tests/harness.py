@@ -18,6 +18,7 @@ import os
 import random
 import socket
 import tempfile
+import threading
 import time
 import tty
 import uuid
@@ -346,3 +347,33 @@ async def running_link(on_up=None, **kw):
             await asyncio.wait_for(task, 5)  # (run() ends once closed; else it is cancelled)
         os.close(master)
         os.close(slave)
+
+
+class QueryableBridge:
+    """A stand-in bridge of Zenoh queryables on `session`: it answers every
+    `<prefix>/cmd/<name>` with ok, after `delay(name, args)` seconds (0: at
+    once), and notes each command as (name, args) in `got`. For a client's
+    behaviour around slow or late replies, which a real bridge rarely gives."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, delay=lambda name, args: 0.0) -> None:
+        self.got: list[tuple[str, dict]] = []
+        self._delay = delay
+        self._queryable = session.declare_queryable(f"{prefix}/cmd/**", self._on_query)
+
+    def _on_query(self, q) -> None:
+        name = str(q.key_expr).rsplit("/", 1)[-1]
+        args = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+        self.got.append((name, args))
+
+        def answer() -> None:
+            q.reply(q.key_expr, b'{"ok": true}')
+            q.drop()
+
+        delay = self._delay(name, args)
+        if delay:
+            threading.Timer(delay, answer).start()
+        else:
+            answer()
+
+    def close(self) -> None:
+        self._queryable.undeclare()

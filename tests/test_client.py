@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import asyncio
-import json
-import threading
 
 import pytest
-from harness import RunningBridge, endpoint, open_session, unique_prefix, until
+from harness import QueryableBridge, RunningBridge, endpoint, open_session, unique_prefix, until
 from procs import Router
 
 from mcu_bridge.client import McuClient, McuError
@@ -81,32 +79,17 @@ async def test_a_moving_command_sent_while_a_stop_is_on_its_way_still_gets_the_s
     bridge after it). A bridge of Zenoh queryables that answers stops late."""
     async with Router() as router:
         prefix = unique_prefix("race")
-        bridge = await open_session(router.zport)
-        got: list[tuple[str, dict]] = []
-
-        def on_query(q) -> None:
-            name = str(q.key_expr).rsplit("/", 1)[-1]
-            args = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
-            got.append((name, args))
-
-            def answer() -> None:
-                q.reply(q.key_expr, b'{"ok": true}')
-                q.drop()
-
-            if name == "inverse_kinematics" and not any(args.values()):
-                threading.Timer(0.3, answer).start()  # the stop's reply is late
-            else:
-                answer()
-
-        queryable = bridge.declare_queryable(f"{prefix}/cmd/**", on_query)
+        session = await open_session(router.zport)
+        late_stops = QueryableBridge(session, prefix, lambda name, args: 0.3 if name == "inverse_kinematics" and not any(args.values()) else 0)
         try:
             async with McuClient(prefix, connect=[endpoint(router.zport)], stop_on_exit=True) as client:
                 stop = asyncio.create_task(client.stop())
-                await until(lambda: len(got) == 1, 5, "the stop reached the bridge")
+                await until(lambda: len(late_stops.got) == 1, 5, "the stop reached the bridge")
                 await client.motor(1, 1.0)  # sent while the stop's reply is on its way
                 await stop
+            got = late_stops.got
             assert [name for name, _ in got] == ["inverse_kinematics", "motor", "inverse_kinematics"], got
             assert got[-1][1] == {"x": 0.0, "y": 0.0, "rotation": 0.0}
         finally:
-            queryable.undeclare()
-            await asyncio.to_thread(bridge.close)
+            late_stops.close()
+            await asyncio.to_thread(session.close)

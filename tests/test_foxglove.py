@@ -16,7 +16,7 @@ import time
 
 import pytest
 from foxglove_ws import FoxgloveClient, ServiceCallFailed, decode_frame_transform
-from harness import endpoint, free_port, query, unique_prefix
+from harness import QueryableBridge, endpoint, free_port, open_session, query, unique_prefix, until
 from procs import Daemon, Router, reap, run_cli, spawn
 
 from mcu_bridge.common.zenoh_async import Subscription
@@ -423,3 +423,34 @@ async def test_a_pattern_serves_every_robot_of_a_fleet():
                 assert code == 0, err
                 assert "Traceback" not in err, err
 
+
+
+async def test_teleop_drops_a_velocity_that_waited_behind_a_slow_reply_but_never_a_stop():
+    """One command per robot in flight, the newest waiting: when the one in
+    flight takes longer than STALE_AFTER (a slow bridge), the velocity that
+    waited is dropped, not sent after its source may have gone; a stop that
+    waited is sent all the same. A real McuClient; a stand-in bridge of
+    Zenoh queryables whose first reply is slow."""
+    from mcu_bridge.client import McuClient
+    from mcu_bridge.foxglove.teleop import STALE_AFTER, STOP, Teleop
+
+    async with Router() as router:
+        prefix = unique_prefix("teleop")
+        session = await open_session(router.zport)
+        slow = QueryableBridge(session, prefix, lambda name, args: 0.9 if args.get("x") in (0.3, 0.5) else 0)
+        teleop = Teleop(asyncio.get_running_loop())
+        try:
+            async with McuClient(prefix, connect=[endpoint(router.zport)]) as client:
+                teleop.attach(lambda robot: client if robot == prefix else None)
+                for n, then in enumerate(((0.4, 0.0, 0.0), STOP), 1):
+                    teleop._send(prefix, (0.3 if then != STOP else 0.5, 0.0, 0.0))
+                    await until(lambda n=n: len(slow.got) == n, 5, "the slow one reached the bridge")
+                    teleop._send(prefix, then)  # waits behind it, longer than STALE_AFTER
+                    await asyncio.wait_for(teleop._senders[prefix], 5)
+                xs = [round(args["x"], 3) for name, args in slow.got]
+                assert xs == [0.3, 0.5, 0.0], xs  # 0.4 was dropped; the stop was not
+                assert STALE_AFTER < 0.9
+        finally:
+            await teleop.close()
+            slow.close()
+            await asyncio.to_thread(session.close)

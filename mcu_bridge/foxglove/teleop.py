@@ -11,13 +11,14 @@ so the bridge's validation, read-only mode and watchdog apply.
 The SDK calls the listener on its own threads; each callback only hands
 the velocity (or the stop) to the loop. On the loop, one command per robot
 is in flight and the newest velocity wins, so a slow bridge never queues
-stale motion.
+stale motion, and one older than STALE_AFTER when its turn comes is dropped.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections.abc import Callable
 
 import msgspec
@@ -28,6 +29,11 @@ log = logging.getLogger("mcu_bridge.foxglove")
 
 TOPIC_SUFFIX = "/cmd_vel"
 STOP = (0.0, 0.0, 0.0)
+#: A velocity older than this when its turn comes (it waited behind a slow
+#: reply) is dropped, never sent: the bridge's default motion_timeout, the
+#: age at which the bridge drops a queued command of its own. A stop is
+#: always sent.
+STALE_AFTER = 0.5
 
 
 class _Vector3(msgspec.Struct):
@@ -63,7 +69,7 @@ class Teleop:
         self._robot_client: Callable[[str], McuClient | None] = lambda robot: None
         #: (client id, client channel id) -> robot, for the accepted channels.
         self._channels: dict[tuple[int, int], str] = {}
-        self._pending: dict[str, tuple[float, float, float]] = {}
+        self._pending: dict[str, tuple[tuple[float, float, float], float]] = {}  # robot -> (velocity, monotonic)
         self._senders: dict[str, asyncio.Task] = {}
         self._warned: set[tuple[str, str]] = set()  # (robot, error code): said once, not at the panel's rate
         self._closed = False
@@ -122,13 +128,17 @@ class Teleop:
             self._send(robot, STOP)
 
     def _send(self, robot: str, velocity: tuple[float, float, float]) -> None:
-        self._pending[robot] = velocity
+        self._pending[robot] = (velocity, time.monotonic())
         task = self._senders.get(robot)
         if task is None or task.done():
             self._senders[robot] = asyncio.create_task(self._sender(robot), name=f"teleop {robot}")
 
     async def _sender(self, robot: str) -> None:
-        while (velocity := self._pending.pop(robot, None)) is not None:
+        while (pending := self._pending.pop(robot, None)) is not None:
+            velocity, came = pending
+            if velocity != STOP and time.monotonic() - came > STALE_AFTER:
+                log.debug("teleop of %s: a velocity %.2f s old dropped (a slow reply held it)", robot, time.monotonic() - came)
+                continue
             client = self._robot_client(robot)
             if client is None:
                 return
