@@ -262,6 +262,74 @@ def test_certs_refuse_to_overwrite(fleet, tmp_path):
     assert r.returncode == 1 and "one per directory" in r.stderr
 
 
+@pytest.mark.parametrize(("a", "b", "overlap"), [
+    ("site", "site", True),
+    ("site", "site/r1", True),
+    ("site/r1", "site", True),
+    ("site", "site/r1/deep", True),
+    ("site", "site2", False),
+    ("site/r1", "site/r10", False),
+    ("site/r1", "site/r2", False),
+    ("a/site", "site", False),
+])
+def test_robot_prefixes_overlap_chunk_by_chunk(a, b, overlap):
+    assert certs.prefixes_overlap(a, b) is overlap
+
+
+def test_certs_refuse_robot_prefixes_overlapping_another_robots(tmp_path):
+    """A robot may serve all of <prefix>/**: one at `site` could answer the
+    commands of one at `site/r1` and publish its telemetry."""
+    d = tmp_path / "fleet"
+    certs.init(d)
+    certs.issue(d, "sitebot", "robot", prefixes=["site"])
+    certs.issue(d, "r2", "robot", prefixes=["zone/r2"])
+    before = (d / "fleet.json").read_bytes()
+    for name, prefix, message in (
+        ("r1", "site/r1", "prefix 'site/r1' lies inside robot sitebot's prefix 'site'"),
+        ("deep", "site/r1/x", "prefix 'site/r1/x' lies inside robot sitebot's prefix 'site'"),
+        ("zonebot", "zone", "prefix 'zone' contains robot r2's prefix 'zone/r2'"),
+    ):
+        r = cli("certs", "issue", str(d), name, "--role", "robot", "--prefix", prefix)
+        assert r.returncode == 1 and message in r.stderr and len(r.stderr.splitlines()) == 1, r.stderr
+        assert not (d / f"{name}.pem").exists() and not (d / f"{name}-key.pem").exists()
+        assert (d / "fleet.json").read_bytes() == before
+    # Nor may a rotation move a robot into another's prefix.
+    r = cli("certs", "issue", str(d), "r2", "--role", "robot", "--prefix", "site/r2", "--replace")
+    assert r.returncode == 1 and "lies inside robot sitebot's prefix 'site'" in r.stderr, r.stderr
+    assert (d / "fleet.json").read_bytes() == before
+    # A sibling whose name merely starts the same is its own prefix; a rotation keeps its own.
+    r = cli("certs", "issue", str(d), "site2bot", "--role", "robot", "--prefix", "site2")
+    assert r.returncode == 0, r.stderr
+    r = cli("certs", "issue", str(d), "sitebot", "--role", "robot", "--replace")
+    assert r.returncode == 0, r.stderr
+    assert {i.name: i.prefixes for i in certs.load_registry(d)} == {
+        "sitebot": ["site"], "r2": ["zone/r2"], "site2bot": ["site2"],
+    }
+
+
+def test_secure_router_refuses_a_registry_with_overlapping_robots(tmp_path):
+    """A registry written before `issue` refused overlapping robots: the
+    router does not build a policy in which one robot may serve another."""
+    d = tmp_path / "fleet"
+    certs.init(d)
+    certs.issue(d, "router", "router")
+    certs.issue(d, "sitebot", "robot", prefixes=["site"])
+    certs.issue(d, "r1", "robot", prefixes=["elsewhere/r1"])
+    r = cli("router", "--secure", str(d), "--print-policy")
+    assert r.returncode == 0, r.stderr  # the control: the same registry without the overlap
+    data = json.loads((d / "fleet.json").read_text())
+    for entry in data["identities"]:
+        if entry["name"] == "r1":
+            entry["prefixes"] = ["site/r1"]
+    (d / "fleet.json").write_text(json.dumps(data))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    for args in (["--print-policy"], ["--print-config"], ["--listen", ep]):
+        r = cli("router", "--secure", str(d), *args, timeout=30)
+        assert r.returncode == 1 and r.stdout == "", (args, r.stdout, r.stderr)
+        assert r.stderr.startswith(f"mcu-bridge router: {d / 'fleet.json'}: robots sitebot and r1: "), r.stderr
+        assert "prefix 'site/r1' lies inside robot sitebot's prefix 'site'" in r.stderr and r.stderr.count("\n") == 1
+
+
 # --- what each role can do ----------------------------------------------------------
 
 

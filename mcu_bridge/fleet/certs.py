@@ -165,6 +165,42 @@ def _check_namespace(namespace: str) -> str:
         raise CertError(f"invalid --ros2-namespace: {e}") from None
 
 
+def prefixes_overlap(a: str, b: str) -> bool:
+    """Whether one key prefix equals or lies inside the other, chunk by chunk:
+    `site` and `site/r1` overlap, `site` and `site2` do not."""
+    ca, cb = a.split("/"), b.split("/")
+    n = min(len(ca), len(cb))
+    return ca[:n] == cb[:n]
+
+
+def _overlap_reason(mine: str, theirs: str, other: str) -> str:
+    # A robot may serve and look at all of <prefix>/**: a robot whose prefix
+    # contains another's could answer that robot's commands and publish its
+    # telemetry, and one inside another's would be open to that robot.
+    if mine == theirs:
+        return f"prefix {mine!r} is already served by robot {other}"
+    outer, inner = (theirs, mine) if len(theirs) < len(mine) else (mine, theirs)
+    where = "lies inside" if outer == theirs else "contains"
+    return (
+        f"prefix {mine!r} {where} robot {other}'s prefix {theirs!r}: a robot may serve all of {outer}/**, "
+        f"so the robot at {outer!r} could answer the commands of the one at {inner!r} and publish its "
+        "telemetry; give each robot a prefix outside every other's"
+    )
+
+
+def check_robot_prefixes(identities: list[Identity]) -> None:
+    """Refuse a registry in which one robot's prefix equals, contains or lies
+    inside another's (`issue` refuses to make one; an older version did not)."""
+    robots = [i for i in identities if i.role == "robot" and i.prefixes]
+    for k, a in enumerate(robots):
+        for b in robots[k + 1:]:
+            if prefixes_overlap(a.prefixes[0], b.prefixes[0]):
+                raise CertError(
+                    f"robots {a.name} and {b.name}: {_overlap_reason(b.prefixes[0], a.prefixes[0], a.name)} "
+                    f"(revoke one and issue it again with a prefix of its own)"
+                )
+
+
 # --- init -----------------------------------------------------------------------
 
 
@@ -318,9 +354,12 @@ def issue(
         if other is not None:
             raise CertError(f"{d} already has a router identity ({other.name}): one per directory")
     if role == "robot":
-        taken = next((i for i in registry if i.role == "robot" and i.name != name and i.prefixes == prefixes), None)
+        taken = next(
+            (i for i in registry if i.role == "robot" and i.name != name and prefixes_overlap(i.prefixes[0], prefixes[0])),
+            None,
+        )
         if taken is not None:
-            raise CertError(f"prefix {prefixes[0]!r} is already served by robot {taken.name}")
+            raise CertError(_overlap_reason(prefixes[0], taken.prefixes[0], taken.name))
         if domain is not None:
             twin = next(
                 (i for i in registry if i.role == "robot" and i.name != name

@@ -24,7 +24,7 @@ import threading
 from pathlib import Path
 
 from ..ros2 import acl
-from .certs import ANY_PREFIX, CA_CERT, CertError, Identity, load_registry
+from .certs import ANY_PREFIX, CA_CERT, REGISTRY, CertError, Identity, check_robot_prefixes, load_registry
 
 DEFAULT_PLAIN_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/0.0.0.0:7448"
@@ -119,7 +119,10 @@ def _robot_ros2(ident: Identity) -> list[dict]:
 
 
 def build_policy(identities: list[Identity]) -> dict:
-    """Zenoh's `access_control` section for these identities; default deny."""
+    """Zenoh's `access_control` section for these identities; default deny.
+    CertError for robots whose prefixes overlap: each robot's rules cover
+    its whole <prefix>/**, so the policy would let one serve the other."""
+    check_robot_prefixes(identities)
     rules, subjects, policies = [], [], []
     for ident in identities:
         mine = rules_for(ident)
@@ -164,7 +167,11 @@ def secure_config(directory: str | Path) -> tuple[dict, list[Identity]]:
                 f.read(1)
         except OSError as e:
             raise CertError(f"{tls[key]} cannot be read: {e.strerror}") from None
-    return {"transport/link/tls": tls, "access_control": build_policy(identities)}, identities
+    try:
+        policy = build_policy(identities)
+    except CertError as e:
+        raise CertError(f"{d / REGISTRY}: {e}") from None
+    return {"transport/link/tls": tls, "access_control": policy}, identities
 
 
 _RUST_WHERE = re.compile(r"\s+at /\S+?\.rs:\d+\.?")
