@@ -185,8 +185,11 @@ async def test_every_vector_command_reaches_the_mcu_byte_for_byte(bridge, mcu, v
         # came before one read. (test_reliability checks each write itself.)
         chunk = next(c for c in mcu.reads if wanted in commands_in(c))
         assert all(c in (wanted, STOP_BYTES) for c in commands_in(chunk)), (vec["name"], chunk.hex())
+        # Read is not run: the simulator reads what comes during the
+        # save_pid's flash write at once and runs it after the write.
+        await until(lambda: any(t >= since for t, _ in mcu.commands), 3)
         got = [c for t, c in mcu.commands if t >= since]
-        assert got and got[0].name == vec["name"] and got[0]._pack() == wanted
+        assert got[0].name == vec["name"] and got[0]._pack() == wanted
 
 
 async def test_selector_parameters_are_parsed_as_json(bridge, mcu):

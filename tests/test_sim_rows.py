@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import math
 import struct
+import termios
 import time
 
 import pytest
@@ -26,6 +27,7 @@ from mcu_bridge.protocol import (
     McuPid,
     McuSerialNumber,
     Motor,
+    SavePid,
     SoftwareEmergencyStop,
     encode_command,
 )
@@ -456,7 +458,7 @@ async def test_row12_save_pid_stalls_the_firmware(revision, tmp_path):
         await mcu.wait_for_command(lambda x: x.code == b"E", timeout=3)
         assert mcu.stalls == 1 and mcu.flash_writes == 1
         (t_r, _), (t_e, _) = mcu.commands[-2:]
-        assert t_e - t_r >= stall  # the E waited in the pty: the USB interrupt was busy
+        assert t_e - t_r >= stall  # the E waited: the USB interrupt was busy
         await until(lambda: any(t >= t_r + stall for t, _ in made))
         # no tick during the stall (one that was already due when the R came
         # may run as it starts, when the simulator's loop was late)
@@ -509,6 +511,50 @@ async def test_row12_one_command_per_usb_packet(revision):
         assert cmd_ == Motor(2, 3.0)
         f = await c.frame(pred=lambda f: f.motors_target_velocity[2] == 3.0)
         assert f.motors_target_velocity[1] == 3.0
+
+
+@BOTH
+async def test_row12_commands_written_during_a_flash_write_all_run_after_it(revision, tmp_path):
+    # The R holds CDC_Receive_FS (usbd_cdc_if.c, ee6cd89 320-322, bd51d53
+    # 330-332), which re-arms the OUT endpoint (USBD_CDC_ReceivePacket) only
+    # when it returns: meanwhile the device NAKs and the host retries each
+    # write, a transfer of its own. After the stall each one lands as its own
+    # packet, and all of them run, in order; none is lost to the one before.
+    stall = 0.4
+    async with sim(revision, usb_packets=True, flash=tmp_path / "flash.json", flash_write_time=stall) as (mcu, c):
+        c.write(encode_command("save_pid"))
+        await mcu.wait_for_command(lambda x: x.code == b"R", timeout=2)
+        for v in (1.0, 2.0, 3.0):  # each written and drained on its own, 50 ms apart
+            c.write(encode_command("motor", {"motor": 1, "velocity": v}))
+            termios.tcdrain(c.fd)
+            await asyncio.sleep(0.05)
+        assert [x for _, x in mcu.commands] == [SavePid()]  # the firmware is still writing the flash
+        await until(lambda: len(mcu.commands) >= 4, timeout=stall + 3)
+        await asyncio.sleep(0.05)
+        assert [x for _, x in mcu.commands] == [SavePid(), Motor(1, 1.0), Motor(1, 2.0), Motor(1, 3.0)]
+        t_r = mcu.commands[0][0]
+        assert all(t - t_r >= stall for t, _ in mcu.commands[1:])  # none ran during the stall
+        assert mcu.usb_packets_ignored == 0
+        f = await c.frame(pred=lambda f: f.motors_target_velocity[1] == 3.0, timeout=3)
+        assert f.motors_target_velocity[1] == 3.0
+
+
+async def test_row12_a_save_pid_written_during_a_flash_write_holds_what_follows_it():
+    # The transfers held during one R run in order until the next R, which
+    # holds the firmware again: what follows it waits for that write too.
+    stall = 0.3
+    async with sim(usb_packets=True, flash_write_time=stall) as (mcu, c):
+        c.write(encode_command("save_pid"))
+        await mcu.wait_for_command(lambda x: x.code == b"R", timeout=2)
+        for data in (encode_command("motor", {"motor": 1, "velocity": 1.0}), encode_command("save_pid"),
+                     encode_command("motor", {"motor": 1, "velocity": 2.0})):
+            c.write(data)
+            termios.tcdrain(c.fd)
+            await asyncio.sleep(0.03)
+        await until(lambda: len(mcu.commands) >= 4, timeout=2 * stall + 3)
+        assert [x for _, x in mcu.commands] == [SavePid(), Motor(1, 1.0), SavePid(), Motor(1, 2.0)]
+        (t_r1, _), (t_m1, _), (t_r2, _), (t_m2, _) = mcu.commands
+        assert t_m1 - t_r1 >= stall and t_m2 - t_r2 >= stall and mcu.stalls == 2
 
 
 # --- row 13: 2026-02 reading a flash written by 2025-11 ------------------------------------

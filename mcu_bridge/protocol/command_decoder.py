@@ -106,8 +106,10 @@ class UsbPacketParser:
     a packet shorter than its command runs with the stale bytes the buffer
     kept from earlier packets.
 
-    `feed(data)` takes one USB transfer (the simulator: one read of the pty)
-    and splits it into 64-byte packets, as the host controller does."""
+    `feed(data)` takes one USB transfer (the simulator: one read of the pty,
+    read at once even while a flash write holds the firmware, so that writes
+    the host made apart stay apart: see PtyPort.set_reading) and splits it
+    into 64-byte packets, as the host controller does."""
 
     __slots__ = ("_rx", "commands", "packets_ignored")
 

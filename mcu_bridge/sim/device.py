@@ -19,13 +19,16 @@ Timing traps of the firmware (docs/FIRMWARE.md), each an option:
   zeroes the targets and the transform.
 - `flash_write_time` (default: the revision's, `firmware.FLASH_WRITE_TIME`,
   about 1 s): `R` erases and programs flash inside the USB interrupt; for
-  that long nothing ticks, nothing is sent and no command is read. The
+  that long nothing ticks, nothing is sent and no command runs. The
   HAL tick stands still meanwhile, so the next frame's response_time (and
   the PID's dt) covers only the time from the last tick to the `R`.
 - `usb_packets` (default off): commands are parsed like the firmware, one
   per USB packet at its first byte (`UsbPacketParser`), each read of the pty
   standing for one USB transfer. Off by default because a pty merges
-  writes the host made separately when the simulator reads late.
+  writes the host made separately when the simulator reads late. During a
+  flash write the pty is still read, each read held as a transfer of its
+  own and run after the stall: the firmware NAKs then and the host retries
+  each write, so none merges with the next.
 - `usb_busy_drop` (default off): a frame or reply submitted while the
   previous one is still going out (`usb_packet_time` per 64-byte packet) is
   dropped, as `CDC_Transmit_FS` returns USBD_BUSY.
@@ -190,6 +193,7 @@ class VirtualMcu:
         self._waiters: list[tuple[asyncio.Future, Callable[[Command], bool] | None]] = []
         self._running = False
         self._deferred: list[Command] = []
+        self._held = False  # a flash write holds the firmware
 
     # --- properties ---------------------------------------------------------
 
@@ -242,6 +246,7 @@ class VirtualMcu:
         self._running = False
         self._clock.stop()
         self.unplug()
+        self._held = False
         self._port.set_reading(True)  # a stall cut short: the next start reads again
         for fut, _ in self._waiters:
             if not fut.done():
@@ -317,18 +322,24 @@ class VirtualMcu:
         for n, cmd in enumerate(commands):
             self._received(now, cmd)
             if isinstance(cmd, SavePid) and self.flash_write_time > 0 and self._running:
-                # Nothing else runs until the flash is written: the rest waits.
+                # Nothing else runs until the flash is written: the rest of
+                # this transfer waits, and the port holds the reads that come
+                # meanwhile, each a transfer of its own (PtyPort.set_reading).
                 self._deferred = list(commands[n + 1 :])
+                self._held = True
                 self._clock.stall(received)
                 self._port.set_reading(False)
                 return
 
     def _stall_done(self) -> None:
-        """The flash is written: read commands again, the waiting ones first."""
-        self._port.set_reading(True)
+        """The flash is written: the rest of the R's transfer runs, then the
+        transfers held meanwhile, in order, until one holds the firmware again."""
+        self._held = False
         deferred, self._deferred = self._deferred, []
         if deferred:
             self._process(deferred)
+        if not self._held:
+            self._port.set_reading(True)
 
     def _received(self, now: float, cmd: Command) -> None:
         commands = self.commands

@@ -41,6 +41,9 @@ MAX_QUEUED_FRAMES = 16
 OVERFLOW_AFTER = 0.5
 #: Raw chunks kept in `PtyPort.reads`.
 MAX_READS_KEPT = 10000
+#: Bytes read and held during a flash write at most (one read per host write:
+#: a few bytes each); past that the rest waits in the pty, where it merges.
+MAX_HELD_BYTES = 64 * 1024
 #: Seconds one 64-byte USB packet keeps the transmitter busy: about 1 MB/s,
 #: a full-speed CDC device whose host polls all the time (an estimate).
 USB_PACKET_TIME = 64e-6
@@ -86,6 +89,11 @@ class PtyPort:
         self._device_path: str | None = None
         self._decoder: CommandDecoder | UsbPacketParser = CommandDecoder()
         self._reading = True  # False while the firmware is held (a flash write)
+        self._reader_armed = False
+        #: What was read while the firmware was held: one entry per read, each
+        #: one USB transfer, run in order when it is released (set_reading).
+        self._held: deque[bytes] = deque()
+        self._held_bytes = 0
         self._outq: deque[list[bytes]] = deque()
         self._out_started = False
         self._pump_timer: asyncio.TimerHandle | None = None
@@ -136,13 +144,12 @@ class PtyPort:
             self._device_path = device_path
             if self.link is not None:
                 self._make_link(device_path)
-            if self._reading:  # a held firmware reads nothing
-                loop.add_reader(master, self._on_readable)
         except BaseException:
             os.close(master)
             os.close(slave)
             raise
         self._master, self._slave = master, slave
+        self._arm_reader()  # a held firmware too: see set_reading
         self._decoder = UsbPacketParser() if self.usb_packets else CommandDecoder()
         self.plug_count += 1
         log.info("virtual MCU (%s) on %s", self._name, device_path)
@@ -155,11 +162,13 @@ class PtyPort:
             return
         loop = self._loop
         if loop is not None:
-            if self._reading:
+            if self._reader_armed:
                 loop.remove_reader(self._master)
             if self._writer_armed:
                 loop.remove_writer(self._master)
-        self._writer_armed = False
+        self._reader_armed = self._writer_armed = False
+        self._held.clear()  # the cable pulled: the transfers the host was retrying are gone
+        self._held_bytes = 0
         if self._pump_timer is not None:
             self._pump_timer.cancel()
             self._pump_timer = None
@@ -210,16 +219,34 @@ class PtyPort:
     # --- input ----------------------------------------------------------------
 
     def set_reading(self, on: bool) -> None:
-        """Read commands (True), or leave them in the pty while the firmware
-        is held (False: the USB interrupt is busy writing the flash)."""
+        """Run commands (True), or hold them while the firmware is held
+        (False: the USB interrupt is busy writing the flash).
+
+        Held, the port still reads the pty and keeps each read as it came,
+        to run in order on release (until one of them holds the firmware
+        again). Leaving the bytes in the pty instead would lose commands in
+        usb_packets mode: the firmware only NAKs during the write, and the
+        host retries each of its writes as a transfer of its own, but the
+        pty merges every write of the stall into one read, which the parser
+        takes for one transfer and runs only its first command. Read at
+        once, a host that writes one command at a time, each drained, gives
+        one read per write, as it does when the firmware is not held."""
         if on == self._reading:
             return
         self._reading = on
-        if self._master is not None and self._loop is not None:
-            if on:
+        if not on:
+            return
+        while self._held and self._reading:
+            data = self._held.popleft()
+            self._held_bytes -= len(data)
+            self._deliver(data)
+        self._arm_reader()  # if the held reads had filled up
+
+    def _arm_reader(self) -> None:
+        if not self._reader_armed and self._master is not None and self._loop is not None:
+            if self._held_bytes < MAX_HELD_BYTES:
                 self._loop.add_reader(self._master, self._on_readable)
-            else:
-                self._loop.remove_reader(self._master)
+                self._reader_armed = True
 
     def _on_readable(self) -> None:
         try:
@@ -232,6 +259,18 @@ class PtyPort:
         if not data:
             return
         self.reads.append(data)
+        if self._reading:
+            self._deliver(data)
+            return
+        self._held.append(data)
+        self._held_bytes += len(data)
+        if self._held_bytes >= MAX_HELD_BYTES and self._loop is not None:
+            # Memory stays bounded: the rest waits in the pty (and merges there).
+            self._loop.remove_reader(self._master)
+            self._reader_armed = False
+
+    def _deliver(self, data: bytes) -> None:
+        """One read, one USB transfer: its commands to the firmware."""
         self._on_commands(self._decoder.feed(data))
 
     # --- output -----------------------------------------------------------------
