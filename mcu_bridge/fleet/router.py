@@ -24,7 +24,15 @@ import threading
 from pathlib import Path
 
 from ..ros2 import acl
-from .certs import ANY_PREFIX, CA_CERT, REGISTRY, CertError, Identity, check_robot_prefixes, load_registry
+from .certs import (
+    ANY_PREFIX,
+    CA_CERT,
+    REGISTRY,
+    CertError,
+    Identity,
+    check_robot_prefixes,
+    load_registry,
+)
 
 DEFAULT_PLAIN_LISTEN = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_LISTEN = "tls/0.0.0.0:7448"

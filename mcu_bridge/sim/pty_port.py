@@ -243,10 +243,10 @@ class PtyPort:
         self._arm_reader()  # if the held reads had filled up
 
     def _arm_reader(self) -> None:
-        if not self._reader_armed and self._master is not None and self._loop is not None:
-            if self._held_bytes < MAX_HELD_BYTES:
-                self._loop.add_reader(self._master, self._on_readable)
-                self._reader_armed = True
+        loop, master = self._loop, self._master
+        if loop is not None and master is not None and not self._reader_armed and self._held_bytes < MAX_HELD_BYTES:
+            loop.add_reader(master, self._on_readable)
+            self._reader_armed = True
 
     def _on_readable(self) -> None:
         try:
