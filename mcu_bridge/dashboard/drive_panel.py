@@ -10,21 +10,30 @@ from nicegui import ui
 
 from .drive import DrivePad, Send
 
-#: A held drive pad stops when the page has not confirmed the hold for this
-#: long (it confirms 10 times a second), as the bridge's default watchdog.
+#: A held drive pad, or a running step test (step.py), stops when the page
+#: has not confirmed the hold for this long (it confirms 10 times a second),
+#: as the bridge's default watchdog.
 HOLD_TIMEOUT_S = 0.5
 
 HOLD_JS = """
 <script>
-// While a drive control is held, confirm it 10 times a second: the server
-// stops the robot when these stop coming, whatever the socket says.
+// While a drive control is held, or a step test runs, confirm it 10 times a
+// second: the server stops the robot when these stop coming, whatever the
+// socket says. A step test is held from its button's click (data-hold) until
+// the server ends it: mcubHold('step', false).
 (() => {
-  const held = new Set();
+  const held = new Set(), kept = new Set();
   let timer = null;
   const update = () => {
-    if (held.size && !timer) timer = setInterval(() => emitEvent('mcub_hold'), 100);
-    if (!held.size && timer) { clearInterval(timer); timer = null; }
+    const on = held.size || kept.size;
+    if (on && !timer) timer = setInterval(() => emitEvent('mcub_hold'), 100);
+    if (!on && timer) { clearInterval(timer); timer = null; }
   };
+  window.mcubHold = (name, on) => { if (on) kept.add(name); else kept.delete(name); update(); };
+  document.addEventListener('click', (e) => {
+    const b = e.target.closest && e.target.closest('[data-hold]');
+    if (b) mcubHold(b.dataset.hold, true);
+  });
   const keys = new Set(['w', 'a', 's', 'd', 'q', 'e', 'arrowup', 'arrowdown', 'arrowleft', 'arrowright']);
   document.addEventListener('pointerdown', (e) => {
     const b = e.target.closest && e.target.closest('[data-drive]');
