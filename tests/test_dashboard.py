@@ -1,6 +1,6 @@
 """The dashboard's parts without a browser: the pure analysis (ring buffers,
 decimation, step metrics, magnetometer fit), the header's state rules, and
-RobotLink and DrivePad against a real bridge on the simulator."""
+RobotLink, DrivePad and the step test against a real bridge on the simulator."""
 
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from mcu_bridge.dashboard.analysis import (
     wrap_angle,
 )
 from mcu_bridge.dashboard.drive import DrivePad
+from mcu_bridge.dashboard.drive_panel import HOLD_TIMEOUT_S
 from mcu_bridge.dashboard.live import (
     CONNECT_TIMEOUT_S,
     DATA_STALE_S,
@@ -38,7 +39,8 @@ from mcu_bridge.dashboard.live import (
     RobotLink,
     bridge_state,
 )
-from mcu_bridge.protocol import InverseKinematics
+from mcu_bridge.dashboard.step import MAX_DURATION_S, MIN_DURATION_S, StepTest, clamp_duration
+from mcu_bridge.protocol import InverseKinematics, Motor
 from mcu_bridge.sim import VirtualMcu
 
 # --- ring buffer and decimation ---------------------------------------------------------
@@ -413,3 +415,80 @@ async def test_drive_pad_repeats_while_held_and_stops_once_released():
             assert not pad.moving and errors == []
             with pytest.raises(ValueError):
                 pad.press("up")
+
+
+# --- step test ------------------------------------------------------------------------
+
+
+class Said:
+    """The Messages panel's two calls, without a page: what it was told."""
+
+    def __init__(self) -> None:
+        self.texts: list[str] = []
+
+    def push(self, text: str, *, error: bool = True) -> None:
+        self.texts.append(text)
+
+    async def command(self, what, call, *, done=None):
+        return await call()
+
+
+class Link:
+    """What StepTest uses of a RobotLink: its client and its telemetry listeners."""
+
+    def __init__(self, client: McuClient) -> None:
+        self.client = client
+        self.listeners: list = []
+
+
+def test_a_step_duration_from_outside_the_widgets_limits_is_clamped_on_the_server_and_said():
+    assert (MIN_DURATION_S, MAX_DURATION_S) == (0.2, 30.0)  # the widget's min and max are these
+    assert clamp_duration(3.0) == (3.0, None)
+    assert clamp_duration(30.0) == (30.0, None) and clamp_duration(0.2) == (0.2, None)
+    for asked, ran in ((3600.0, 30.0), (30.5, 30.0), (0.0, 0.2), (-5.0, 0.2)):
+        got, note = clamp_duration(asked)
+        assert got == ran and note == f"step test: {asked:g} s is outside 0.2..30 s; running {ran:g} s", (asked, note)
+    for bad in (math.nan, math.inf, -math.inf):
+        got, note = clamp_duration(bad)
+        assert got is None and "must be a number of seconds" in note, bad
+    # StepTest, whoever calls it, runs only what the limits allow, and says so.
+    said = Said()
+    step = StepTest(Link(None), said, 0, 2.0, 1e6, on_done=lambda *_: None)
+    assert step.duration == MAX_DURATION_S and said.texts == ["step test: 1e+06 s is outside 0.2..30 s; running 30 s"]
+    with pytest.raises(ValueError, match="must be a number of seconds"):
+        StepTest(Link(None), said, 0, 2.0, math.nan, on_done=lambda *_: None)
+
+
+@pytest.mark.timeout(60)
+async def test_a_step_test_whose_page_stops_confirming_ends_and_sends_no_further_step():
+    async with VirtualMcu(seed=33) as mcu, RunningBridge(mcu.path) as rb:
+        await rb.wait_connected()
+        async with McuClient(rb.prefix, connect=[endpoint(rb.zport)]) as client:
+            loop = asyncio.get_running_loop()
+            said, done = Said(), asyncio.Event()
+            ended: list[bool] = []
+            step = StepTest(Link(client), said, 2, 3.0, 20.0, on_done=lambda _, aborted: (ended.append(aborted), done.set()), hold_timeout=HOLD_TIMEOUT_S)
+            n = len(mcu.commands)
+            stop = asyncio.create_task(mcu.wait_for_command(lambda c: isinstance(c, InverseKinematics) and (c.x, c.y, c.rotation) == (0, 0, 0), timeout=20))
+            started = loop.time()
+            step.start()
+            # Confirmed for a while, as a live page does, then not any more.
+            while step.sent < 5:
+                step.heartbeat()
+                await asyncio.sleep(0.05)
+            step.heartbeat()
+            last_beat = loop.time()
+            await asyncio.wait_for(done.wait(), 20)
+            took = loop.time() - last_beat
+            await stop
+            assert ended == [True] and step.lapsed and not step.running
+            assert HOLD_TIMEOUT_S <= took < HOLD_TIMEOUT_S + 2.0, took
+            assert loop.time() - started < 10, "the step ran on, unconfirmed"
+            assert said.texts == ["step test stopped: the page stopped answering"]
+            sent = [c for _, c in mcu.commands[n:]]
+            steps = [i for i, c in enumerate(sent) if isinstance(c, Motor) and c.velocity == 3.0]
+            assert len(steps) >= 5 and all(sent[i].motor == 2 for i in steps)
+            after = sent[steps[-1] + 1 :]
+            assert isinstance(after[0], Motor) and (after[0].motor, after[0].velocity) == (2, 0.0), after
+            assert any(isinstance(c, InverseKinematics) for c in after)
+            assert mcu.model.motors_target_velocity == [0.0] * 4
