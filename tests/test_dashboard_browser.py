@@ -24,6 +24,7 @@ from harness import endpoint, free_port, query, unique_prefix
 from playwright.async_api import expect
 from procs import Daemon, reap
 
+from mcu_bridge.dashboard.drive_panel import HOLD_TIMEOUT_S
 from mcu_bridge.dashboard.live import CONNECT_TIMEOUT_S, HISTORY_S
 from mcu_bridge.protocol import (
     InverseKinematics,
@@ -721,18 +722,13 @@ async def test_drive_pad_stops_the_robot_when_the_page_is_closed(stack: Stack):
     assert status["watchdog_armed"] is False
 
 
-async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
-    """A page that hangs (or a network that goes quiet) sends no release and
-    closes no socket: the pad stops when the page's heartbeats stop, well
-    before any socket timeout, and before the bridge's watchdog would."""
-    mcu = stack.mcu
-    page = await stack.open(plots=False)
-    stops_before = (await stack.status())["watchdog_stops"]
-    await hold_and_wait_moving(stack, page, "Drive left")
-    # The page's script stops dead, as a hung tab's does: paused in the
-    # debugger (a busy loop would do the same, and burn a core meanwhile).
-    # The pause takes at the page's next statement, which the event says.
-    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=30))
+@contextlib.asynccontextmanager
+async def frozen(page):
+    """The page's script stops dead, as a hung tab's does: paused in the
+    debugger (a busy loop would do the same, and burn a core meanwhile).
+    The pause takes at the page's next statement, which the event says; the
+    block runs from then on, with that event (cleared if the page runs
+    again), and the page is resumed after it."""
     cdp = await page.context.new_cdp_session(page)
     paused = asyncio.Event()
     cdp.on("Debugger.paused", lambda _: paused.set())
@@ -741,6 +737,23 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
     await cdp.send("Debugger.pause")
     try:
         await asyncio.wait_for(paused.wait(), 20)
+        yield paused
+    finally:
+        if paused.is_set():
+            await cdp.send("Debugger.resume")
+        await cdp.detach()
+
+
+async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
+    """A page that hangs (or a network that goes quiet) sends no release and
+    closes no socket: the pad stops when the page's heartbeats stop, well
+    before any socket timeout, and before the bridge's watchdog would."""
+    mcu = stack.mcu
+    page = await stack.open(plots=False)
+    stops_before = (await stack.status())["watchdog_stops"]
+    await hold_and_wait_moving(stack, page, "Drive left")
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=30))
+    async with frozen(page) as paused:
         # A hold that lapsed just before the pause may have sent this stop:
         # the wheels, below, are what the frozen page must leave at 0.
         await stop
@@ -748,11 +761,76 @@ async def test_drive_pad_stops_the_robot_when_the_page_freezes(stack: Stack):
         assert paused.is_set(), "the page ran again before the robot stopped"
         status = await stack.status()
         assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
-    finally:
-        if paused.is_set():
-            await cdp.send("Debugger.resume")
-        await cdp.detach()
     await page.mouse.up()
+    await page.close()
+
+
+async def frames(mcu: VirtualMcu, count: int) -> None:
+    """Until the simulator has made `count` more telemetry frames (100 a second)."""
+    done = asyncio.get_running_loop().create_future()
+    seen = 0
+
+    def hook(_) -> None:
+        nonlocal seen
+        seen += 1
+        if seen >= count and not done.done():
+            done.set_result(None)
+
+    mcu.on_frame.append(hook)
+    try:
+        await asyncio.wait_for(done, 30)
+    finally:
+        mcu.on_frame.remove(hook)
+
+
+async def test_step_test_stops_the_motor_when_the_page_freezes(stack: Stack):
+    """The step test runs on the server, which feeds the bridge's watchdog
+    itself: a page that hangs mid-step must not keep the wheel turning
+    until the socket's timeout (about 10 s) or the step's end notices. It
+    stops within HOLD_TIMEOUT_S of the page's last heartbeat (plus what a
+    loaded machine takes), and no step command follows the stop."""
+    mcu = stack.mcu
+    page = await stack.open(plots=False)
+    await open_tab(page, "PID tuner")
+    await page.get_by_label("Use a custom step velocity").click()
+    await expect(page.get_by_label("Use a custom step velocity")).to_have_attribute("aria-checked", "true")
+    await page.get_by_label("Step velocity (rad/s)").fill("3")
+    await page.get_by_label("Step test duration (s)").fill("20")
+    stops_before = (await stack.status())["watchdog_stops"]
+    n = len(mcu.commands)
+
+    def is_step(c) -> bool:
+        return isinstance(c, Motor) and (c.motor, c.velocity) == (0, 3.0)
+
+    await page.get_by_role("button", name="Run step test").click()
+    await wait_for(
+        lambda: sum(is_step(c) for _, c in mcu.commands[n:]) >= 5 and mcu.model.motors_target_velocity[0] == 3.0,
+        what="the step on motor 1, repeated",
+    )
+    stop = asyncio.create_task(mcu.wait_for_command(is_stop, timeout=30))
+    # The page freezes after this (the pause is asked for after it), and its
+    # last heartbeat came before: the bound below is from the page's side.
+    freezing = time.monotonic()
+    async with frozen(page) as paused:
+        await stop
+        await wait_for(lambda: mcu.model.motors_target_velocity == [0.0] * 4, what="the wheel stopped")
+        assert paused.is_set(), "the page ran again before the robot stopped"
+        # Still frozen, for 100 telemetry frames (1 s, ten step periods): nothing more drives the wheel.
+        await frames(mcu, 100)
+        received = mcu.commands[n:]
+        sent = [c for _, c in received]
+        first_stop = next(i for i, c in enumerate(sent) if is_stop(c))
+        took = received[first_stop][0] - freezing
+        print(f"the stop reached the MCU {took:.2f} s after the freeze was asked for")
+        assert took < HOLD_TIMEOUT_S + 2.0, f"the stop reached the MCU {took:.2f} s after the page was frozen"
+        assert not any(is_step(c) for c in sent[first_stop:]), sent[first_stop:]
+        assert any(isinstance(c, Motor) and (c.motor, c.velocity) == (0, 0.0) for c in sent[:first_stop])
+        assert mcu.model.motors_target_velocity == [0.0] * 4
+        status = await stack.status()
+        assert status["watchdog_stops"] == stops_before, "the dashboard stopped it, not the 2 s watchdog"
+        assert status["watchdog_armed"] is False
+    await expect(page.get_by_test_id("step-result")).to_contain_text("stopped early")
+    await expect(page.get_by_role("log", name="Messages")).to_contain_text("step test stopped: the page stopped answering")
     await page.close()
 
 
