@@ -39,7 +39,12 @@ from mcu_bridge.dashboard.live import (
     RobotLink,
     bridge_state,
 )
-from mcu_bridge.dashboard.step import MAX_DURATION_S, MIN_DURATION_S, StepTest, clamp_duration
+from mcu_bridge.dashboard.step import (
+    MAX_DURATION_S,
+    MIN_DURATION_S,
+    StepTest,
+    clamp_duration,
+)
 from mcu_bridge.protocol import InverseKinematics, Motor
 from mcu_bridge.sim import VirtualMcu
 
