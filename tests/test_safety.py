@@ -994,7 +994,7 @@ async def test_a_ros_twist_that_waited_behind_a_slow_write_is_dropped_not_writte
         await until(lambda: not link._protocol.drained.is_set(), 5, "the first Twist waits for the port")
         adapter._on_cmd_vel(twist(0.4))  # the last one; then the controller goes quiet
         await asyncio.sleep(0.7)  # (the port backs up past motion_timeout: the condition under test)
-        received = await _read_commands(master, lambda: adapter._motion_task is None)
+        received = await _read_commands(master, lambda: "cmd_vel" not in adapter._drainers)
         xs = [round(c.x, 3) for c in received if isinstance(c, InverseKinematics)]  # (float32 on the wire)
         assert xs == [0.3] and router.motion_refused == 1, (xs, router.motion_refused)
 
@@ -1013,6 +1013,6 @@ async def test_a_flood_of_ros_estops_is_one_write_in_flight_and_the_last_word_wi
             adapter._on_estop(sample("software_emergency_stop", "std_msgs/msg/Bool", Bool(data=i % 2 == 1)))
             await asyncio.sleep(0)
             assert len(adapter._tasks) <= 1 and len(link._queue) <= 1
-        received = await _read_commands(master, lambda: adapter._estop_task is None)
+        received = await _read_commands(master, lambda: "estop" not in adapter._drainers)
         stops = [c.enabled for c in received if isinstance(c, SoftwareEmergencyStop)]
         assert stops == [False, True], stops  # the first, then the newest

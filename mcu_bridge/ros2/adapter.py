@@ -79,12 +79,10 @@ class Ros2Adapter:
         self.commands_failed = 0
         self.publish_errors = 0
         self._warned: set[str] = set()
-        # The newest command of each kind, with when it came, while one is
-        # in flight: (cmd, monotonic) or None.
-        self._pending_motion: tuple | None = None
-        self._motion_task: asyncio.Task | None = None
-        self._pending_estop: tuple | None = None
-        self._estop_task: asyncio.Task | None = None
+        # Per subscribed topic ("cmd_vel", "estop"), one command in flight
+        # (its drainer) and the newest waiting, with when it came.
+        self._pending: dict[str, tuple] = {}  # topic -> (cmd, monotonic)
+        self._drainers: dict[str, asyncio.Task] = {}
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
 
@@ -235,19 +233,26 @@ class Ros2Adapter:
             self._refuse("cmd_vel", f"cmd_vel: {e}")
             return
         # Newest wins: a velocity queued behind a slow write is stale.
-        self._pending_motion = (cmd, time.monotonic())
-        if self._motion_task is None:
-            self._motion_task = self._spawn(self._drain_motion(), "ros2-cmd_vel")
+        self._queue("cmd_vel", cmd)
 
-    async def _drain_motion(self) -> None:
+    def _queue(self, topic: str, cmd) -> None:
+        """One command of a topic in flight, the newest waiting behind it:
+        a flood of samples must not become a task and a queued write each
+        (queries are bounded by `busy`), and what was asked last is what
+        the MCU ends up with."""
+        self._pending[topic] = (cmd, time.monotonic())
+        if topic not in self._drainers:
+            self._drainers[topic] = self._spawn(self._drain(topic), f"ros2-{topic}")
+
+    async def _drain(self, topic: str) -> None:
         try:
-            while self._pending_motion is not None and not self._closed:
-                (cmd, came), self._pending_motion = self._pending_motion, None
-                if self._stale(cmd, came):
+            while not self._closed and (item := self._pending.pop(topic, None)) is not None:
+                cmd, came = item
+                if topic == "cmd_vel" and self._stale(cmd, came):
                     continue
                 await self._execute(cmd)
         finally:
-            self._motion_task = None
+            del self._drainers[topic]
 
     def _stale(self, cmd, came: float) -> bool:
         """A moving Twist that waited longer than motion_timeout behind a
@@ -272,20 +277,7 @@ class Ros2Adapter:
         except (m.MessageError, CommandError) as e:
             self._refuse("estop", f"software_emergency_stop: {e}")
             return
-        # Newest wins here too, one in flight: a flood of Bools must not
-        # become a task and a queued write each (queries are bounded by
-        # `busy`); what was asked last is what the MCU ends up with.
-        self._pending_estop = (cmd, time.monotonic())
-        if self._estop_task is None:
-            self._estop_task = self._spawn(self._drain_estop(), "ros2-estop")
-
-    async def _drain_estop(self) -> None:
-        try:
-            while self._pending_estop is not None and not self._closed:
-                (cmd, _), self._pending_estop = self._pending_estop, None
-                await self._execute(cmd)
-        finally:
-            self._estop_task = None
+        self._queue("estop", cmd)
 
     async def _execute(self, cmd) -> None:
         try:
