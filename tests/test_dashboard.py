@@ -478,7 +478,7 @@ async def test_a_step_test_whose_page_stops_confirming_ends_and_sends_no_further
             started = loop.time()
             step.start()
             # Confirmed for a while, as a live page does, then not any more.
-            while step.sent < 5:
+            while step.sent < 5 and step.running:
                 step.heartbeat()
                 await asyncio.sleep(0.05)
             step.heartbeat()
@@ -489,7 +489,7 @@ async def test_a_step_test_whose_page_stops_confirming_ends_and_sends_no_further
             assert ended == [True] and step.lapsed and not step.running
             assert HOLD_TIMEOUT_S <= took < HOLD_TIMEOUT_S + 2.0, took
             assert loop.time() - started < 10, "the step ran on, unconfirmed"
-            assert said.texts == ["step test stopped: the page stopped answering"]
+            assert said.texts == ["step test stopped: the page stopped answering (a frozen tab, or a network that paused for half a second)"]
             sent = [c for _, c in mcu.commands[n:]]
             steps = [i for i, c in enumerate(sent) if isinstance(c, Motor) and c.velocity == 3.0]
             assert len(steps) >= 5 and all(sent[i].motor == 2 for i in steps)

@@ -437,7 +437,7 @@ async def test_teleop_drops_a_velocity_that_waited_behind_a_slow_reply_but_never
     async with Router() as router:
         prefix = unique_prefix("teleop")
         session = await open_session(router.zport)
-        slow = QueryableBridge(session, prefix, lambda name, args: 0.9 if args.get("x") in (0.3, 0.5) else 0)
+        slow = QueryableBridge(session, prefix, lambda name, args: 2.0 if args.get("x") in (0.3, 0.5) else 0)
         teleop = Teleop(asyncio.get_running_loop())
         try:
             async with McuClient(prefix, connect=[endpoint(router.zport)]) as client:
@@ -449,7 +449,7 @@ async def test_teleop_drops_a_velocity_that_waited_behind_a_slow_reply_but_never
                     await asyncio.wait_for(teleop._senders[prefix], 5)
                 xs = [round(args["x"], 3) for name, args in slow.got]
                 assert xs == [0.3, 0.5, 0.0], xs  # 0.4 was dropped; the stop was not
-                assert STALE_AFTER < 0.9
+                assert STALE_AFTER < 2.0
         finally:
             await teleop.close()
             slow.close()

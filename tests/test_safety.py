@@ -978,12 +978,13 @@ async def _read_commands(master: int, until_done, timeout: float = 5.0) -> list:
     raise AssertionError(f"not done within {timeout} s: {received}")
 
 
-async def test_a_ros_twist_that_waited_behind_a_slow_write_is_dropped_not_written():
+@pytest.mark.parametrize("last", [0.4, 0.0])
+async def test_a_ros_twist_that_waited_behind_a_slow_write_is_dropped_not_written(last):
     """cmd_vel keeps the newest Twist while one is written. If that write
     is slow (a port backing up), the Twist waiting behind it is older than
     motion_timeout when its turn comes: dropped, as the native path drops
     a stale command, instead of moving the robot after its source went
-    quiet."""
+    quiet. A stop that waited as long is written all the same."""
     import ros2_peer as rp
 
     async with _ros_adapter_on_a_full_port() as (adapter, router, link, master, sample):
@@ -992,11 +993,12 @@ async def test_a_ros_twist_that_waited_behind_a_slow_write_is_dropped_not_writte
 
         adapter._on_cmd_vel(twist(0.3))
         await until(lambda: not link._protocol.drained.is_set(), 5, "the first Twist waits for the port")
-        adapter._on_cmd_vel(twist(0.4))  # the last one; then the controller goes quiet
+        adapter._on_cmd_vel(twist(last))  # the last one; then the controller goes quiet
         await asyncio.sleep(0.7)  # (the port backs up past motion_timeout: the condition under test)
         received = await _read_commands(master, lambda: "cmd_vel" not in adapter._drainers)
         xs = [round(c.x, 3) for c in received if isinstance(c, InverseKinematics)]  # (float32 on the wire)
-        assert xs == [0.3] and router.motion_refused == 1, (xs, router.motion_refused)
+        expected = ([0.3], 1) if last else ([0.3, 0.0], 0)
+        assert (xs, router.motion_refused) == expected
 
 
 async def test_a_flood_of_ros_estops_is_one_write_in_flight_and_the_last_word_wins():
@@ -1016,3 +1018,31 @@ async def test_a_flood_of_ros_estops_is_one_write_in_flight_and_the_last_word_wi
         received = await _read_commands(master, lambda: "estop" not in adapter._drainers)
         stops = [c.enabled for c in received if isinstance(c, SoftwareEmergencyStop)]
         assert stops == [False, True], stops  # the first, then the newest
+
+
+@pytest.mark.parametrize("waited", [0.4, None])
+async def test_a_command_that_waited_before_the_router_is_stale_from_when_it_came(waited):
+    """A ROS Twist may wait in its topic's queue before the router gets it
+    (`since`): in the link's queue it is then stale motion_timeout after it
+    came, not after it reached the router. One queued 0.4 s old behind a
+    write that takes 0.3 s more is dropped; the same one fresh is written."""
+    async with running_link(write_timeout=5.0) as (link, master, slave):
+        router = CommandRouter(link.send, submit=link.submit, close_motion=link.close_motion, motion_timeout=0.5,
+                               is_connected=lambda: link.connected)
+        os.set_blocking(slave, False)
+        await fill_pty(slave)
+        first = asyncio.create_task(router.execute(Motor(motor=1, velocity=1.0)))  # in flight, waiting for the port
+        await until(lambda: not link._protocol.drained.is_set(), 5, "the first write waits for the port")
+        since = None if waited is None else time.monotonic() - waited
+        twist = asyncio.create_task(router.execute(InverseKinematics(x=0.4, y=0.0, rotation=0.0), since=since))
+        await until(lambda: len(link._queue) == 1, 5, "the Twist queued behind it")
+        await asyncio.sleep(0.3)  # (the port stays full: the condition under test)
+        received = await _read_commands(master, lambda: first.done() and twist.done())
+        await first
+        if waited is None:
+            await twist
+            assert any(isinstance(c, InverseKinematics) for c in received)
+        else:
+            with pytest.raises(RequestError, match="stale"):
+                await twist
+            assert not any(isinstance(c, InverseKinematics) for c in received)

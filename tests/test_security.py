@@ -895,3 +895,18 @@ def test_router_endpoint_check(endpoint, ok):
     from mcu_bridge.fleet.router import endpoint_problem
 
     assert (endpoint_problem(endpoint) is None) == ok
+
+
+def test_issuing_a_robot_beside_a_hand_edited_robot_without_prefixes_is_no_traceback(tmp_path):
+    """A registry entry with no prefixes (edited by hand, or cut short) is
+    nobody's prefix: the overlap check passes it over instead of raising."""
+    from mcu_bridge.fleet import certs
+
+    d = tmp_path / "fleet"
+    certs.init(d)
+    certs.issue(d, "r1", "robot", prefixes=["zone/r1"])
+    registry = json.loads((d / "fleet.json").read_text())
+    entries = registry["identities"] if isinstance(registry, dict) else registry
+    next(e for e in entries if e["name"] == "r1")["prefixes"] = []
+    (d / "fleet.json").write_text(json.dumps(registry))
+    certs.issue(d, "r2", "robot", prefixes=["zone/r2"])

@@ -115,16 +115,19 @@ class CommandRouter:
 
     # --- executing ------------------------------------------------------
 
-    async def execute(self, cmd: Command):
+    async def execute(self, cmd: Command, *, since: float | None = None):
         """Run one command: None for plain commands, the reply frame for
-        gets. Raises RequestError with the contract's codes."""
+        gets. Raises RequestError with the contract's codes. `since`
+        (monotonic): when the command came, if it waited before it got
+        here (a ROS topic's queue): a moving one is stale motion_timeout
+        after that, not after now."""
         name = cmd.name
         try:
             self._admit(cmd)
             if cmd.reply is not None:
                 result = await self._get(cmd)
             else:
-                await self._write(cmd)
+                await self._write(cmd, since)
                 self._written(cmd)
                 result = None
         except RequestError:
@@ -206,7 +209,7 @@ class CommandRouter:
             self._on_flash_write(FLASH_WRITE_HOLD)
         self._after_motion(cmd)
 
-    def _encode(self, cmd: Command) -> tuple[bytes, bool, float | None]:
+    def _encode(self, cmd: Command, since: float | None = None) -> tuple[bytes, bool, float | None]:
         try:
             data = cmd.encode()  # validates: the only way a command becomes bytes
         except CommandError as e:
@@ -214,7 +217,7 @@ class CommandRouter:
         mv = moves(cmd)
         # A moving command that waits longer than the watchdog's timeout in
         # the queue would be a stale velocity: it is dropped unwritten.
-        deadline = time.monotonic() + self.motion_timeout if mv and self.motion_timeout > 0 else None
+        deadline = (time.monotonic() if since is None else since) + self.motion_timeout if mv and self.motion_timeout > 0 else None
         return data, mv, deadline
 
     def _refusal(self, cmd: Command, e: Exception) -> RequestError:
@@ -237,10 +240,10 @@ class CommandRouter:
         client's command."""
         await self._write(cmd)
 
-    async def _write(self, cmd: Command) -> None:
+    async def _write(self, cmd: Command, since: float | None = None) -> None:
         if self.closing:  # a get's retry, or a command that raced the shutdown
             raise RequestError("shutting_down", f"{cmd.name} refused: the bridge is shutting down")
-        data, mv, deadline = self._encode(cmd)
+        data, mv, deadline = self._encode(cmd, since)
         self._moving_in_flight += mv
         try:
             await self._send(data, moves=mv, deadline=deadline)

@@ -239,7 +239,7 @@ class StepTest:
                 if self._stale(now):
                     aborted = self.lapsed = True
                     log.warning("step test: the page stopped confirming that it is there; stopping")
-                    self.messages.push("step test stopped: the page stopped answering")
+                    self.messages.push("step test stopped: the page stopped answering (a frozen tab, or a network that paused for half a second)")
                     break
                 if now >= next_at:
                     await client.motor(self.motor, self.velocity)

@@ -355,7 +355,8 @@ def issue(
             raise CertError(f"{d} already has a router identity ({other.name}): one per directory")
     if role == "robot":
         taken = next(
-            (i for i in registry if i.role == "robot" and i.name != name and prefixes_overlap(i.prefixes[0], prefixes[0])),
+            (i for i in registry if i.role == "robot" and i.name != name and i.prefixes
+             and prefixes_overlap(i.prefixes[0], prefixes[0])),
             None,
         )
         if taken is not None:

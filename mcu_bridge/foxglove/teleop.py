@@ -137,7 +137,10 @@ class Teleop:
         while (pending := self._pending.pop(robot, None)) is not None:
             velocity, came = pending
             if velocity != STOP and time.monotonic() - came > STALE_AFTER:
-                log.debug("teleop of %s: a velocity %.2f s old dropped (a slow reply held it)", robot, time.monotonic() - came)
+                first = (robot, "stale") not in self._warned
+                self._warned.add((robot, "stale"))
+                log.log(logging.WARNING if first else logging.DEBUG,
+                        "teleop of %s: a velocity %.2f s old dropped (a slow reply held it)", robot, time.monotonic() - came)
                 continue
             client = self._robot_client(robot)
             if client is None:

@@ -250,7 +250,8 @@ class Ros2Adapter:
                 cmd, came = item
                 if topic == "cmd_vel" and self._stale(cmd, came):
                     continue
-                await self._execute(cmd)
+                # (Stale motion_timeout after it came, in the link's queue too.)
+                await self._execute(cmd, since=came)
         finally:
             del self._drainers[topic]
 
@@ -279,9 +280,9 @@ class Ros2Adapter:
             return
         self._queue("estop", cmd)
 
-    async def _execute(self, cmd) -> None:
+    async def _execute(self, cmd, since: float | None = None) -> None:
         try:
-            await self._router.execute(cmd)
+            await self._router.execute(cmd, since=since)
         except RequestError as e:
             if e.code == "read_only":
                 self.refused_read_only += 1
